@@ -1,0 +1,244 @@
+"""Numeric Kane model of the wheeled inverted pendulum, for run time (no sympy).
+
+Hand-written from the derivation in ``estimator.derivation`` and checked against it in
+tests/unit/test_model_vs_derivation.py. Conventions: docs/conventions.md; the derivation
+and every difference from the seed's typeset equations: docs/model.md.
+
+Equations of motion, generalized speeds qd = (ẋ, ψ̇, φ̇) [m/s, rad/s, rad/s]::
+
+    A(q_imu) qdd + C(q_imu, qd) qd = B tau + G(q_imu) + Q_ext
+
+with tau = (tau_L, tau_R) [N·m] the motor torques on the wheels (reacting on the body).
+Everything depends on the pose only through q_imu [rad]; φ = κ - q_imu.
+
+The scalar Python arithmetic is deliberate: for 3x3 systems it is several times faster
+than numpy calls (bench/bench_model.py measures both).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from estimator.params import RobotParams
+
+__all__ = ["ModelJacobians", "RobotParams", "WipModel"]
+
+Vec = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class ModelJacobians:
+    """Jacobians of the continuous dynamics of the reduced state
+    s = (x, ψ, φ, ẋ, ψ̇, φ̇) with ṡ = f(s, tau): F = ∂f/∂s (6x6), G = ∂f/∂tau (6x2)."""
+
+    F: Vec
+    G: Vec
+
+
+class WipModel:
+    """The Kane model of seed eq. 27 (corrected, docs/model.md), evaluated numerically."""
+
+    def __init__(self, params: RobotParams) -> None:
+        self.params = p = params
+        m = p.m_B
+        self._inv_m = 1.0 / m
+        self._a11 = m + 2.0 * p.m_w + 2.0 * p.YY_w / p.R**2
+        self._a12 = p.MX_B
+        self._a33 = (p.MY_B**2 + p.MZ_B**2) / m + p.XX_B
+        # yaw inertia terms that do not depend on q_imu
+        self._a22c = (p.m_w * p.L**2 / 2.0 + p.YY_w * p.L**2 / (2.0 * p.R**2)
+                      + 2.0 * p.ZZ_w + p.MX_B**2 / m)
+        self._b = np.array([[1.0 / p.R, 1.0 / p.R],
+                            [-p.L / (2.0 * p.R), p.L / (2.0 * p.R)],
+                            [1.0, 1.0]])
+        self._b_rows = (1.0 / p.R, p.L / (2.0 * p.R))
+        self.kappa = p.kappa
+
+    # --- the seed's auxiliary terms (eq. 27), corrected; s = sin q_imu, c = cos q_imu ---
+    def _terms(self, s: float, c: float) -> tuple[float, ...]:
+        p = self.params
+        M1 = p.MY_B * c + p.MZ_B * s
+        M2 = p.MZ_B * c - p.MY_B * s
+        s2, c2 = 2.0 * s * c, c * c - s * s
+        M3 = p.YY_B * c * c + p.ZZ_B * s * s + 2.0 * p.YZ_B * s * c
+        M4 = p.XY_B * c + p.XZ_B * s - p.MX_B * M1 * self._inv_m
+        M5 = p.XY_B * s - p.XZ_B * c + p.MX_B * M2 * self._inv_m
+        M8 = p.YZ_B * c2 + (p.ZZ_B - p.YY_B) * s2 / 2.0
+        M7 = 2.0 * M1 * M2 * self._inv_m - 2.0 * M8
+        return M1, M2, M3, M4, M5, M7, M8, s2, c2
+
+    def mass_matrix(self, q_imu: float) -> Vec:
+        """A(q_imu), (3,3), kg / kg·m / kg·m² per row and column of (ẋ, ψ̇, φ̇)."""
+        s, c = math.sin(q_imu), math.cos(q_imu)
+        M1, M2, M3, M4, *_ = self._terms(s, c)
+        a22 = self._a22c + M2 * M2 * self._inv_m + M3
+        return np.array([[self._a11, self._a12, -M1],
+                         [self._a12, a22, M4],
+                         [-M1, M4, self._a33]])
+
+    def coriolis_matrix(self, q_imu: float, qd: Vec) -> Vec:
+        """The seed's C(q_imu, qd) factorization (3,3) (seed eq. 27 as its code A.1 builds
+        it: squares on the diagonal, cross terms split half and half). Not unique; C @ qd is."""
+        xd, psid, phid = float(qd[0]), float(qd[1]), float(qd[2])
+        _, M2, _, _, M5, M7, _, _, _ = self._terms(math.sin(q_imu), math.cos(q_imu))
+        return np.array([
+            [0.0, M2 * psid, M2 * phid],
+            [-0.5 * M2 * psid, -0.5 * M2 * xd + 0.5 * M7 * phid, M5 * phid + 0.5 * M7 * psid],
+            [0.0, -0.5 * M7 * psid, 0.0],
+        ])
+
+    def velocity_terms(self, q_imu: float, qd: Vec) -> Vec:
+        """C(q_imu, qd) @ qd, (3,): N, N·m, N·m (left-hand side)."""
+        return np.array(self._h(math.sin(q_imu), math.cos(q_imu), qd[0], qd[1], qd[2]))
+
+    def _h(self, s: float, c: float, xd: float, psid: float,
+           phid: float) -> tuple[float, float, float]:
+        _, M2, _, _, M5, M7, _, _, _ = self._terms(s, c)
+        return (M2 * (psid * psid + phid * phid),
+                M5 * phid * phid - M2 * xd * psid + M7 * psid * phid,
+                -0.5 * M7 * psid * psid)
+
+    def gravity_forces(self, q_imu: float) -> Vec:
+        """Generalized gravity (3,), right-hand side: (0, 0, g·(MZ_B cos q - MY_B sin q)) N·m."""
+        p = self.params
+        return np.array([0.0, 0.0, p.g * (p.MZ_B * math.cos(q_imu) - p.MY_B * math.sin(q_imu))])
+
+    def input_matrix(self) -> Vec:
+        """B (3,2): generalized forces per N·m of (tau_L, tau_R), right-hand side."""
+        return self._b.copy()
+
+    def external_force(self, q_imu: float, point_body: Vec, force_0: Vec) -> Vec:
+        """Generalized force (3,) of a force ``force_0`` [N, in x0y0z0] acting at a point of
+        the body ``point_body`` [m, in x1y1z1] (seed §5.3, eqs. 35-36)."""
+        r = self.body_to_0(q_imu, point_body)
+        fx, fy, fz = float(force_0[0]), float(force_0[1]), float(force_0[2])
+        return np.array([fx, r[0] * fy - r[1] * fx, r[0] * fz - r[2] * fx])
+
+    @staticmethod
+    def external_torque(torque_0: Vec) -> Vec:
+        """Generalized force (3,) of a torque on the body [N·m, in x0y0z0] (seed §5.3)."""
+        return np.array([0.0, float(torque_0[2]), -float(torque_0[1])])
+
+    @staticmethod
+    def body_to_0(q_imu: float, v1: Vec) -> Vec:
+        """Components in x0y0z0 of a vector given in x1y1z1 (seed §5.2.3)."""
+        s, c = math.sin(q_imu), math.cos(q_imu)
+        return np.array([s * v1[1] - c * v1[2], -v1[0], c * v1[1] + s * v1[2]])
+
+    def accelerations(self, q_imu: float, qd: Vec, tau: Vec,
+                      q_ext: Vec | None = None) -> Vec:
+        """qdd = (ẍ, ψ̈, φ̈) [m/s², rad/s², rad/s²] solving A qdd = B tau + G - C qd (+ Q_ext).
+
+        ``tau`` = (tau_L, tau_R) N·m; ``q_ext`` a generalized external force (3,)."""
+        s, c = math.sin(q_imu), math.cos(q_imu)
+        out = self._solve_acc(s, c, float(qd[0]), float(qd[1]), float(qd[2]),
+                              float(tau[0]), float(tau[1]), q_ext)
+        return np.array(out[0])
+
+    def _solve_acc(self, s: float, c: float, xd: float, psid: float, phid: float,
+                   tl: float, tr: float, q_ext: Vec | None):
+        p = self.params
+        M1, M2, M3, M4, M5, M7, M8, s2, c2 = self._terms(s, c)
+        a11, a12, a13 = self._a11, self._a12, -M1
+        a22, a23, a33 = self._a22c + M2 * M2 * self._inv_m + M3, M4, self._a33
+        br, bl = self._b_rows
+        h1 = M2 * (psid * psid + phid * phid)
+        h2 = M5 * phid * phid - M2 * xd * psid + M7 * psid * phid
+        h3 = -0.5 * M7 * psid * psid
+        g3 = p.g * M2
+        r1 = br * (tl + tr) - h1
+        r2 = bl * (tr - tl) - h2
+        r3 = (tl + tr) + g3 - h3
+        if q_ext is not None:
+            r1 += float(q_ext[0])
+            r2 += float(q_ext[1])
+            r3 += float(q_ext[2])
+        # symmetric 3x3 inverse by cofactors
+        c11 = a22 * a33 - a23 * a23
+        c12 = a13 * a23 - a12 * a33
+        c13 = a12 * a23 - a13 * a22
+        c22 = a11 * a33 - a13 * a13
+        c23 = a12 * a13 - a11 * a23
+        c33 = a11 * a22 - a12 * a12
+        inv_det = 1.0 / (a11 * c11 + a12 * c12 + a13 * c13)
+        i11, i12, i13 = c11 * inv_det, c12 * inv_det, c13 * inv_det
+        i22, i23, i33 = c22 * inv_det, c23 * inv_det, c33 * inv_det
+        acc = (i11 * r1 + i12 * r2 + i13 * r3,
+               i12 * r1 + i22 * r2 + i23 * r3,
+               i13 * r1 + i23 * r2 + i33 * r3)
+        inv = (i11, i12, i13, i22, i23, i33)
+        return acc, inv, (M1, M2, M5, M7, M8, s2, c2)
+
+    def qdd_jacobians(self, q_imu: float, qd: Vec, tau: Vec,
+                      q_ext: Vec | None = None) -> tuple[Vec, Vec, Vec, Vec]:
+        """(qdd, ∂qdd/∂q_imu (3,), ∂qdd/∂qd (3,3), ∂qdd/∂tau (3,2)), analytic.
+
+        ∂qdd/∂z = A⁻¹ (∂(B tau + G - h)/∂z - (∂A/∂z) qdd). ``q_ext`` is held constant."""
+        p = self.params
+        s, c = math.sin(q_imu), math.cos(q_imu)
+        xd, psid, phid = float(qd[0]), float(qd[1]), float(qd[2])
+        acc, inv, (M1, M2, M5, M7, M8, s2, c2) = self._solve_acc(
+            s, c, xd, psid, phid, float(tau[0]), float(tau[1]), q_ext)
+        i11, i12, i13, i22, i23, i33 = inv
+        xdd, psidd, phidd = acc
+        im = self._inv_m
+        # derivatives with respect to q_imu: dM1 = M2, dM2 = -M1
+        M4 = p.XY_B * c + p.XZ_B * s - p.MX_B * M1 * im
+        dM8 = -2.0 * p.YZ_B * s2 + (p.ZZ_B - p.YY_B) * c2
+        dM7 = 2.0 * (M2 * M2 - M1 * M1) * im - 2.0 * dM8
+        dM5 = M4
+        dA13 = -M2
+        dA22 = 2.0 * (M8 - M1 * M2 * im)
+        dA23 = -M5
+        dh1 = -M1 * (psid * psid + phid * phid)
+        dh2 = dM5 * phid * phid + M1 * xd * psid + dM7 * psid * phid
+        dh3 = -0.5 * dM7 * psid * psid
+        dg3 = -p.g * M1
+        # (∂A/∂q) qdd
+        dAq1 = dA13 * phidd
+        dAq2 = dA22 * psidd + dA23 * phidd
+        dAq3 = dA13 * xdd + dA23 * psidd
+        v1, v2, v3 = -dh1 - dAq1, -dh2 - dAq2, dg3 - dh3 - dAq3
+        dq = np.array([i11 * v1 + i12 * v2 + i13 * v3,
+                       i12 * v1 + i22 * v2 + i23 * v3,
+                       i13 * v1 + i23 * v2 + i33 * v3])
+        # ∂h/∂qd rows
+        H = ((0.0, 2.0 * M2 * psid, 2.0 * M2 * phid),
+             (-M2 * psid, -M2 * xd + M7 * phid, 2.0 * M5 * phid + M7 * psid),
+             (0.0, -M7 * psid, 0.0))
+        Ainv = np.array([[i11, i12, i13], [i12, i22, i23], [i13, i23, i33]])
+        dqd = -(Ainv @ np.array(H))
+        dtau = Ainv @ self._b
+        return np.array(acc), dq, dqd, dtau
+
+    # --- reduced state s = (x, ψ, φ, ẋ, ψ̇, φ̇) used by the estimator ---
+    def dynamics(self, state: Vec, tau: Vec, q_ext: Vec | None = None) -> Vec:
+        """ṡ for s = (x, ψ, φ, ẋ, ψ̇, φ̇) [m, rad, rad, m/s, rad/s, rad/s]."""
+        qdd = self.accelerations(self.kappa - state[2], state[3:6], tau, q_ext)
+        return np.array([state[3], state[4], state[5], qdd[0], qdd[1], qdd[2]])
+
+    def jacobians(self, state: Vec, tau: Vec, q_ext: Vec | None = None) -> ModelJacobians:
+        """Analytic F = ∂ṡ/∂s (6x6) and G = ∂ṡ/∂tau (6x2) of ``dynamics``."""
+        _, dq, dqd, dtau = self.qdd_jacobians(self.kappa - state[2], state[3:6], tau, q_ext)
+        F = np.zeros((6, 6))
+        F[0, 3] = F[1, 4] = F[2, 5] = 1.0
+        F[3:6, 2] = -dq  # ∂/∂φ = -∂/∂q_imu
+        F[3:6, 3:6] = dqd
+        G = np.zeros((6, 2))
+        G[3:6, :] = dtau
+        return ModelJacobians(F, G)
+
+    # --- energy, for invariants ---
+    def kinetic_energy(self, q_imu: float, qd: Vec) -> float:
+        """½ qdᵀ A qd, J."""
+        qd = np.asarray(qd, dtype=float)
+        return 0.5 * float(qd @ self.mass_matrix(q_imu) @ qd)
+
+    def potential_energy(self, q_imu: float) -> float:
+        """m_B g z_G, J, with z_G the height of the body's centre of mass above O."""
+        p = self.params
+        return p.g * (p.MY_B * math.cos(q_imu) + p.MZ_B * math.sin(q_imu))

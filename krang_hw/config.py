@@ -1,0 +1,105 @@
+"""TOML configuration of krang-hw. Defaults are the reference robot
+(../shared/docs/reference-robot.md via estimator/reference_robot.toml) and the protocol
+facts of docs/krang-hardware.md; a user file overrides any subset of keys.
+
+Sections: [bus], [drives], [imu_bus], [limits], [robot] (mechanics), [drivetrain], [imu].
+"""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from estimator.params import DriveTrain, ImuParams, RobotParams, load_reference_toml
+
+__all__ = ["KrangConfig"]
+
+_PROTOCOL_DEFAULTS: dict[str, dict[str, Any]] = {
+    "bus": {"interface": "socketcan", "channel": "can0", "bitrate": 1_000_000},
+    "drives": {"left_node_id": 0x20, "right_node_id": 0x21, "tpdo_period_ms": 1,
+               "startup_retries": 100, "startup_retry_interval_s": 0.1,
+               "sdo_timeout_s": 0.1},
+    "imu_bus": {"listen_before_toggle_s": 0.2},
+    "limits": {"max_wheel_torque_nm": 60.0, "max_current_a": 49.0,
+               "watchdog_s": 0.05, "zero_on_imu_loss": True},
+}
+
+
+@dataclass(frozen=True)
+class KrangConfig:
+    """The whole configuration as nested tables, with typed views of the robot model."""
+
+    tables: dict[str, dict[str, Any]]
+
+    @classmethod
+    def default(cls) -> KrangConfig:
+        ref = load_reference_toml()
+        tables = copy.deepcopy(_PROTOCOL_DEFAULTS)
+        tables["robot"] = dict(ref["mechanics"])
+        tables["drivetrain"] = dict(ref["drivetrain"])
+        tables["imu"] = dict(ref["imu"])
+        return cls(tables)
+
+    @classmethod
+    def load(cls, path: str | Path) -> KrangConfig:
+        """Defaults overridden by the TOML file at ``path``; unknown keys are errors."""
+        path = Path(path)
+        try:
+            user = tomllib.loads(path.read_text())
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"{path}: not valid TOML: {exc}") from exc
+        base = cls.default().tables
+        for section, values in user.items():
+            if section not in base:
+                raise ValueError(f"{path}: unknown section [{section}]; "
+                                 f"known: {', '.join(sorted(base))}")
+            if not isinstance(values, dict):
+                raise ValueError(f"{path}: [{section}] must be a table")
+            for key, value in values.items():
+                if key not in base[section]:
+                    raise ValueError(f"{path}: unknown key '{key}' in [{section}]; "
+                                     f"known: {', '.join(sorted(base[section]))}")
+                default = base[section][key]
+                if isinstance(default, (int, float)) and not isinstance(default, bool) \
+                        and not isinstance(value, (int, float)):
+                    raise ValueError(f"{path}: [{section}] {key} must be a number, "
+                                     f"got {value!r}")
+                base[section][key] = value
+        cfg = cls(base)
+        cfg.robot()  # validates the mechanics
+        return cfg
+
+    def robot(self) -> RobotParams:
+        return RobotParams.from_mapping(self.tables["robot"])
+
+    def drivetrain(self) -> DriveTrain:
+        return DriveTrain(**self.tables["drivetrain"])
+
+    def imu(self) -> ImuParams:
+        t = dict(self.tables["imu"])
+        for k in ("position", "x_axis", "y_axis", "z_axis"):
+            t[k] = tuple(float(v) for v in t[k])
+        return ImuParams(**t)
+
+    def to_toml(self) -> str:
+        """The configuration as TOML that ``load`` reads back to the same values."""
+        lines = ["# krang-hw configuration (defaults: the reference robot)"]
+        for section, values in self.tables.items():
+            lines.append(f"\n[{section}]")
+            lines.extend(f"{k} = {_toml_value(v)}" for k, v in values.items())
+        return "\n".join(lines) + "\n"
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")

@@ -1,0 +1,1 @@
+"""Offline replay of Krang logs (MCAP, candump): re-estimation, reports, bus playback."""

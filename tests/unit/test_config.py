@@ -1,0 +1,54 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from estimator.params import RobotParams
+from krang_hw.cli import main
+from krang_hw.config import KrangConfig
+
+
+def test_default_is_reference_robot() -> None:
+    cfg = KrangConfig.default()
+    assert cfg.robot() == RobotParams.reference()
+    p = cfg.robot()
+    # reference-robot.md, exactly
+    assert (p.m_B, p.m_w, p.R, p.L, p.MY_B, p.MZ_B) == (132.66, 5.0, 0.25, 0.695, 57.031, 17.642)
+    assert cfg.drivetrain().k_p == 600
+    assert cfg.imu().position == (0.0, 0.25, 0.05)
+
+
+def test_toml_round_trip(tmp_path: Path) -> None:
+    cfg = KrangConfig.default()
+    f = tmp_path / "k.toml"
+    f.write_text(cfg.to_toml())
+    assert KrangConfig.load(f).tables == cfg.tables
+
+
+def test_override_and_errors(tmp_path: Path) -> None:
+    f = tmp_path / "k.toml"
+    f.write_text('[bus]\nchannel = "vcan0"\n[robot]\nm_B = 120.0\n')
+    cfg = KrangConfig.load(f)
+    assert cfg.tables["bus"]["channel"] == "vcan0"
+    assert cfg.robot().m_B == 120.0
+    f.write_text("[robot]\nmass = 1\n")
+    with pytest.raises(ValueError, match="unknown key 'mass'"):
+        KrangConfig.load(f)
+    f.write_text("[robto]\n")
+    with pytest.raises(ValueError, match="unknown section"):
+        KrangConfig.load(f)
+    f.write_text("[robot]\nm_B = -1.0\n")
+    with pytest.raises(ValueError, match="m_B must be > 0"):
+        KrangConfig.load(f)
+
+
+def test_cli_help_and_config(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert "config" in out and "demo" in out
+    assert main(["config"]) == 0
+    assert "[robot]" in capsys.readouterr().out
+    assert main(["config", "/nonexistent.toml"]) == 1
