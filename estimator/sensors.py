@@ -1,0 +1,118 @@
+"""Sensor models of the reference robot: wheel encoders and the DMU's gyro and accelerometer.
+
+Each model reads the plant's truth and returns what the device would report, in SI units and
+the device's own frame and signs before the bus codec (the right drive's mirror sign is the
+codec's business, docs/conventions.md). Randomness comes only from the ``numpy`` Generator
+given, so a seed reproduces a run exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from estimator.imu_kinematics import body_rate, sensor_matrix, specific_force
+from estimator.params import DriveTrain, ImuParams, RobotParams
+from estimator.plant import IX, Plant
+
+__all__ = ["G0", "EncoderModel", "EncoderReading", "ImuModel", "ImuReading"]
+
+Vec = NDArray[np.float64]
+G0 = 9.80665  # m/s² per g: the DMU's unit (standard gravity, not the model's g)
+DEG = math.pi / 180.0
+
+
+@dataclass(frozen=True)
+class EncoderReading:
+    """Wheel angles and rates relative to the body (θ + φ, from the start-up zero)."""
+
+    t: float  # s
+    angle: tuple[float, float]  # rad at the wheel, (left, right)
+    rate: tuple[float, float]  # rad/s at the wheel
+
+
+@dataclass
+class EncoderModel:
+    """Body-mounted incremental encoders: quantized to counts, zero at start-up."""
+
+    drivetrain: DriveTrain
+    zero: tuple[float, float] | None = None
+
+    @property
+    def rad_per_count(self) -> float:
+        d = self.drivetrain
+        return 2.0 * math.pi / (d.encoder_counts_per_rev * d.gear_ratio)
+
+    def relative_angles(self, plant: Plant) -> tuple[float, float]:
+        """Wheel angle relative to the body, rad: θ - (body angle about y0) = θ - q_imu."""
+        s = plant.state
+        return (float(s[IX.TH_L] - s[IX.Q_IMU]), float(s[IX.TH_R] - s[IX.Q_IMU]))
+
+    def read(self, plant: Plant) -> EncoderReading:
+        rel = self.relative_angles(plant)
+        if self.zero is None:
+            self.zero = rel
+        k = self.rad_per_count
+        ang = tuple(round((a - z) / k) * k for a, z in zip(rel, self.zero, strict=True))
+        p = plant.params
+        xd, psid, phid = (float(v) for v in plant.state[IX.XD:])
+        rate = (xd / p.R - p.L * psid / (2 * p.R) + phid, xd / p.R + p.L * psid / (2 * p.R) + phid)
+        return EncoderReading(plant.t, (ang[0], ang[1]), rate)
+
+
+@dataclass(frozen=True)
+class ImuReading:
+    """One DMU sample in sensor axes: rates rad/s, specific force m/s²."""
+
+    t: float
+    gyro: tuple[float, float, float]
+    accel: tuple[float, float, float]
+
+
+@dataclass
+class ImuModel:
+    """Gyro and accelerometer at the IMU's point and mounting, with white noise, turn-on
+    bias, gyro bias random walk and the protocol's quantization (reference-robot.md)."""
+
+    params: ImuParams
+    robot: RobotParams
+    rng: np.random.Generator
+    noise: bool = True
+    gyro_bias: Vec = field(init=False)
+    accel_bias: Vec = field(init=False)
+
+    def __post_init__(self) -> None:
+        p = self.params
+        self.S = sensor_matrix(np.array(p.x_axis), np.array(p.y_axis), np.array(p.z_axis))
+        self.r = np.array(p.position)
+        if self.noise:
+            self.gyro_bias = self.rng.normal(0.0, p.gyro_bias_dps * DEG, 3)
+            self.accel_bias = self.rng.normal(0.0, p.accel_bias_g * G0, 3)
+        else:
+            self.gyro_bias = np.zeros(3)
+            self.accel_bias = np.zeros(3)
+        self._dt = 1.0 / p.rate_hz
+
+    def ideal(self, q_imu: float, qd: Vec, qdd: Vec) -> tuple[Vec, Vec]:
+        """Noise-free (gyro rad/s, accel m/s²) in sensor axes."""
+        w = self.S @ body_rate(q_imu, qd)
+        f = self.S @ specific_force(q_imu, qd, qdd, self.r, self.robot.g)
+        return w, f
+
+    def read(self, plant: Plant) -> ImuReading:
+        s = plant.state
+        w, f = self.ideal(float(s[IX.Q_IMU]), s[IX.XD:], plant.last_qdd)
+        p = self.params
+        if self.noise:
+            self.gyro_bias = self.gyro_bias + self.rng.normal(
+                0.0, p.gyro_bias_walk_dps_rt_s * DEG * math.sqrt(self._dt), 3)
+            w = w + self.gyro_bias + self.rng.normal(0.0, p.gyro_noise_dps * DEG, 3)
+            f = f + self.accel_bias + self.rng.normal(0.0, p.accel_noise_g * G0, 3)
+        gl, al = p.gyro_lsb_dps * DEG, p.accel_lsb_g * G0
+        wq = np.round(w / gl) * gl
+        fq = np.round(f / al) * al
+        return ImuReading(plant.t, (float(wq[0]), float(wq[1]), float(wq[2])),
+                          (float(fq[0]), float(fq[1]), float(fq[2])))
