@@ -34,6 +34,38 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return run_demo(out_dir=args.out, duration_s=args.duration, show_progress=not args.quiet)
 
 
+def _cmd_sim(args: argparse.Namespace) -> int:
+    import time
+
+    import can
+
+    from krang_hw.virtual.krang import VirtualKrang
+
+    try:
+        bus = can.Bus(interface=args.interface, channel=args.channel,
+                      receive_own_messages=False)
+    except (OSError, can.CanError) as exc:
+        print(f"krang sim: cannot open {args.interface} channel '{args.channel}': {exc}. "
+              "For a virtual bus: sudo ip link add dev vcan0 type vcan && sudo ip link set "
+              "vcan0 up (or scripts/with-vcan -- krang sim ...)", file=sys.stderr)
+        return 1
+    vk = VirtualKrang(bus, time_scale=args.time_scale, imu_rate_hz=args.imu_rate,
+                      dmu_streaming=args.dmu_streaming, seed=args.seed, owns_bus=True)
+    print(f"virtual Krang on {args.interface}:{args.channel} (drives 0x20/0x21, DMU), "
+          f"time scale {args.time_scale}; Ctrl-C stops", file=sys.stderr)
+    vk.start()
+    try:
+        t_end = None if args.duration is None else time.monotonic() + args.duration
+        while t_end is None or time.monotonic() < t_end:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        vk.stop()
+    print(f"stopped at t = {vk.t:.3f} s simulated; {vk.counters}", file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="krang", description=DESCRIPTION,
@@ -61,6 +93,23 @@ def build_parser() -> argparse.ArgumentParser:
     commands.append(("demo", "closed-loop simulation of the reference robot: the scenario "
                      "library under the reference LQR, with a summary and plots",
                      add_demo, _cmd_demo))
+    def add_sim(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--channel", default="vcan0", help="CAN channel (default: vcan0)")
+        p.add_argument("--interface", default="socketcan",
+                       help="python-can interface (default: socketcan)")
+        p.add_argument("--time-scale", type=float, default=1.0,
+                       help="wall seconds per simulated second (default 1: real time; "
+                       "use 5-10 inside User-Mode Linux)")
+        p.add_argument("--imu-rate", type=float, default=1000.0,
+                       help="DMU samples per simulated second (default 1000)")
+        p.add_argument("--dmu-streaming", action="store_true",
+                       help="start with the DMU already streaming (tests listen-first)")
+        p.add_argument("--duration", type=float, default=None,
+                       help="stop after this many wall seconds (default: until Ctrl-C)")
+        p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+
+    commands.append(("sim", "run the virtual Krang (two AMC drives and the DMU on the real "
+                     "protocol, the plant behind them) on a CAN bus", add_sim, _cmd_sim))
     for name, help_text, add_args, func in commands:
         p = sub.add_parser(name, help=help_text, description=help_text)
         add_args(p)

@@ -1,0 +1,242 @@
+"""Krang's bus on python-can: the thin I/O layer around ``KrangProtocol``.
+
+One I/O thread owns reading the bus and the protocol's timers (start-up retries, DMU
+toggle, liveness, the torque watchdog); ``command`` may be called from any thread. Every
+frame in and out can be tapped (``on_frame``) for logging; events go to ``on_event``.
+
+Safety: ``close`` always sends zero current and the Shutdown controlword, and is called on
+normal exit (context manager, atexit), on SIGINT/SIGTERM (``install_signal_handlers``) and
+when the I/O thread dies of an exception. A failing ``send`` is counted, never raised into
+the loop.
+"""
+
+from __future__ import annotations
+
+import atexit
+import contextlib
+import signal
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from types import FrameType
+
+import can
+
+from krang_hw.frames import BusError, Frame, StartupError
+from krang_hw.imu_stream import ImuSample
+from krang_hw.protocol import Event, KrangProtocol, ProtocolConfig, Side
+
+__all__ = ["KrangDriver", "WheelState"]
+
+POLL_INTERVAL_S = 0.002  # protocol timers run at least every 2 ms (the watchdog is 50 ms)
+MAX_CONSECUTIVE_BUS_ERRORS = 50
+
+
+@dataclass(frozen=True)
+class WheelState:
+    """Latest feedback of one wheel, robot signs: rad, rad/s, A; ``age_s`` since the last
+    TPDO of that drive (monotonic)."""
+
+    position: float | None
+    velocity: float | None
+    current: float | None
+    statusword: int | None
+    state: str | None
+    age_s: float | None
+
+
+def to_message(frame: Frame) -> can.Message:
+    return can.Message(arbitration_id=frame.can_id, data=frame.data, is_extended_id=False)
+
+
+def from_message(msg: can.Message) -> Frame | None:
+    """None for frames the protocol layer does not model (error, remote, extended, FD)."""
+    if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd \
+            or msg.arbitration_id > 0x7FF or len(msg.data) > 8:
+        return None
+    return Frame(msg.arbitration_id, bytes(msg.data), msg.timestamp)
+
+
+class KrangDriver:
+    def __init__(self, bus: can.BusABC, config: ProtocolConfig | None = None, *,
+                 on_event: Callable[[Event], None] | None = None,
+                 on_frame: Callable[[Frame, str], None] | None = None,
+                 clock: Callable[[], float] = time.monotonic,
+                 owns_bus: bool = False) -> None:
+        self.bus = bus
+        self.proto = KrangProtocol(config)
+        self.on_event = on_event
+        self.on_frame = on_frame
+        self.clock = clock
+        self.owns_bus = owns_bus
+        self.io = {"rx": 0, "tx": 0, "tx_errors": 0, "rx_errors": 0, "not_modelled": 0,
+                   "callback_errors": 0}
+        self.last_imu: ImuSample | None = None
+        self.error: BaseException | None = None
+        self._lock = threading.RLock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._closed = False
+        self._prev_handlers: dict[int, object] = {}
+
+    # --- lifecycle ---
+    def start(self, timeout_s: float = 30.0, wait_imu: bool = True) -> None:
+        """Start the I/O thread and both drives (and the DMU stream). Blocks until the drives
+        are enabled; raises StartupError naming the drive, the step and what to check."""
+        if self._thread is not None:
+            raise RuntimeError("KrangDriver.start called twice")
+        with self._lock:
+            self._send(self.proto.start(self.clock()))
+        self._thread = threading.Thread(target=self._run, name="krang-io", daemon=True)
+        self._thread.start()
+        atexit.register(self.close)
+        deadline = self.clock() + timeout_s
+        while self.clock() < deadline:
+            if self.error is not None:
+                raise StartupError(f"the CAN I/O thread failed: {self.error}") from self.error
+            if self.proto.startup_failed:
+                self.close()
+                raise StartupError("; ".join(self.proto.startup_failed))
+            if self.proto.drives_ready and (not wait_imu or self.last_imu is not None):
+                return
+            time.sleep(0.005)
+        self.close()
+        what = "the drives" if not self.proto.drives_ready else "the IMU stream"
+        raise StartupError(f"{what} did not come up within {timeout_s:.1f} s "
+                           f"(IMU: {self.proto.imu.state.value}); check power and wiring")
+
+    def close(self) -> None:
+        """Zero both motors, Shutdown controlword, stop the thread. Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            try:
+                self._send(self.proto.shutdown_frames(self.clock()))
+            finally:
+                self._stop.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=1.0)
+        with contextlib.suppress(Exception):
+            atexit.unregister(self.close)
+        self._restore_signal_handlers()
+        if self.owns_bus:
+            self.bus.shutdown()
+
+    def __enter__(self) -> KrangDriver:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def install_signal_handlers(self) -> None:
+        """On SIGINT/SIGTERM: zero the motors and shut down, then the previous handler."""
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._prev_handlers[sig] = signal.signal(sig, self._on_signal)
+
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        self.close()
+        prev = self._prev_handlers.get(signum)
+        if callable(prev):
+            prev(signum, frame)
+        else:
+            raise SystemExit(128 + signum)
+
+    def _restore_signal_handlers(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for sig, prev in self._prev_handlers.items():
+            with contextlib.suppress(Exception):
+                signal.signal(sig, prev)  # type: ignore[arg-type]
+        self._prev_handlers.clear()
+
+    # --- commands and state ---
+    def command(self, tau_l: float, tau_r: float) -> None:
+        """Wheel torques N·m (robot signs) through the torque path: limited, NaN-checked,
+        watchdog-armed. A no-op after ``close``."""
+        with self._lock:
+            if self._closed:
+                return
+            self._send(self.proto.command_torque(tau_l, tau_r, self.clock()))
+
+    def wheel(self, side: Side) -> WheelState:
+        with self._lock:
+            d = self.proto.drives[side]
+            age = None if d.last_feedback is None else self.clock() - d.last_feedback
+            return WheelState(d.position, d.velocity, d.current, d.statusword,
+                              d.state.value if d.state else None, age)
+
+    def counters(self) -> dict[str, object]:
+        with self._lock:
+            c = self.proto.counters()
+            c["io"] = dict(self.io)
+            return c
+
+    # --- the I/O thread ---
+    def _send(self, frames: list[Frame]) -> None:
+        for f in frames:
+            try:
+                self.bus.send(to_message(f))
+                self.io["tx"] += 1
+                if self.on_frame is not None:
+                    self._tap(Frame(f.can_id, f.data, time.time()), "tx")
+            except (can.CanError, OSError):
+                self.io["tx_errors"] += 1
+
+    def _tap(self, frame: Frame, direction: str) -> None:
+        try:
+            assert self.on_frame is not None
+            self.on_frame(frame, direction)
+        except Exception:
+            self.io["callback_errors"] += 1
+
+    def _dispatch(self, events: list[Event]) -> None:
+        for e in events:
+            if isinstance(e, ImuSample):
+                self.last_imu = e
+            if self.on_event is not None:
+                try:
+                    self.on_event(e)
+                except Exception:
+                    self.io["callback_errors"] += 1
+
+    def _run(self) -> None:
+        next_poll = self.clock()
+        errors = 0
+        try:
+            while not self._stop.is_set():
+                try:
+                    msg = self.bus.recv(timeout=POLL_INTERVAL_S)
+                    errors = 0
+                except (can.CanError, OSError) as exc:
+                    self.io["rx_errors"] += 1
+                    errors += 1
+                    if errors >= MAX_CONSECUTIVE_BUS_ERRORS:
+                        raise BusError(f"{errors} consecutive receive errors: {exc}") from exc
+                    time.sleep(POLL_INTERVAL_S)
+                    msg = None
+                now = self.clock()
+                if msg is not None:
+                    frame = from_message(msg)
+                    if frame is None:
+                        self.io["not_modelled"] += 1
+                    else:
+                        self.io["rx"] += 1
+                        if self.on_frame is not None:
+                            self._tap(frame, "rx")
+                        with self._lock:
+                            events, out = self.proto.receive(frame, now)
+                            self._send(out)
+                        self._dispatch(events)
+                if now >= next_poll:
+                    with self._lock:
+                        events, out = self.proto.poll(now)
+                        self._send(out)
+                    self._dispatch(events)
+                    next_poll = now + POLL_INTERVAL_S
+        except BaseException as exc:  # the thread must never die with the motors on
+            self.error = exc
+            with self._lock:
+                self._send(self.proto.shutdown_frames(self.clock()))
+            raise

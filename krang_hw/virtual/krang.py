@@ -1,0 +1,146 @@
+"""The virtual Krang: two simulated AMC drives and a DMU on a python-can bus, with the
+plant simulator behind them, stepping in real time (or ``time_scale`` times slower).
+
+    krang sim --channel vcan0            # on SocketCAN
+    VirtualKrang(can.Bus(interface="virtual", channel="k"))   # in-process, for tests
+
+Simulated time is the devices' clock: TPDO cycles, SDO delays and DMU samples are in plant
+seconds. ``imu_rate_hz`` and the drives' Timer-1 cycle (set by the client at start-up) set
+the frame rate; inside UML keep the total near 1,000 frames/s.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Sequence
+
+import can
+import numpy as np
+
+from estimator.params import DriveTrain, ImuParams, RobotParams
+from estimator.plant import IX, Plant, Push
+from estimator.sensors import ImuModel
+from krang_hw.driver import from_message, to_message
+from krang_hw.frames import Frame
+from krang_hw.virtual.devices import VirtualDmu, VirtualDrive
+
+__all__ = ["VirtualKrang"]
+
+
+class VirtualKrang:
+    def __init__(self, bus: can.BusABC, *, robot: RobotParams | None = None,
+                 drivetrain: DriveTrain | None = None, imu: ImuParams | None = None,
+                 time_scale: float = 1.0, imu_rate_hz: float = 1000.0, seed: int = 0,
+                 dmu_streaming: bool = False, pushes: Sequence[Push] = (),
+                 left_node: int = 0x20, right_node: int = 0x21, dt: float = 1e-3,
+                 initial_pitch: float = 0.0, owns_bus: bool = False) -> None:
+        if time_scale <= 0:
+            raise ValueError("time_scale must be > 0 (1 = real time, 10 = ten times slower)")
+        self.bus = bus
+        self.owns_bus = owns_bus
+        robot = robot or RobotParams.reference()
+        drivetrain = drivetrain or DriveTrain.reference()
+        self.plant = Plant(robot, drivetrain, dt=dt, pushes=pushes)
+        self.plant.set_pitch(initial_pitch)
+        self.imu_model = ImuModel(imu or ImuParams.reference(), robot,
+                                  np.random.default_rng(seed))
+        self.left = VirtualDrive(left_node, k_p=drivetrain.k_p, k_i=drivetrain.k_i,
+                                 k_s_raw=round(drivetrain.switching_frequency_hz / 1000 * 65536),
+                                 sign=1)
+        self.right = VirtualDrive(right_node, k_p=drivetrain.k_p, k_i=drivetrain.k_i,
+                                  k_s_raw=round(drivetrain.switching_frequency_hz / 1000
+                                                * 65536), sign=-1)
+        self.dmu = VirtualDmu(streaming=dmu_streaming)
+        self.time_scale = time_scale
+        self.imu_period = 1.0 / imu_rate_hz
+        self.counters = {"steps": 0, "rx": 0, "tx": 0, "tx_errors": 0, "overruns": 0}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._next_imu = 0.0
+        s = self.plant.state
+        self._enc0 = (float(s[IX.TH_L] - s[IX.Q_IMU]), float(s[IX.TH_R] - s[IX.Q_IMU]))
+
+    @property
+    def t(self) -> float:
+        """Simulated time, s."""
+        return self.plant.t
+
+    def _handle(self, frame: Frame) -> None:
+        with self._lock:
+            now = self.plant.t
+            self.left.handle(frame, now)
+            self.right.handle(frame, now)
+            self.dmu.handle(frame)
+
+    def step(self) -> list[Frame]:
+        """One plant step with the drives' currents; returns the frames now due."""
+        with self._lock:
+            self.plant.step((self.left.current, self.right.current))
+            s, p, t = self.plant.state, self.plant.params, self.plant.t
+            xd, psid, phid = (float(v) for v in s[IX.XD:])
+            rate_l = xd / p.R - p.L * psid / (2 * p.R) + phid
+            rate_r = xd / p.R + p.L * psid / (2 * p.R) + phid
+            self.left.set_motion(float(s[IX.TH_L] - s[IX.Q_IMU]) - self._enc0[0], rate_l)
+            self.right.set_motion(float(s[IX.TH_R] - s[IX.Q_IMU]) - self._enc0[1], rate_r)
+            self.left.tick(t)
+            self.right.tick(t)
+            out = self.left.due(t) + self.right.due(t)
+            if t + 1e-9 >= self._next_imu:
+                self._next_imu += self.imu_period
+                r = self.imu_model.read(self.plant)
+                out += self.dmu.tick(r.gyro, r.accel)
+            self.counters["steps"] += 1
+            return out
+
+    def _rx_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                msg = self.bus.recv(timeout=0.01)
+            except (can.CanError, OSError):
+                continue
+            if msg is None:
+                continue
+            frame = from_message(msg)
+            if frame is not None:
+                self.counters["rx"] += 1
+                self._handle(frame)
+
+    def _sim_loop(self) -> None:
+        wall_dt = self.plant.dt * self.time_scale
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            for f in self.step():
+                try:
+                    self.bus.send(to_message(f))
+                    self.counters["tx"] += 1
+                except (can.CanError, OSError):
+                    self.counters["tx_errors"] += 1
+            next_t += wall_dt
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            elif delay < -0.05:  # far behind (slow machine): do not try to catch up
+                self.counters["overruns"] += 1
+                next_t = time.monotonic()
+
+    def start(self) -> VirtualKrang:
+        for target, name in ((self._rx_loop, "vkrang-rx"), (self._sim_loop, "vkrang-sim")):
+            th = threading.Thread(target=target, name=name, daemon=True)
+            th.start()
+            self._threads.append(th)
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        for th in self._threads:
+            th.join(timeout=1.0)
+        if self.owns_bus:
+            self.bus.shutdown()
+
+    def __enter__(self) -> VirtualKrang:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
