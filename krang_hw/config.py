@@ -13,7 +13,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import can
+
 from estimator.params import DriveTrain, ImuParams, RobotParams, load_reference_toml
+from krang_hw.frames import BusError
+from krang_hw.imu_stream import ImuStreamParams
+from krang_hw.protocol import ProtocolConfig
+from krang_hw.startup import StartupParams
+from krang_hw.torque import TorqueLimits
 
 __all__ = ["KrangConfig"]
 
@@ -22,9 +29,9 @@ _PROTOCOL_DEFAULTS: dict[str, dict[str, Any]] = {
     "drives": {"left_node_id": 0x20, "right_node_id": 0x21, "tpdo_period_ms": 1,
                "startup_retries": 100, "startup_retry_interval_s": 0.1,
                "sdo_timeout_s": 0.1},
-    "imu_bus": {"listen_before_toggle_s": 0.2},
+    "imu_bus": {"listen_before_toggle_s": 0.2, "stall_s": 0.02},
     "limits": {"max_wheel_torque_nm": 60.0, "max_current_a": 49.0,
-               "watchdog_s": 0.05, "zero_on_imu_loss": True},
+               "watchdog_s": 0.05, "zero_on_imu_loss": True, "drive_timeout_s": 0.02},
 }
 
 
@@ -83,6 +90,39 @@ class KrangConfig:
         for k in ("position", "x_axis", "y_axis", "z_axis"):
             t[k] = tuple(float(v) for v in t[k])
         return ImuParams(**t)
+
+    def protocol_config(self) -> ProtocolConfig:
+        """The driver's configuration from [drives], [imu_bus], [limits], [drivetrain]."""
+        d, i, lim = self.tables["drives"], self.tables["imu_bus"], self.tables["limits"]
+        dt = self.tables["drivetrain"]
+        return ProtocolConfig(
+            left_node=int(d["left_node_id"]), right_node=int(d["right_node_id"]),
+            startup=StartupParams(sdo_timeout_s=float(d["sdo_timeout_s"]),
+                                  attempts=int(d["startup_retries"]),
+                                  retry_interval_s=float(d["startup_retry_interval_s"]),
+                                  tpdo_period_ms=int(d["tpdo_period_ms"])),
+            imu=ImuStreamParams(listen_s=float(i["listen_before_toggle_s"]),
+                                stall_s=float(i["stall_s"])),
+            limits=TorqueLimits(max_wheel_torque_nm=float(lim["max_wheel_torque_nm"]),
+                                max_current_a=min(float(lim["max_current_a"]),
+                                                  float(dt["current_limit"])),
+                                watchdog_s=float(lim["watchdog_s"])),
+            drive_timeout_s=float(lim["drive_timeout_s"]),
+            zero_on_imu_loss=bool(lim["zero_on_imu_loss"]),
+            counts_per_rev=int(dt["encoder_counts_per_rev"]), gear_ratio=float(dt["gear_ratio"]),
+            torque_constant=float(dt["torque_constant"]))
+
+    def open_bus(self) -> can.BusABC:
+        """The python-can bus of [bus]; errors say how to bring the interface up."""
+        b = self.tables["bus"]
+        try:
+            return can.Bus(interface=b["interface"], channel=b["channel"],
+                           bitrate=int(b["bitrate"]), receive_own_messages=False)
+        except (OSError, can.CanError) as exc:
+            raise BusError(
+                f"cannot open {b['interface']} channel '{b['channel']}': {exc}. On the robot: "
+                f"sudo ip link set {b['channel']} type can bitrate {b['bitrate']} && sudo ip "
+                f"link set {b['channel']} up") from exc
 
     def to_toml(self) -> str:
         """The configuration as TOML that ``load`` reads back to the same values."""

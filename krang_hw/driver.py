@@ -160,6 +160,12 @@ class KrangDriver:
                 return
             self._send(self.proto.command_torque(tau_l, tau_r, self.clock()))
 
+    def reset_faults(self) -> None:
+        """Fault reset on request: faulted or lost drives run their start-up again; torque
+        commands are accepted again once every drive is enabled."""
+        with self._lock:
+            self._send(self.proto.reset_faults(self.clock()))
+
     def wheel(self, side: Side) -> WheelState:
         with self._lock:
             d = self.proto.drives[side]

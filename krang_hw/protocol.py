@@ -120,6 +120,7 @@ class KrangProtocol:
                                      "unknown_in_range", "foreign", "malformed"), 0)
         self.malformed: dict[str, int] = {}
         self.frames_total = 0  # = sum(self.frames.values()) always
+        self._resetting: set[Side] = set()
         self.events = {"drive_faults": 0, "drives_lost": 0, "imu_lost": 0}
         self._imu_lost_reported = False
         self._own = {NMT_ID, TOGGLE_ID}
@@ -161,6 +162,26 @@ class KrangProtocol:
     def constants(self, side: Side) -> DriveConstants | None:
         return self.drives[side].startup.constants
 
+    def reset_faults(self, now: float) -> list[Frame]:
+        """Fault reset on request: every drive in fault (or lost) runs the start-up again
+        (its controlword steps include the fault reset); when all are enabled again the
+        torque path's latch is cleared. Until then the motors stay at zero."""
+        out: list[Frame] = []
+        for d in self.drives.values():
+            if d.state == DriveState.FAULT or d.lost:
+                self._resetting.add(d.side)
+                out += d.startup.start(now)
+        return out
+
+    def _on_startup_done(self, d: _Drive) -> None:
+        if d.scaling is None:
+            self._on_drive_ready(d)
+        if d.side in self._resetting:
+            self._resetting.discard(d.side)
+            d.lost = False
+            if not self._resetting and self.torque is not None:
+                self.torque.clear()
+
     def _on_drive_ready(self, d: _Drive) -> None:
         c = d.startup.constants
         assert c is not None
@@ -191,10 +212,11 @@ class KrangProtocol:
         if route is not None:
             d, pdo = route
             if pdo is None:
+                was_done = d.startup.state == StartupState.DONE
                 out = d.startup.handle(frame, now)
                 self.frames["sdo_response"] += 1
-                if d.startup.state == StartupState.DONE and d.scaling is None:
-                    self._on_drive_ready(d)
+                if not was_done and d.startup.state == StartupState.DONE:
+                    self._on_startup_done(d)
                 return [], out
             return self._feedback(d, pdo, frame, now)
         if cid in (RATE_ID, ACCEL_ID):
@@ -252,8 +274,8 @@ class KrangProtocol:
         for d in self.drives.values():
             was_done = d.startup.state == StartupState.DONE
             out += d.startup.poll(now)
-            if not was_done and d.startup.state == StartupState.DONE and d.scaling is None:
-                self._on_drive_ready(d)
+            if not was_done and d.startup.state == StartupState.DONE:
+                self._on_startup_done(d)
             if (d.scaling is not None and d.last_feedback is not None and not d.lost
                     and now - d.last_feedback > self.config.drive_timeout_s):
                 d.lost = True

@@ -52,3 +52,23 @@ def test_cli_help_and_config(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["config"]) == 0
     assert "[robot]" in capsys.readouterr().out
     assert main(["config", "/nonexistent.toml"]) == 1
+
+
+def test_protocol_config_from_toml(tmp_path: Path) -> None:
+    f = tmp_path / "k.toml"
+    f.write_text("[limits]\nwatchdog_s = 0.03\nmax_current_a = 80.0\n[drives]\n"
+                 "tpdo_period_ms = 2\n")
+    pc = KrangConfig.load(f).protocol_config()
+    assert pc.limits.watchdog_s == 0.03
+    assert pc.limits.max_current_a == 50.0  # never above the drivetrain's current limit
+    assert pc.startup.tpdo_period_ms == 2 and pc.startup.attempts == 100
+    assert (pc.left_node, pc.right_node) == (0x20, 0x21)
+
+
+def test_open_bus_error_says_what_to_do() -> None:
+    from krang_hw.frames import BusError
+
+    cfg = KrangConfig.default()
+    cfg.tables["bus"]["channel"] = "nosuchcan9"
+    with pytest.raises(BusError, match="ip link set nosuchcan9 type can bitrate 1000000"):
+        cfg.open_bus()

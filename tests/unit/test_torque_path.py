@@ -158,3 +158,18 @@ def test_shutdown_frames_zero_and_disable() -> None:
     bus.step()
     assert bus.left.current == 0.0 and bus.right.current == 0.0
     assert bus.left.state.value == "ready to switch on"
+
+
+def test_fault_reset_on_request_restores_torque() -> None:
+    bus = _running_bus()
+    _drive(bus, 5)
+    bus.left.fault()
+    _drive(bus, 5)
+    assert bus.left.current == 0.0 and bus.proto.torque.latched
+    bus.send(bus.proto.reset_faults(bus.now))
+    for _ in range(100):
+        bus.step()
+    assert not bus.proto.torque.latched
+    _drive(bus, 5)
+    assert bus.left.state.value == "operation enabled"
+    assert bus.left.current > 10 and bus.right.current > 10

@@ -1,0 +1,26 @@
+"""The protocol core stays free of I/O (krang_hw/frames.py says which modules): it imports
+no socket, can, zenoh, asyncio, threading or time, so tests drive it with bytes alone."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PURE = ["frames", "scaling", "canopen_codec", "amc_codec", "dmu_codec", "ds402", "startup",
+        "imu_stream", "torque", "protocol", "virtual/devices"]
+FORBIDDEN = {"socket", "can", "zenoh", "asyncio", "threading", "time", "select", "selectors"}
+ROOT = Path(__file__).resolve().parents[2] / "krang_hw"
+
+
+@pytest.mark.parametrize("name", PURE)
+def test_module_is_sans_io(name: str) -> None:
+    tree = ast.parse((ROOT / f"{name}.py").read_text())
+    imported = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            imported |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            imported.add(node.module.split(".")[0])
+    assert not imported & FORBIDDEN, f"{name} imports {imported & FORBIDDEN}"
