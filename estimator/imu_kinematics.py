@@ -62,3 +62,44 @@ def sensor_matrix(x_axis: Vec, y_axis: Vec, z_axis: Vec) -> Vec:
     if not np.allclose(S @ S.T, np.eye(3), atol=1e-9) or np.linalg.det(S) < 0:
         raise ValueError("IMU axes must be orthonormal and right-handed")
     return S
+
+
+def specific_force_partials(q_imu: float, qd: Vec, qdd: Vec, r: Vec, g: float
+                            ) -> tuple[Vec, Vec, Vec]:
+    """Partial derivatives of ``specific_force`` (x1y1z1, m/s²): with respect to q_imu (3,),
+    to qd = (ẋ, ψ̇, φ̇) (3,3) and to qdd = (ẍ, ψ̈, φ̈) (3,3). Analytic; the accelerometer's
+    measurement Jacobian is built from these and ∂qdd/∂state."""
+    s, c = math.sin(q_imu), math.cos(q_imu)
+    xd, psid, phid = float(qd[0]), float(qd[1]), float(qd[2])
+    xdd, psidd = float(qdd[0]), float(qdd[1])
+    rx, ry, rz = float(r[0]), float(r[1]), float(r[2])
+    w = np.array([phid, psid * c, psid * s])
+    rv = np.array([rx, ry, rz])
+    u = phid * rx + psid * (c * ry + s * rz)  # ω·r
+    # ∂/∂qdd: columns ẍ, ψ̈, φ̈ (a is linear in qdd)
+    d_qdd = np.array([[0.0, c * rz - s * ry, 0.0],
+                      [s, s * rx, -rz],
+                      [-c, -c * rx, ry]])
+    # ∂/∂qd
+    d_qd = np.empty((3, 3))
+    d_qd[:, 0] = (-psid, 0.0, 0.0)
+    cr = np.array([s * rz + c * ry, -c * rx, -s * rx])  # (0, s, -c) × r
+    k0 = np.array([0.0, c, s])
+    d_qd[:, 1] = (np.array([-xd, 0.0, 0.0]) + phid * cr + k0 * u
+                  + w * (c * ry + s * rz) - 2.0 * psid * rv)
+    d_qd[:, 2] = psid * cr + np.array([u, 0.0, 0.0]) + w * rx - 2.0 * phid * rv
+    # ∂/∂q
+    dal_y = -psidd * s + phid * psid * c
+    dal_z = psidd * c + phid * psid * s
+    dw = np.array([0.0, -psid * s, psid * c])
+    du = psid * (-s * ry + c * rz)
+    d_q = (np.array([0.0, xdd * c, xdd * s])
+           + np.array([dal_y * rz - dal_z * ry, dal_z * rx, -dal_y * rx])
+           + dw * u + w * du + g * np.array([0.0, -s, c]))
+    return d_q, d_qd, d_qdd
+
+
+def specific_force_and_partials(q_imu: float, qd: Vec, qdd: Vec, r: Vec, g: float
+                                ) -> tuple[Vec, Vec, Vec, Vec]:
+    """``specific_force`` and ``specific_force_partials`` in one call (the EKF's hot path)."""
+    return (specific_force(q_imu, qd, qdd, r, g), *specific_force_partials(q_imu, qd, qdd, r, g))

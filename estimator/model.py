@@ -173,6 +173,15 @@ class WipModel:
         inv = (i11, i12, i13, i22, i23, i33)
         return acc, inv, (M1, M2, M5, M7, M8, s2, c2)
 
+    def solve_mass(self, q_imu: float, b: Vec) -> Vec:
+        """A(q_imu)⁻¹ b for a generalized force b (3,), by cofactors (A is SPD 3x3)."""
+        A = self.mass_matrix(q_imu)
+        (a11, a12, a13), (_, a22, a23), (_, _, a33) = A
+        c11, c12, c13 = a22 * a33 - a23 * a23, a13 * a23 - a12 * a33, a12 * a23 - a13 * a22
+        c22, c23, c33 = a11 * a33 - a13 * a13, a12 * a13 - a11 * a23, a11 * a22 - a12 * a12
+        inv = np.array([[c11, c12, c13], [c12, c22, c23], [c13, c23, c33]])
+        return inv @ np.asarray(b, dtype=float) / (a11 * c11 + a12 * c12 + a13 * c13)
+
     def qdd_jacobians(self, q_imu: float, qd: Vec, tau: Vec,
                       q_ext: Vec | None = None) -> tuple[Vec, Vec, Vec, Vec]:
         """(qdd, ∂qdd/∂q_imu (3,), ∂qdd/∂qd (3,3), ∂qdd/∂tau (3,2)), analytic.

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -144,13 +144,15 @@ def run_closed_loop(scenario: Scenario, *, robot: RobotParams | None = None,
                     plant_robot: RobotParams | None = None,
                     drivetrain: DriveTrain | None = None, imu: ImuParams | None = None,
                     seed: int = 0, dt: float = 1e-3, estimator: StateSource | None = None,
-                    duration: float | None = None,
+                    duration: float | None = None, init_s: float = 0.0,
                     progress: Callable[[Iterable[int]], Iterable[int]] | None = None
                     ) -> SimLog:
     """Simulate ``scenario`` under the reference LQR.
 
     ``robot`` is what the controller (and estimator) assume; ``plant_robot`` the simulated
-    robot (default: the same; pass a perturbed one for mismatch studies).
+    robot (default: the same; pass a perturbed one for mismatch studies). With an
+    ``estimator``, ``init_s`` seconds of standing data come first: the robot is held still
+    at its initial pose (on its stand) while the sensors stream, times t < 0.
     """
     robot = robot or RobotParams.reference()
     plant_robot = plant_robot or robot
@@ -168,6 +170,13 @@ def run_closed_loop(scenario: Scenario, *, robot: RobotParams | None = None,
     steps = round((duration or scenario.duration) / dt)
     x_ref = psi_ref = 0.0
     currents = np.zeros(2)
+    if estimator is not None and init_s > 0:
+        n_hold = int(round(init_s / dt))
+        for k in range(n_hold):
+            t_hold = (k - n_hold) * dt
+            enc_r = replace(enc.read(plant), t=t_hold)
+            imu_r = replace(imu_model.read(plant), t=t_hold)
+            estimator(t_hold, enc_r, imu_r, currents)
     it: Iterable[int] = range(steps)
     if progress is not None:
         it = progress(it)

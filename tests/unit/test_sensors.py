@@ -115,3 +115,27 @@ def test_encoders_measure_the_wheel_relative_to_the_body() -> None:
     assert r.angle[0] == pytest.approx(0.1, abs=k) and r.angle[1] == pytest.approx(0.1, abs=k)
     assert k == pytest.approx(2 * math.pi / 60000)
     assert r.angle[0] / k == pytest.approx(round(r.angle[0] / k))
+
+
+def test_specific_force_partials_match_finite_differences() -> None:
+    from estimator.imu_kinematics import specific_force_partials
+
+    rng = np.random.default_rng(11)
+    r = np.array(IMU.position) + rng.normal(0, 0.1, 3)
+    for _ in range(10):
+        q = rng.uniform(-1, 1)
+        qd, qdd = rng.normal(0, 2, 3), rng.normal(0, 3, 3)
+        d_q, d_qd, d_qdd = specific_force_partials(q, qd, qdd, r, 9.81)
+        h = 1e-6
+        fd_q = (specific_force(q + h, qd, qdd, r, 9.81)
+                - specific_force(q - h, qd, qdd, r, 9.81)) / (2 * h)
+        np.testing.assert_allclose(d_q, fd_q, atol=1e-6)
+        for j in range(3):
+            e = np.zeros(3)
+            e[j] = h
+            fd = (specific_force(q, qd + e, qdd, r, 9.81)
+                  - specific_force(q, qd - e, qdd, r, 9.81)) / (2 * h)
+            np.testing.assert_allclose(d_qd[:, j], fd, atol=1e-6)
+            fd = (specific_force(q, qd, qdd + e, r, 9.81)
+                  - specific_force(q, qd, qdd - e, r, 9.81)) / (2 * h)
+            np.testing.assert_allclose(d_qdd[:, j], fd, atol=1e-6)

@@ -1,0 +1,55 @@
+"""Estimators as state sources for the closed loop (``scenarios.run_closed_loop``): each is
+called once per control step with that step's encoder and IMU readings and the currents
+applied over the step just ended, and returns (x, ψ, φ, ẋ, ψ̇, φ̇)."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from estimator.ekf import EkfTuning, KrangEkf, StandingInit
+from estimator.params import DriveTrain, ImuParams, RobotParams
+from estimator.sensors import EncoderReading, ImuReading
+
+__all__ = ["EkfStateSource"]
+
+Vec = NDArray[np.float64]
+
+
+class EkfStateSource:
+    """The EKF fed like on the robot: standing initialization, then per step the torque of
+    the last command (zero-order hold from when it was sent), the encoders and the IMU."""
+
+    def __init__(self, robot: RobotParams, imu: ImuParams, drivetrain: DriveTrain,
+                 tuning: EkfTuning | None = None, init_s: float = 1.0) -> None:
+        self.ekf = KrangEkf(robot, imu, tuning)
+        self.init = StandingInit(imu, robot, duration_s=init_s)
+        self.torque_per_amp = drivetrain.wheel_torque_per_amp()
+        self.robot = robot
+        self._t_cmd: float | None = None
+        self.log_P: list[Vec] = []
+        self.log_x: list[Vec] = []
+        self.keep_log = False
+
+    def __call__(self, t: float, enc: EncoderReading, imu: ImuReading, currents: Vec) -> Vec:
+        ekf = self.ekf
+        if ekf.t is None:
+            self.init.add(t, imu.gyro, imu.accel)
+            if not self.init.ready:
+                return np.zeros(6)
+            phi, bias = self.init.result()
+            ekf.initialize(t, phi, bias)
+            # the encoders' zero is where they were at this time
+            ekf.phi_zero = phi - enc.angle[0] * 0.0
+            self._enc0 = enc.angle
+            self._t_cmd = t
+            return ekf.state
+        if self._t_cmd is not None:
+            ekf.set_torque(self._t_cmd, np.asarray(currents) * self.torque_per_amp)
+        ekf.update_encoders(t, (enc.angle[0] - self._enc0[0], enc.angle[1] - self._enc0[1]))
+        ekf.update_imu(t, imu.gyro, imu.accel)
+        self._t_cmd = t
+        if self.keep_log:
+            self.log_x.append(ekf.x.copy())
+            self.log_P.append(ekf.P.copy())
+        return ekf.state
