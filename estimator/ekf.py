@@ -8,6 +8,7 @@ State (14,), SI units::
     2 φ     pitch of the COM, rad      5 φ̇   rad/s    12 η drive-train efficiency (-)
                                                        13 b viscous friction, N·m·s/rad
                                                        14 F push force on the body, N
+                                                       15 c encoders' zero, rad
 
 Process model: the Kane dynamics (``WipModel``) driven by the wheel torques
 τ_i = η τ_cmd,i - b (θ̇_i + φ̇), with the efficiency η (torque constant × gearbox) and the
@@ -18,6 +19,10 @@ process noise and, through the accelerations, the accelerometer's measurement no
 Pushes are a state too: a horizontal force F along x0 at a nominal point of the body
 (``push_point``), a first-order Gauss-Markov process; without it the small model noise that
 makes the accelerometer bias observable through the dynamics could not follow a push.
+
+The encoders measure θ + φ + c, with c = -φ at their start-up zero. c is a state because
+that φ is itself only estimated: c starts perfectly anti-correlated with the initial pitch
+error, so what the dynamics later learn about φ corrects x too.
 
 Measurements, each usable alone and applied when its frame arrives (its own timestamp):
 encoder angles (θ + φ relative to the start-up zero, both wheels), encoder rates, gyro
@@ -49,7 +54,7 @@ from estimator.sensors import G0
 __all__ = ["N_STATE", "EkfTuning", "KrangEkf", "StandingInit", "UpdateResult"]
 
 Vec = NDArray[np.float64]
-N_STATE = 15
+N_STATE = 16
 DEG = math.pi / 180.0
 
 
@@ -82,7 +87,7 @@ class EkfTuning:
     stale_s: float = 0.05  # a sensor silent for longer is reported stale
     init_sigma: tuple[float, ...] = (1e-4, 1e-4, 3e-3, 0.02, 0.02, 0.02,
                                      0.02 * DEG, 0.02 * DEG, 0.02 * DEG,
-                                     0.004 * G0, 0.004 * G0, 0.004 * G0, 0.1, 0.5, 5.0)
+                                     0.004 * G0, 0.004 * G0, 0.004 * G0, 0.1, 0.5, 5.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -190,7 +195,6 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         self.P = np.diag(np.square(tn.init_sigma))
         self.t: float | None = None
         self.tau = np.zeros(2)
-        self.phi_zero = 0.0  # φ at the encoders' zero
         self._I = np.eye(N_STATE)
         self._F = np.eye(N_STATE)
         self._Q = np.zeros((N_STATE, N_STATE))
@@ -220,6 +224,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         R, Lw = robot.R, robot.L
         enc[0, 0], enc[0, 1], enc[0, 2] = 1 / R, -Lw / (2 * R), 1.0
         enc[1, 0], enc[1, 1], enc[1, 2] = 1 / R, Lw / (2 * R), 1.0
+        enc[:, 15] = 1.0
         self._H_enc = enc
         rate = np.zeros((2, N_STATE))
         rate[:, 3:6] = enc[:, 0:3]
@@ -250,8 +255,10 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         self.x[6:9] = gyro_bias
         if accel_bias is not None:
             self.x[9:12] = accel_bias
-        self.phi_zero = phi
+        self.x[15] = -phi  # the encoders' zero is this pose
         self.P = np.diag(np.square(self.tuning.init_sigma))
+        self.P[15, 15] = self.P[2, 2]
+        self.P[2, 15] = self.P[15, 2] = -self.P[2, 2]
         self._F = np.eye(N_STATE)
         self._linearize()
 
@@ -281,6 +288,11 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         J[:, 12] = dtau @ self.tau
         J[:, 13] = -(dtau @ rel)
         J[:, 14] = self.model.solve_mass(q, e_push)
+        # the push's generalized force turns with the body: ∂e/∂q = (0, 0, s r_y - c r_z)
+        if s[14] != 0.0:
+            r = self._push_point
+            de = np.array([0.0, 0.0, math.sin(q) * r[1] - math.cos(q) * r[2]])
+            J[:, 2] -= s[14] * self.model.solve_mass(q, de)
         self._dqdd_dtau = dtau
         self._qdd = qdd
         self._lin_x[:] = s
@@ -362,7 +374,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
     # --- measurement models: (h, H, R) at the current state ---
     def _model_encoders(self) -> tuple[Vec, Vec, Vec]:
         H = self._H_enc
-        return H @ self.x - self.phi_zero, H, self._R_enc
+        return H @ self.x, H, self._R_enc
 
     def _model_encoder_rates(self) -> tuple[Vec, Vec, Vec]:
         H = self._H_rate

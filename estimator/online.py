@@ -39,17 +39,20 @@ class EkfStateSource:
                 return np.zeros(6)
             phi, bias = self.init.result()
             ekf.initialize(t, phi, bias)
-            # the encoders' zero is where they were at this time
-            ekf.phi_zero = phi - enc.angle[0] * 0.0
-            self._enc0 = enc.angle
+            self._enc0 = enc.angle  # the encoders' zero: this pose
             self._t_cmd = t
+            self._log()
             return ekf.state
         if self._t_cmd is not None:
             ekf.set_torque(self._t_cmd, np.asarray(currents) * self.torque_per_amp)
-        ekf.update_encoders(t, (enc.angle[0] - self._enc0[0], enc.angle[1] - self._enc0[1]))
-        ekf.update_imu(t, imu.gyro, imu.accel)
+        # one 1 kHz cycle: the encoders and the DMU sample of this step in one update
+        ekf.update(t, encoders=(enc.angle[0] - self._enc0[0], enc.angle[1] - self._enc0[1]),
+                   gyro=imu.gyro, accel=imu.accel)
         self._t_cmd = t
-        if self.keep_log:
-            self.log_x.append(ekf.x.copy())
-            self.log_P.append(ekf.P.copy())
+        self._log()
         return ekf.state
+
+    def _log(self) -> None:
+        if self.keep_log:
+            self.log_x.append(self.ekf.x.copy())
+            self.log_P.append(self.ekf.P.copy())

@@ -171,7 +171,7 @@ def run_closed_loop(scenario: Scenario, *, robot: RobotParams | None = None,
     x_ref = psi_ref = 0.0
     currents = np.zeros(2)
     if estimator is not None and init_s > 0:
-        n_hold = int(round(init_s / dt))
+        n_hold = round(init_s / dt)
         for k in range(n_hold):
             t_hold = (k - n_hold) * dt
             enc_r = replace(enc.read(plant), t=t_hold)

@@ -1,0 +1,196 @@
+"""Monte-Carlo accuracy of the EKF and the baselines, closed loop: each estimator feeds the
+reference LQR on the plant through every scenario of the library.
+
+    python bench/bench_estimators.py [--runs 50] [--out bench-out] [--jobs 2]
+
+Per run: new sensor noise and biases (seed), the initial pitch perturbed by N(0, 0.5°),
+1 s of standing data for initialization. Reports per estimator and scenario the RMSE of
+φ, φ̇, ẋ, ψ̇ and the end drift of x and ψ; for the EKF the NEES averaged over the runs
+against the two-sided 95% χ² band and the mean NIS per sensor; the same for the EKF with
+the plant's body mass and centre-of-mass distance 5% off the filter's. Writes
+``<out>/estimators.md`` and one plot per scenario (estimate ±2σ against truth).
+
+Targets (issue 5): φ RMSE ≤ 0.1° in every scenario and ≤ 25% of the best baseline in the
+acceleration scenarios; average NEES inside the band with matched parameters; ≤ 0.2° with
+the 5% mismatch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from multiprocessing import Pool
+from pathlib import Path
+
+import numpy as np
+from scipy.stats import chi2
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from estimator.baselines import (
+    AhrsFilter,
+    BaselineStateSource,
+    ComplementaryFilter,
+    OriginalKrangKf,
+)
+from estimator.online import EkfStateSource
+from estimator.params import DriveTrain, ImuParams, RobotParams
+from estimator.scenarios import SCENARIOS, run_closed_loop
+
+ESTIMATORS = ["EKF", "EKF 5% mismatch", "original 2-state KF", "complementary", "madgwick",
+              "mahony"]
+FELL_RAD = math.radians(45)
+DEG = 180 / math.pi
+
+
+def make_source(name: str):
+    robot, imu, drive = RobotParams.reference(), ImuParams.reference(), DriveTrain.reference()
+    if name.startswith("EKF"):
+        src = EkfStateSource(robot, imu, drive)
+        src.keep_log = True
+        return src
+    f = {"original 2-state KF": OriginalKrangKf, "complementary": ComplementaryFilter}.get(name)
+    pf = f() if f is not None else AhrsFilter(name, imu)
+    return BaselineStateSource(pf, robot, imu)
+
+
+def one_run(job: tuple[str, str, int]) -> dict:
+    name, scen, seed = job
+    rng = np.random.default_rng(10_000 + seed)
+    sc = SCENARIOS[scen]
+    from dataclasses import replace
+
+    sc = replace(sc, phi0=sc.phi0 + math.radians(0.5) * rng.standard_normal())
+    robot = RobotParams.reference()
+    plant_robot = robot.scaled(mass=1.05, com=1.05) if "mismatch" in name else robot
+    src = make_source(name)
+    log = run_closed_loop(sc, robot=robot, plant_robot=plant_robot, seed=seed,
+                          estimator=src, init_s=1.0).arrays()
+    tr, est = log["truth"], log["est"]
+    err = est - tr
+    fell = bool(np.abs(tr[:, 2]).max() > FELL_RAD or not np.all(np.isfinite(est)))
+    out = {"name": name, "scenario": scen, "seed": seed, "fell": fell,
+           "rmse": np.sqrt(np.mean(err**2, axis=0)), "end": np.abs(err[-1, :2])}
+    if name.startswith("EKF"):
+        X = np.array(src.log_x)
+        P = np.array(src.log_P)
+        e = X[:, :6] - tr[:, :6]
+        Pm = P[:, :6, :6]
+        out["nees"] = np.einsum("ti,ti->t", e, np.linalg.solve(Pm, e[:, :, None])[:, :, 0])
+        out["sigma"] = np.sqrt(np.einsum("tii->ti", Pm))
+        out["nis"] = {k: v.nis for k, v in src.ekf.last_results.items()}
+        out["sensor_counts"] = src.ekf.sensor_counts
+        if seed == 0:
+            out["trace"] = {"t": log["t"], "truth": tr, "est": est, "sigma": out["sigma"]}
+    return out
+
+
+def plot_trace(scen: str, tr: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 2, figsize=(12, 6), sharex=True)
+    labels = [(2, "φ [°]", DEG), (5, "φ̇ [°/s]", DEG), (3, "ẋ [m/s]", 1.0), (4, "ψ̇ [rad/s]", 1.0)]
+    for ax, (i, lab, k) in zip(axes.ravel(), labels, strict=True):
+        t = tr["t"]
+        ax.plot(t, tr["truth"][:, i] * k, "k", lw=1, label="truth")
+        ax.plot(t, tr["est"][:, i] * k, "C0", lw=1, label="EKF")
+        ax.fill_between(t, (tr["est"][:, i] - 2 * tr["sigma"][:, i]) * k,
+                        (tr["est"][:, i] + 2 * tr["sigma"][:, i]) * k, color="C0", alpha=0.25,
+                        label="±2σ")
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=8)
+    inset = axes[0, 0].inset_axes([0.55, 0.1, 0.4, 0.35])
+    inset.plot(tr["t"], (tr["est"][:, 2] - tr["truth"][:, 2]) * DEG, "C3", lw=0.8)
+    inset.fill_between(tr["t"], -2 * tr["sigma"][:, 2] * DEG, 2 * tr["sigma"][:, 2] * DEG,
+                       color="C0", alpha=0.25)
+    inset.set_title("φ error [°] and ±2σ", fontsize=7)
+    inset.tick_params(labelsize=6)
+    for ax in axes[1]:
+        ax.set_xlabel("t [s]")
+    fig.suptitle(f"EKF on the Kane model, closed loop: {scen} (seed 0)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--runs", type=int, default=50)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--out", default="bench-out")
+    ap.add_argument("--estimators", default=",".join(ESTIMATORS))
+    ap.add_argument("--scenarios", default=",".join(SCENARIOS))
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    names = args.estimators.split(",")
+    scens = args.scenarios.split(",")
+    jobs = [(n, s, k) for n in names for s in scens for k in range(args.runs)]
+    t0 = time.time()
+    from tqdm import tqdm
+
+    with Pool(args.jobs) as pool:
+        results = list(tqdm(pool.imap_unordered(one_run, jobs, chunksize=1), total=len(jobs),
+                            desc="Monte Carlo runs", mininterval=5.0))
+    wall = time.time() - t0
+    lines = [f"# Estimator accuracy, {args.runs} closed-loop runs per scenario "
+             f"({wall / 60:.1f} min on {args.jobs} processes)", "",
+             "RMSE over each run (after the 1 s standing initialization), averaged over runs; "
+             "end drift = |error| of x and ψ at the end.", "",
+             "| estimator | scenario | φ RMSE ° | φ̇ RMSE °/s | ẋ RMSE m/s | ψ̇ RMSE rad/s "
+             "| x drift m | ψ drift rad | fell |", "|---|---|---|---|---|---|---|---|---|"]
+    table: dict[tuple[str, str], np.ndarray] = {}
+    for n in names:
+        for s in scens:
+            rs = [r for r in results if r["name"] == n and r["scenario"] == s]
+            rm = np.mean([r["rmse"] for r in rs], axis=0)
+            end = np.mean([r["end"] for r in rs], axis=0)
+            fell = sum(r["fell"] for r in rs)
+            table[(n, s)] = rm
+            lines.append(f"| {n} | {s} | {rm[2] * DEG:.4f} | {rm[5] * DEG:.3f} | {rm[3]:.4f} | "
+                         f"{rm[4]:.4f} | {end[0]:.4f} | {end[1]:.4f} | {fell}/{len(rs)} |")
+    lines += ["", "## EKF consistency", "",
+              "NEES of (x, ψ, φ, ẋ, ψ̇, φ̇) averaged over the runs at each step; the two-sided "
+              "95% band for the average of N runs is [χ²₀.₀₂₅(6N)/N, χ²₀.₉₇₅(6N)/N].", "",
+              "| estimator | scenario | mean ANEES | band | steps inside band | mean NIS enc/gyro/"
+              "accel (dof 2/3/3) |", "|---|---|---|---|---|---|"]
+    for n in [n for n in names if n.startswith("EKF")]:
+        for s in scens:
+            rs = [r for r in results if r["name"] == n and r["scenario"] == s]
+            N = len(rs)
+            L = min(len(r["nees"]) for r in rs)
+            anees = np.mean([r["nees"][:L] for r in rs], axis=0)
+            lo, hi = chi2.ppf(0.025, 6 * N) / N, chi2.ppf(0.975, 6 * N) / N
+            inside = np.mean((anees >= lo) & (anees <= hi))
+            nis = {k: np.mean([r["nis"][k] for r in rs]) for k in ("encoders", "gyro", "accel")}
+            lines.append(f"| {n} | {s} | {anees.mean():.2f} | [{lo:.2f}, {hi:.2f}] | "
+                         f"{inside * 100:.0f}% | {nis['encoders']:.2f} / {nis['gyro']:.2f} / "
+                         f"{nis['accel']:.2f} |")
+    lines += ["", "## Targets", ""]
+    base = [n for n in names if not n.startswith("EKF")]
+    for s in scens:
+        if ("EKF", s) not in table:
+            continue
+        phi = table[("EKF", s)][2] * DEG
+        best = min((table[(b, s)][2] * DEG for b in base), default=math.nan)
+        mism = table.get(("EKF 5% mismatch", s), np.full(6, np.nan))[2] * DEG
+        lines.append(f"- {s}: EKF φ RMSE {phi:.4f}° (≤ 0.1°: {'ok' if phi <= 0.1 else 'MISSED'}"
+                     f"), best baseline {best:.4f}° (ratio {phi / best:.2f}), 5% mismatch "
+                     f"{mism:.4f}° (≤ 0.2°: {'ok' if mism <= 0.2 else 'MISSED'})")
+    text = "\n".join(lines) + "\n"
+    (out / "estimators.md").write_text(text)
+    print(text)
+    for r in results:
+        if "trace" in r and r["name"] == "EKF":
+            plot_trace(r["scenario"], r["trace"], out / f"ekf_{r['scenario']}.png")
+    print(f"wrote {out}/estimators.md and {out}/ekf_<scenario>.png")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,176 @@
+"""The EKF: measurement Jacobians against finite differences, gating, late samples,
+health, initialization, closed-loop accuracy and bit-for-bit determinism."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from estimator.baselines import AhrsFilter, ComplementaryFilter, OriginalKrangKf
+from estimator.ekf import N_STATE, KrangEkf, StandingInit
+from estimator.online import EkfStateSource
+from estimator.params import DriveTrain, ImuParams, RobotParams
+from estimator.scenarios import SCENARIOS, run_closed_loop
+from estimator.sensors import ImuModel
+
+ROBOT, IMU, DRIVE = RobotParams.reference(), ImuParams.reference(), DriveTrain.reference()
+
+
+def moving_ekf(seed: int = 0) -> KrangEkf:
+    rng = np.random.default_rng(seed)
+    ekf = KrangEkf(ROBOT, IMU)
+    ekf.initialize(0.0, 0.02, np.zeros(3))
+    ekf.x[:6] = [0.3, 0.2, rng.normal(0, 0.1), 0.8, 0.5, -0.4]
+    ekf.x[6:12] = rng.normal(0, 0.01, 6)
+    ekf.x[12:16] = [0.95, 0.4, 12.0, -0.02]
+    ekf.tau = np.array([10.0, -4.0])
+    ekf._linearize()
+    return ekf
+
+
+@pytest.mark.parametrize("sensor", ["encoders", "encoder_rates", "gyro", "accel"])
+def test_measurement_jacobians_match_finite_differences(sensor: str) -> None:
+    ekf = moving_ekf()
+    model = ekf._models[sensor]
+    x0 = ekf.x.copy()
+    _, H, _ = model()
+    H = H.copy()
+    fd = np.zeros_like(H)
+    for i in range(N_STATE):
+        step = 1e-6 * max(1.0, abs(x0[i]))
+        hs = []
+        for sgn in (1, -1):
+            ekf.x = x0.copy()
+            ekf.x[i] += sgn * step
+            ekf._linearize()
+            hs.append(model()[0].copy())
+        fd[:, i] = (hs[0] - hs[1]) / (2 * step)
+    np.testing.assert_allclose(H, fd, rtol=1e-4, atol=1e-6)
+
+
+def test_process_jacobian_matches_finite_differences() -> None:
+    """F of one predict step against finite differences of the mean propagation."""
+    ekf = moving_ekf(1)
+    x0, P0 = ekf.x.copy(), ekf.P.copy()
+    ekf._predict_step(1e-3)
+    F = ekf.F.copy()
+    fd = np.zeros((N_STATE, N_STATE))
+    for i in range(N_STATE):
+        step = 1e-6 * max(1.0, abs(x0[i]))
+        outs = []
+        for sgn in (1, -1):
+            ekf.x = x0.copy()
+            ekf.x[i] += sgn * step
+            ekf.P = P0.copy()
+            ekf._linearize()
+            ekf._predict_step(1e-3)
+            outs.append(ekf.x.copy())
+        fd[:, i] = (outs[0] - outs[1]) / (2 * step)
+    # the mean is semi-implicit Euler; F = I + Fc dt agrees to O(dt²)
+    np.testing.assert_allclose(F, fd, atol=5e-5)
+
+
+def test_standing_initialization() -> None:
+    rng = np.random.default_rng(3)
+    plant_phi = math.radians(2.0)
+    from estimator.plant import Plant
+
+    plant = Plant(ROBOT, DRIVE)
+    plant.set_pitch(plant_phi)
+    imu = ImuModel(IMU, ROBOT, rng)
+    init = StandingInit(IMU, ROBOT, duration_s=1.0)
+    for k in range(1001):
+        r = imu.read(plant)
+        init.add(k * 1e-3, r.gyro, r.accel)
+    assert init.ready
+    phi, bias = init.result()
+    # pitch from gravity: off by the accelerometer bias only (σ 0.003 g → 0.17°)
+    assert abs(phi - plant_phi) < math.radians(0.6)
+    np.testing.assert_allclose(bias, imu.gyro_bias, atol=math.radians(0.02))
+    with pytest.raises(ValueError, match="needs 1.0 s"):
+        StandingInit(IMU, ROBOT).result()
+
+
+def test_gating_counts_an_outlier() -> None:
+    ekf = KrangEkf(ROBOT, IMU)
+    ekf.initialize(0.0, 0.0, np.zeros(3))
+    r = ekf.update(0.001, encoders=(0.5, 0.5))  # half a radian in 1 ms: impossible
+    assert r is not None and not r["encoders"].accepted and r["encoders"].nis > 100
+    assert ekf.sensor_counts["encoders"] == {"updates": 0, "gated": 1}
+    assert abs(ekf.x[0]) < 1e-12  # not applied (the predict alone moved it by ~1e-21)
+    r = ekf.update(0.002, encoders=(0.0, 0.0))
+    assert r["encoders"].accepted
+
+
+def test_late_and_out_of_order_samples() -> None:
+    ekf = KrangEkf(ROBOT, IMU)
+    ekf.initialize(0.0, 0.0, np.zeros(3))
+    ekf.update(0.010, encoders=(0.0, 0.0))
+    assert ekf.update(0.008, gyro=(0.0, 0.0, 0.0)) is not None  # 2 ms late: applied
+    assert ekf.counts["late_applied"] == 1
+    assert ekf.update(0.001, gyro=(0.0, 0.0, 0.0)) is None  # 9 ms late: dropped
+    assert ekf.counts["late_dropped"] == 1
+    # a 30 ms gap (missing samples) is integrated in steps of max_step_s
+    n = ekf.counts["predicts"]
+    ekf.update(0.040, encoders=(0.0, 0.0))
+    assert ekf.counts["predicts"] - n == 15
+    with pytest.raises(ValueError, match="unknown measurement 'sonar'"):
+        ekf.update(0.041, sonar=(1.0,))
+
+
+def test_health_flags() -> None:
+    ekf = KrangEkf(ROBOT, IMU)
+    ekf.initialize(0.0, 0.0, np.zeros(3))
+    for k in range(1, 101):
+        ekf.update(k * 1e-3, encoders=(0.0, 0.0), gyro=(0.0, 0.0, 0.0))
+    h = ekf.health(0.1)
+    assert h["ok"], h
+    assert ekf.health(0.3)["stale"] == ["encoders", "gyro"]
+    for k in range(101, 200):
+        ekf.update(k * 1e-3, encoders=(0.0, 0.0), gyro=(1.0, 1.0, 1.0))
+    assert "gyro" in ekf.health(0.2)["gated_often"]
+
+
+def _closed_loop(scenario: str, seed: int, duration: float | None = None, **kw):
+    src = EkfStateSource(ROBOT, IMU, DRIVE, **kw)
+    log = run_closed_loop(SCENARIOS[scenario], estimator=src, init_s=1.0, seed=seed,
+                          duration=duration).arrays()
+    return src, log
+
+
+def test_closed_loop_accuracy_on_a_tilt_recovery() -> None:
+    src, log = _closed_loop("recover_tilt", seed=2, duration=3.0)
+    err = log["est"] - log["truth"]
+    rmse = np.sqrt(np.mean(err**2, axis=0))
+    assert math.degrees(rmse[2]) < 0.1  # φ
+    assert math.degrees(rmse[5]) < 0.2  # φ̇
+    assert rmse[3] < 0.005 and rmse[4] < 0.005  # ẋ, ψ̇
+    assert sum(c["gated"] for c in src.ekf.sensor_counts.values()) == 0
+
+
+def test_closed_loop_is_bit_for_bit_repeatable() -> None:
+    _, a = _closed_loop("balance_push", seed=5, duration=2.5)
+    _, b = _closed_loop("balance_push", seed=5, duration=2.5)
+    assert np.array_equal(a["est"], b["est"]) and np.array_equal(a["truth"], b["truth"])
+
+
+@pytest.mark.parametrize("make", [OriginalKrangKf, ComplementaryFilter,
+                                  lambda: AhrsFilter("madgwick", IMU),
+                                  lambda: AhrsFilter("mahony", IMU)])
+def test_baselines_share_the_conventions(make) -> None:
+    """Static tilt: started 3° off, each baseline moves to the true pitch φ = 4°."""
+    m = ImuModel(IMU, ROBOT, np.random.default_rng(0), noise=False)
+    phi = math.radians(4.0)
+    q = ROBOT.q_imu_from_phi(phi)
+    w, a = m.ideal(q, np.zeros(3), np.zeros(3))
+    _, a_start = m.ideal(ROBOT.q_imu_from_phi(math.radians(1.0)), np.zeros(3), np.zeros(3))
+    f = make()
+    f.start(ROBOT.q_imu_from_phi(math.radians(1.0)), a_start)
+    w = w + 1e-9  # ahrs skips an update whose gyro norm is exactly 0
+    for _ in range(3000):
+        q_est, _ = f.step(1e-3, w, a)
+    err0 = abs(math.radians(1.0) - phi)
+    err = abs(ROBOT.phi_from_q_imu(q_est) - phi)
+    assert err < 0.5 * err0
