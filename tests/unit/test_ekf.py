@@ -89,7 +89,7 @@ def test_standing_initialization() -> None:
     # pitch from gravity: off by the accelerometer bias only (σ 0.003 g → 0.17°)
     assert abs(phi - plant_phi) < math.radians(0.6)
     np.testing.assert_allclose(bias, imu.gyro_bias, atol=math.radians(0.02))
-    with pytest.raises(ValueError, match="needs 1.0 s"):
+    with pytest.raises(ValueError, match=r"needs 1\.0 s"):
         StandingInit(IMU, ROBOT).result()
 
 
