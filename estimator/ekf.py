@@ -62,23 +62,23 @@ DEG = math.pi / 180.0
 class EkfTuning:
     """Noise model and filter behaviour. Defaults fit the reference robot's sensors."""
 
-    torque_rel_sigma: float = 0.03  # relative torque error left after the disturbance state
-    torque_abs_sigma: float = 0.3  # N·m per wheel
-    friction_sigma: float = 0.05  # N·m·s/rad × |wheel rate relative to the body|
+    torque_rel_sigma: float = 0.01  # relative torque error left after η and b
+    torque_abs_sigma: float = 0.05  # N·m per wheel
+    friction_sigma: float = 0.02  # N·m·s/rad × |wheel rate relative to the body|
     torque_corr_s: float = 0.02  # correlation time of the torque error, s
     efficiency_walk: float = 1e-3  # 1/√s
     friction_walk: float = 1e-2  # N·m·s/rad/√s
-    push_sigma: float = 40.0  # N, stationary spread of the push force
+    push_sigma: float = 12.0  # N, stationary spread of the push force
     push_time_s: float = 0.3  # its correlation time
     push_point: tuple[float, float, float] = (0.0, 0.9, 0.0)  # m, x1y1z1
     # small: the model is trusted, which is what makes the accelerometer bias along the
     # pitch observable through the dynamics (a wrong φ would make the model fall over)
-    accel_noise_density: tuple[float, float, float] = (0.005, 0.005, 0.01)  # ẍ, ψ̈, φ̈ per √s
+    accel_noise_density: tuple[float, float, float] = (0.002, 0.002, 0.003)  # ẍ, ψ̈, φ̈ per √s
     gyro_sigma: float = 0.1 * DEG  # rad/s per sample
     accel_sigma: float = 0.005 * G0  # m/s² per sample
-    gyro_bias_walk: float = 0.003 * DEG  # rad/s/√s
+    gyro_bias_walk: float = 0.0015 * DEG  # rad/s/√s
     accel_bias_walk: float = 1e-4  # m/s²/√s
-    encoder_sigma: float = 6e-5  # rad (quantization 2π/60000/√12 = 3e-5, and backlash)
+    encoder_sigma: float = 3.5e-5  # rad (quantization 2π/60000/√12 = 3.0e-5)
     encoder_rate_sigma: float = 0.01  # rad/s
     gate_probability: float = 0.99999
     max_late_s: float = 0.005  # older samples are dropped
