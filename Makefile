@@ -5,7 +5,7 @@ VENV   ?= .venv
 PY      = $(VENV)/bin/python
 STAMP   = $(VENV)/.installed
 
-.PHONY: demo test test-unit test-hil lint bench clean help
+.PHONY: demo test test-unit test-hil lint bench bench-accuracy clean help
 
 help:
 	@echo "make demo       closed-loop simulation of the reference robot, with a plot"
@@ -13,7 +13,8 @@ help:
 	@echo "make test-unit  unit tests only";
 	@echo "make test-hil   hardware-in-the-loop tests only (scripts/with-vcan)"
 	@echo "make lint       ruff"
-	@echo "make bench      performance benches (native)"
+	@echo "make bench      speed benches (native), each beside its baseline"
+	@echo "make bench-accuracy  Monte-Carlo estimator accuracy (about 40 min on 2 cores)"
 
 $(STAMP): pyproject.toml
 	scripts/bootstrap "$(PYTHON)" "$(VENV)"
@@ -35,7 +36,12 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
 bench: $(STAMP)
-	for b in bench/*.py; do $(PY) $$b || exit 1; done
+	$(PY) bench/bench_model.py
+	$(PY) bench/bench_can.py
+	$(PY) bench/bench_ekf_speed.py
+
+bench-accuracy: $(STAMP)
+	$(PY) bench/bench_estimators.py --runs 50 --out bench-out
 
 clean:
 	rm -rf $(VENV) demo-out .pytest_cache

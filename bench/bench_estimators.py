@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import pickle
 import sys
 import time
 from multiprocessing import Pool
@@ -126,20 +127,34 @@ def main() -> None:
     ap.add_argument("--out", default="bench-out")
     ap.add_argument("--estimators", default=",".join(ESTIMATORS))
     ap.add_argument("--scenarios", default=",".join(SCENARIOS))
+    ap.add_argument("--report-only", action="store_true",
+                    help="only tabulate the runs already in <out>/runs")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     names = args.estimators.split(",")
     scens = args.scenarios.split(",")
-    jobs = [(n, s, k) for n in names for s in scens for k in range(args.runs)]
+    # seeds outermost: an interrupted run still has every estimator and scenario
+    jobs = [(n, s, k) for k in range(args.runs) for s in scens for n in names]
+    cache = out / "runs"
+    cache.mkdir(exist_ok=True)
     t0 = time.time()
     from tqdm import tqdm
 
+    def path_of(job: tuple[str, str, int]) -> Path:
+        return cache / f"{job[0].replace(' ', '_').replace('%', 'pct')}-{job[1]}-{job[2]}.pkl"
+
+    todo = [] if args.report_only else [j for j in jobs if not path_of(j).exists()]
     with Pool(args.jobs) as pool:
-        results = list(tqdm(pool.imap_unordered(one_run, jobs, chunksize=1), total=len(jobs),
-                            desc="Monte Carlo runs", mininterval=5.0))
+        for res in tqdm(pool.imap_unordered(one_run, todo, chunksize=1), total=len(todo),
+                        desc="Monte Carlo runs", mininterval=5.0):
+            res.pop("trace_keep", None)
+            path_of((res["name"], res["scenario"], res["seed"])).write_bytes(pickle.dumps(res))
+    results = [pickle.loads(path_of(j).read_bytes()) for j in jobs if path_of(j).exists()]
     wall = time.time() - t0
-    lines = [f"# Estimator accuracy, {args.runs} closed-loop runs per scenario "
+    n_runs = min(sum(1 for r in results if r["name"] == n and r["scenario"] == s)
+                 for n in names for s in scens)
+    lines = [f"# Estimator accuracy, {n_runs} closed-loop runs per scenario "
              f"({wall / 60:.1f} min on {args.jobs} processes)", "",
              "RMSE over each run (after the 1 s standing initialization), averaged over runs; "
              "end drift = |error| of x and ψ at the end.", "",

@@ -30,24 +30,30 @@ def moving_ekf(seed: int = 0) -> KrangEkf:
     return ekf
 
 
+def central_difference(fn, x0: np.ndarray) -> np.ndarray:
+    """Jacobian of ``fn`` (state -> vector) at ``x0`` by central differences."""
+    cols = []
+    for i in range(N_STATE):
+        step = 1e-6 * max(1.0, abs(x0[i]))
+        e = np.zeros(N_STATE)
+        e[i] = step
+        cols.append((fn(x0 + e) - fn(x0 - e)) / (2 * step))
+    return np.array(cols).T
+
+
 @pytest.mark.parametrize("sensor", ["encoders", "encoder_rates", "gyro", "accel"])
 def test_measurement_jacobians_match_finite_differences(sensor: str) -> None:
     ekf = moving_ekf()
     model = ekf._models[sensor]
     x0 = ekf.x.copy()
-    _, H, _ = model()
-    H = H.copy()
-    fd = np.zeros_like(H)
-    for i in range(N_STATE):
-        step = 1e-6 * max(1.0, abs(x0[i]))
-        hs = []
-        for sgn in (1, -1):
-            ekf.x = x0.copy()
-            ekf.x[i] += sgn * step
-            ekf._linearize()
-            hs.append(model()[0].copy())
-        fd[:, i] = (hs[0] - hs[1]) / (2 * step)
-    np.testing.assert_allclose(H, fd, rtol=1e-4, atol=1e-6)
+    H = model()[1].copy()
+
+    def h(x: np.ndarray) -> np.ndarray:
+        ekf.x = x.copy()
+        ekf._linearize()
+        return model()[0].copy()
+
+    np.testing.assert_allclose(H, central_difference(h, x0), rtol=1e-4, atol=1e-6)
 
 
 def test_process_jacobian_matches_finite_differences() -> None:
@@ -56,20 +62,16 @@ def test_process_jacobian_matches_finite_differences() -> None:
     x0, P0 = ekf.x.copy(), ekf.P.copy()
     ekf._predict_step(1e-3)
     F = ekf.F.copy()
-    fd = np.zeros((N_STATE, N_STATE))
-    for i in range(N_STATE):
-        step = 1e-6 * max(1.0, abs(x0[i]))
-        outs = []
-        for sgn in (1, -1):
-            ekf.x = x0.copy()
-            ekf.x[i] += sgn * step
-            ekf.P = P0.copy()
-            ekf._linearize()
-            ekf._predict_step(1e-3)
-            outs.append(ekf.x.copy())
-        fd[:, i] = (outs[0] - outs[1]) / (2 * step)
+
+    def step(x: np.ndarray) -> np.ndarray:
+        ekf.x = x.copy()
+        ekf.P = P0.copy()
+        ekf._linearize()
+        ekf._predict_step(1e-3)
+        return ekf.x.copy()
+
     # the mean is semi-implicit Euler; F = I + Fc dt agrees to O(dt²)
-    np.testing.assert_allclose(F, fd, atol=5e-5)
+    np.testing.assert_allclose(F, central_difference(step, x0), atol=5e-5)
 
 
 def test_standing_initialization() -> None:
