@@ -53,6 +53,12 @@ def _cmd_sim(args: argparse.Namespace) -> int:
                       dmu_streaming=args.dmu_streaming, seed=args.seed, owns_bus=True)
     print(f"virtual Krang on {args.interface}:{args.channel} (drives 0x20/0x21, DMU), "
           f"time scale {args.time_scale}; Ctrl-C stops", file=sys.stderr)
+    import signal
+
+    def _stop(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, _stop)  # a service manager's stop is as good as Ctrl-C
     vk.start()
     try:
         t_end = None if args.duration is None else time.monotonic() + args.duration

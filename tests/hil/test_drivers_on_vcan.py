@@ -171,3 +171,26 @@ def test_startup_error_against_a_silent_drive(vcan_channel: str, krang: VirtualK
     drv = KrangDriver(bus(vcan_channel), hil_config(attempts=2), owns_bus=True)
     with pytest.raises(StartupError, match=r"right drive \(node 0x21\) did not start after 2"):
         drv.start(timeout_s=30.0)
+
+
+def test_driver_against_krang_sim_process(vcan_channel: str) -> None:
+    """`krang sim` as a separate process is the peer: the same protocol across processes."""
+    import sys
+
+    sim = subprocess.Popen([sys.executable, "-m", "krang_hw.cli", "sim", "--channel",
+                            vcan_channel, "--imu-rate", "100", "--duration", "30"],
+                           stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(1.5)  # let it import and bind
+        with KrangDriver(bus(vcan_channel), hil_config(), owns_bus=True) as drv:
+            drv.start(timeout_s=20.0)
+            for _ in range(30):
+                drv.command(6.0, 6.0)
+                time.sleep(0.01)
+            w = drv.wheel(Side.LEFT)
+            assert w.current == pytest.approx(6.0 / 1.2705, abs=0.05)
+            assert drv.last_imu is not None
+    finally:
+        sim.terminate()
+        _, err = sim.communicate(timeout=10)
+    assert "virtual Krang on socketcan:" in err
