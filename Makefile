@@ -8,7 +8,7 @@ STAMP   = $(VENV)/.installed
 .PHONY: demo test test-unit test-hil lint bench bench-accuracy clean help
 
 help:
-	@echo "make demo       closed-loop simulation of the reference robot, with a plot"
+	@echo "make demo       the reference robot balancing in simulation, LQR fed by the EKF"
 	@echo "make test       whole suite: unit tests natively, HIL tests on vcan (UML if needed)"
 	@echo "make test-unit  unit tests only";
 	@echo "make test-hil   hardware-in-the-loop tests only (scripts/with-vcan)"

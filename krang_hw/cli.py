@@ -31,7 +31,8 @@ def _cmd_config(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from estimator.demo import run_demo
 
-    return run_demo(out_dir=args.out, duration_s=args.duration, show_progress=not args.quiet)
+    return run_demo(out_dir=args.out, duration_s=args.duration, show_progress=not args.quiet,
+                    use_ekf=not args.truth)
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
@@ -93,11 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--duration", type=float, default=None,
                        help="seconds of each scenario (default: each scenario's own)")
         p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+        p.add_argument("--truth", action="store_true",
+                       help="feed the controller the true state instead of the EKF's")
 
     commands.append(("config", "print the configuration (reference robot by default), or "
                      "check a TOML file", add_config, _cmd_config))
     commands.append(("demo", "closed-loop simulation of the reference robot: the scenario "
-                     "library under the reference LQR, with a summary and plots",
+                     "library, the reference LQR fed by the EKF, with a summary and plots",
                      add_demo, _cmd_demo))
     def add_sim(p: argparse.ArgumentParser) -> None:
         p.add_argument("--channel", default="vcan0", help="CAN channel (default: vcan0)")
