@@ -1,0 +1,67 @@
+"""The I/O driver's lifecycle on python-can's virtual bus: start-up, and zero current plus
+the Shutdown controlword on close, on an exception and on SIGTERM."""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import time
+
+import can
+import pytest
+
+from krang_hw.driver import KrangDriver
+from krang_hw.imu_stream import ImuStreamParams
+from krang_hw.protocol import ProtocolConfig
+from krang_hw.torque import TorqueLimits
+from krang_hw.virtual.krang import VirtualKrang
+
+
+def _pair():
+    ch = f"life-{random.random()}"
+    vk = VirtualKrang(can.Bus(interface="virtual", channel=ch), imu_rate_hz=200.0,
+                      owns_bus=True).start()
+    # liveness deadlines relaxed: this test is about shutdown, not about a loaded machine
+    cfg = ProtocolConfig(drive_timeout_s=0.5, imu=ImuStreamParams(stall_s=0.5),
+                         limits=TorqueLimits(watchdog_s=0.5))
+    drv = KrangDriver(can.Bus(interface="virtual", channel=ch), cfg, owns_bus=True)
+    drv.start(timeout_s=10.0)
+    return vk, drv
+
+
+def _drive(drv: KrangDriver, n: int = 20) -> None:
+    for _ in range(n):
+        drv.command(10.0, 10.0)
+        time.sleep(0.002)
+
+
+def _assert_shut_down(vk: VirtualKrang) -> None:
+    time.sleep(0.05)
+    assert vk.left.current == 0.0 and vk.right.current == 0.0
+    assert vk.left.state.value == "ready to switch on" == vk.right.state.value
+    vk.stop()
+
+
+def test_exception_inside_the_context_shuts_down() -> None:
+    vk, drv = _pair()
+    with pytest.raises(RuntimeError, match="controller bug"), drv:
+        _drive(drv)
+        assert vk.left.current > 5.0
+        raise RuntimeError("controller bug")
+    _assert_shut_down(vk)
+    drv.command(10.0, 10.0)  # after close: a no-op, nothing moves
+    assert vk.left.current == 0.0
+
+
+def test_sigterm_shuts_down() -> None:
+    vk, drv = _pair()
+    drv.install_signal_handlers()
+    _drive(drv)
+    assert vk.right.current > 5.0
+    with pytest.raises(SystemExit) as exc:
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.5)  # the handler runs here
+    assert exc.value.code == 128 + signal.SIGTERM
+    _assert_shut_down(vk)
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # previous handler restored
