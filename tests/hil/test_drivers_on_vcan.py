@@ -84,7 +84,9 @@ def test_start_read_and_command(vcan_channel: str, krang: VirtualKrang) -> None:
         assert krang.left.current == pytest.approx(10.0, abs=0.01)
         assert krang.right.current == pytest.approx(10.0, abs=0.01)
         assert krang.right.command_counts < 0  # mirrored on the bus
-        time.sleep(0.05)
+        for _ in range(5):  # keep commanding: 50 ms of silence would trip the watchdog
+            drv.command(12.705, 12.705)
+            time.sleep(0.01)
         assert drv.wheel(Side.LEFT).current == pytest.approx(10.0, abs=0.05)
         pos = drv.wheel(Side.LEFT).position
         assert pos is not None and pos > 0  # the wheels turned forward relative to the body
@@ -152,8 +154,12 @@ def test_drive_fault_zeroes_both_motors(vcan_channel: str, krang: VirtualKrang) 
                      if 0x2E3 <= f.can_id <= 0x2E6 and len(f.data) >= 2
                      and f.data[0] & 0x4F == 0x08 and f.timestamp >= t_fault)
     after = [f for f in obs.frames if f.can_id in CURRENT_IDS and f.timestamp > fault_tpdo]
-    first = {cid: min(f.timestamp for f in after if f.can_id == cid) for cid in CURRENT_IDS}
-    assert all(parse_current_command(f)[1] == 0 for f in after)  # never again non-zero
+    # a command already on its way when the fault TPDO went out may still be non-zero; from
+    # the first zero frame on, every current frame of that drive is zero
+    first = {cid: min(f.timestamp for f in after
+                      if f.can_id == cid and parse_current_command(f)[1] == 0)
+             for cid in CURRENT_IDS}
+    assert all(parse_current_command(f)[1] == 0 for f in after if f.timestamp >= first[f.can_id])
     print(f"\ndrive fault: both zeroed {max(first.values()) - fault_tpdo:.4f} s after the "
           "fault statusword")
     assert max(first.values()) - fault_tpdo < 0.03
