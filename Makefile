@@ -26,11 +26,11 @@ demo: $(STAMP)
 test: test-unit test-hil
 
 test-unit: $(STAMP)
-	$(PY) -m pytest -m "not hil" -q
+	$(PY) -m pytest -m "not hil" -q --color=no
 
 test-hil: $(STAMP)
 	scripts/ensure-hil-deps
-	scripts/with-vcan -- $(PY) -m pytest -m hil -q -p no:cacheprovider
+	scripts/with-vcan -- $(PY) -m pytest -m hil -q -p no:cacheprovider --color=no
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
