@@ -159,7 +159,7 @@ class BaselineStateSource:
             if not self.init.ready:
                 return np.zeros(6)
             phi0, self.bias = self.init.result()
-            self.f.start(p.q_imu_from_phi(phi0), np.mean(np.array(self.init._accel), axis=0))
+            self.f.start(p.q_imu_from_phi(phi0), self.init.mean_accel())
             self._phi0 = phi0
             self._enc0 = enc.angle
             self._t = t

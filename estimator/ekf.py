@@ -127,6 +127,10 @@ class StandingInit:
         return (self._t0 is not None and self._t1 is not None
                 and self._t1 - self._t0 >= self.duration_s)
 
+    def mean_accel(self) -> Vec:
+        """Mean specific force of the standing data, sensor axes, m/s²."""
+        return np.mean(np.array(self._accel), axis=0)
+
     def result(self) -> tuple[float, Vec]:
         """(φ rad, gyro bias (3,) rad/s)."""
         if not self.ready:
@@ -134,7 +138,7 @@ class StandingInit:
                              f"data; have {len(self._gyro)} samples")
         p = self.imu
         S = sensor_matrix(np.array(p.x_axis), np.array(p.y_axis), np.array(p.z_axis))
-        f1 = S.T @ np.mean(np.array(self._accel), axis=0)
+        f1 = S.T @ self.mean_accel()
         q = math.atan2(f1[2], f1[1])
         return self.robot.phi_from_q_imu(q), np.mean(np.array(self._gyro), axis=0)
 
