@@ -49,6 +49,7 @@ from scipy.stats import chi2
 from estimator.imu_kinematics import body_rate, sensor_matrix, specific_force_and_partials
 from estimator.model import WipModel
 from estimator.params import ImuParams, RobotParams
+from estimator.plant import wheel_rates_rel_body
 from estimator.sensors import G0
 
 __all__ = ["N_STATE", "EkfTuning", "KrangEkf", "StandingInit", "UpdateResult"]
@@ -311,13 +312,12 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
 
     def _torque_cov(self) -> Vec:
         """Covariance (2,2) of the white wheel-torque error, N·m²."""
-        tn, p, s = self.tuning, self.robot, self.x
-        base = s[3] / p.R + s[5]
-        yaw = p.L * s[4] / (2 * p.R)
+        tn, s = self.tuning, self.x
+        rel_l, rel_r = wheel_rates_rel_body(self.robot, s[3], s[4], s[5])
         sl = tn.torque_abs_sigma + tn.torque_rel_sigma * abs(self.tau[0]) \
-            + tn.friction_sigma * abs(base - yaw)
+            + tn.friction_sigma * abs(rel_l)
         sr = tn.torque_abs_sigma + tn.torque_rel_sigma * abs(self.tau[1]) \
-            + tn.friction_sigma * abs(base + yaw)
+            + tn.friction_sigma * abs(rel_r)
         c = self._tcov
         c[0, 0], c[1, 1] = sl * sl, sr * sr
         return c

@@ -26,9 +26,17 @@ from numpy.typing import NDArray
 from estimator.model import WipModel
 from estimator.params import DriveTrain, RobotParams
 
-__all__ = ["IX", "Plant", "Push"]
+__all__ = ["IX", "Plant", "Push", "wheel_rates_rel_body"]
 
 Vec = NDArray[np.float64]
+
+
+def wheel_rates_rel_body(p: RobotParams, xd: float, psid: float,
+                         phid: float) -> tuple[float, float]:
+    """(θ̇_L + φ̇, θ̇_R + φ̇), rad/s: each wheel's rate relative to the body, what the
+    body-mounted encoders and the motors' friction see (seed eqs. 10-11)."""
+    return (xd / p.R - p.L * psid / (2 * p.R) + phid,
+            xd / p.R + p.L * psid / (2 * p.R) + phid)
 
 
 class IX:
@@ -88,6 +96,12 @@ class Plant:
         s = self.state
         return np.array([s[IX.X], s[IX.PSI], self.phi, s[IX.XD], s[IX.PSID], s[IX.PHID]])
 
+    def wheel_angles_rel_body(self) -> tuple[float, float]:
+        """Each wheel's angle relative to the body, rad: θ - (body angle about y0) = θ - q_imu
+        (up to the encoders' zero)."""
+        s = self.state
+        return (float(s[IX.TH_L] - s[IX.Q_IMU]), float(s[IX.TH_R] - s[IX.Q_IMU]))
+
     def energy(self) -> float:
         """Kinetic + potential energy, J."""
         s = self.state
@@ -98,10 +112,8 @@ class Plant:
     def wheel_torques(self, currents: Vec, qd: Vec) -> Vec:
         """Net torque on each wheel, N·m: motor current × torque per amp minus viscous
         friction on the wheel's rate relative to the body."""
-        p = self.params
-        xd, psid, phid = float(qd[0]), float(qd[1]), float(qd[2])
-        rel_l = xd / p.R - p.L * psid / (2 * p.R) + phid
-        rel_r = xd / p.R + p.L * psid / (2 * p.R) + phid
+        rel_l, rel_r = wheel_rates_rel_body(self.params, float(qd[0]), float(qd[1]),
+                                            float(qd[2]))
         return np.array([currents[0] * self.torque_per_amp - self.friction * rel_l,
                          currents[1] * self.torque_per_amp - self.friction * rel_r])
 

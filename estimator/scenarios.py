@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimator.control import LqrController, Reference
+from estimator.model import WipModel
 from estimator.params import DriveTrain, ImuParams, RobotParams
 from estimator.plant import Plant, Push
 from estimator.sensors import EncoderModel, EncoderReading, ImuModel, ImuReading
@@ -161,8 +162,6 @@ def run_closed_loop(scenario: Scenario, *, robot: RobotParams | None = None,
     rng = np.random.default_rng(seed)
     plant = Plant(plant_robot, drivetrain, dt=dt, pushes=scenario.pushes)
     plant.set_pitch(scenario.phi0)
-    from estimator.model import WipModel
-
     ctrl = LqrController(WipModel(robot), drivetrain)
     enc = EncoderModel(drivetrain)
     imu_model = ImuModel(imu, plant_robot, rng)

@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from estimator.imu_kinematics import body_rate, sensor_matrix, specific_force
 from estimator.params import DriveTrain, ImuParams, RobotParams
-from estimator.plant import IX, Plant
+from estimator.plant import IX, Plant, wheel_rates_rel_body
 
 __all__ = ["G0", "EncoderModel", "EncoderReading", "ImuModel", "ImuReading"]
 
@@ -46,20 +46,14 @@ class EncoderModel:
         d = self.drivetrain
         return 2.0 * math.pi / (d.encoder_counts_per_rev * d.gear_ratio)
 
-    def relative_angles(self, plant: Plant) -> tuple[float, float]:
-        """Wheel angle relative to the body, rad: θ - (body angle about y0) = θ - q_imu."""
-        s = plant.state
-        return (float(s[IX.TH_L] - s[IX.Q_IMU]), float(s[IX.TH_R] - s[IX.Q_IMU]))
-
     def read(self, plant: Plant) -> EncoderReading:
-        rel = self.relative_angles(plant)
+        rel = plant.wheel_angles_rel_body()
         if self.zero is None:
             self.zero = rel
         k = self.rad_per_count
         ang = tuple(round((a - z) / k) * k for a, z in zip(rel, self.zero, strict=True))
-        p = plant.params
         xd, psid, phid = (float(v) for v in plant.state[IX.XD:])
-        rate = (xd / p.R - p.L * psid / (2 * p.R) + phid, xd / p.R + p.L * psid / (2 * p.R) + phid)
+        rate = wheel_rates_rel_body(plant.params, xd, psid, phid)
         return EncoderReading(plant.t, (ang[0], ang[1]), rate)
 
 

@@ -19,7 +19,7 @@ import can
 import numpy as np
 
 from estimator.params import DriveTrain, ImuParams, RobotParams
-from estimator.plant import IX, Plant, Push
+from estimator.plant import IX, Plant, Push, wheel_rates_rel_body
 from estimator.sensors import ImuModel
 from krang_hw.driver import from_message, to_message
 from krang_hw.frames import Frame
@@ -59,8 +59,7 @@ class VirtualKrang:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._next_imu = 0.0
-        s = self.plant.state
-        self._enc0 = (float(s[IX.TH_L] - s[IX.Q_IMU]), float(s[IX.TH_R] - s[IX.Q_IMU]))
+        self._enc0 = self.plant.wheel_angles_rel_body()
 
     @property
     def t(self) -> float:
@@ -78,12 +77,12 @@ class VirtualKrang:
         """One plant step with the drives' currents; returns the frames now due."""
         with self._lock:
             self.plant.step((self.left.current, self.right.current))
-            s, p, t = self.plant.state, self.plant.params, self.plant.t
+            s, t = self.plant.state, self.plant.t
             xd, psid, phid = (float(v) for v in s[IX.XD:])
-            rate_l = xd / p.R - p.L * psid / (2 * p.R) + phid
-            rate_r = xd / p.R + p.L * psid / (2 * p.R) + phid
-            self.left.set_motion(float(s[IX.TH_L] - s[IX.Q_IMU]) - self._enc0[0], rate_l)
-            self.right.set_motion(float(s[IX.TH_R] - s[IX.Q_IMU]) - self._enc0[1], rate_r)
+            rate_l, rate_r = wheel_rates_rel_body(self.plant.params, xd, psid, phid)
+            ang_l, ang_r = self.plant.wheel_angles_rel_body()
+            self.left.set_motion(ang_l - self._enc0[0], rate_l)
+            self.right.set_motion(ang_r - self._enc0[1], rate_r)
             self.left.tick(t)
             self.right.tick(t)
             out = self.left.due(t) + self.right.due(t)
