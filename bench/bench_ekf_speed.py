@@ -48,7 +48,7 @@ class FiniteDifferenceEkf:
         m = self.m
         m.x = x.copy()
         m._linearize()
-        return m._models[sensor]()[0].copy()
+        return m.measurement_model(sensor)[0]
 
     def _jac(self, fn, x: np.ndarray) -> np.ndarray:
         cols = []
@@ -67,7 +67,7 @@ class FiniteDifferenceEkf:
         self.m.P = P_saved
         f.P = F @ f.P @ F.T + self.m.Q
         for sensor, value in z.items():
-            R = self.m._models[sensor]()[2]
+            R = self.m.measurement_model(sensor)[2]
 
             def hx(v: np.ndarray, s: str = sensor) -> np.ndarray:
                 return self._h(v.ravel(), s).reshape(-1, 1)

@@ -7,7 +7,8 @@ Per run: new sensor noise and biases (seed), the initial pitch perturbed by N(0,
 1 s of standing data for initialization. Reports per estimator and scenario the RMSE of
 φ, φ̇, ẋ, ψ̇ and the end drift of x and ψ; for the EKF the NEES averaged over the runs
 against the two-sided 95% χ² band and the mean NIS per sensor; the same for the EKF with
-the plant's body mass and centre-of-mass distance 5% off the filter's. Writes
+the plant's body mass and centre-of-mass distance 5% off the filter's; per state the mean
+normalized error e²/σ²; the NIS per sensor averaged over every step. Writes
 ``<out>/estimators.md`` and one plot per scenario (estimate ±2σ against truth).
 
 Targets (issue 5): φ RMSE ≤ 0.1° in every scenario and ≤ 25% of the best baseline in the
@@ -81,7 +82,11 @@ def one_run(job: tuple[str, str, int]) -> dict:
         Pm = P[:, :6, :6]
         out["nees"] = np.einsum("ti,ti->t", e, np.linalg.solve(Pm, e[:, :, None])[:, :, 0])
         out["sigma"] = np.sqrt(np.einsum("tii->ti", Pm))
-        out["nis"] = {k: v.nis for k, v in src.ekf.last_results.items()}
+        nis = np.array(src.log_nis)  # per step: encoders, gyro, accel
+        out["nis"] = {k: float(np.mean(nis[:, i])) for i, k in
+                      enumerate(("encoders", "gyro", "accel"))}
+        # per state: mean of e_i² / P_ii (1 when that state's σ is right)
+        out["nees_diag"] = np.mean(e**2 / np.einsum("tii->ti", Pm), axis=0)
         out["sensor_counts"] = src.ekf.sensor_counts
         if seed == 0:
             out["trace"] = {"t": log["t"], "truth": tr, "est": est, "sigma": out["sigma"]}
@@ -174,7 +179,7 @@ def main() -> None:
               "NEES of (x, ψ, φ, ẋ, ψ̇, φ̇) averaged over the runs at each step; the two-sided "
               "95% band for the average of N runs is [χ²₀.₀₂₅(6N)/N, χ²₀.₉₇₅(6N)/N].", "",
               "| estimator | scenario | mean ANEES | band | steps inside band | mean NIS enc/gyro/"
-              "accel (dof 2/3/3) |", "|---|---|---|---|---|---|"]
+              "accel (dof 2/3/3) | e²/σ² x, ψ, φ, ẋ, ψ̇, φ̇ |", "|---|---|---|---|---|---|---|"]
     for n in [n for n in names if n.startswith("EKF")]:
         for s in scens:
             rs = [r for r in results if r["name"] == n and r["scenario"] == s]
@@ -184,9 +189,10 @@ def main() -> None:
             lo, hi = chi2.ppf(0.025, 6 * N) / N, chi2.ppf(0.975, 6 * N) / N
             inside = np.mean((anees >= lo) & (anees <= hi))
             nis = {k: np.mean([r["nis"][k] for r in rs]) for k in ("encoders", "gyro", "accel")}
+            diag = np.mean([r["nees_diag"] for r in rs], axis=0)
             lines.append(f"| {n} | {s} | {anees.mean():.2f} | [{lo:.2f}, {hi:.2f}] | "
                          f"{inside * 100:.0f}% | {nis['encoders']:.2f} / {nis['gyro']:.2f} / "
-                         f"{nis['accel']:.2f} |")
+                         f"{nis['accel']:.2f} | {', '.join(f'{d:.2f}' for d in diag)} |")
     lines += ["", "## Targets", ""]
     base = [n for n in names if not n.startswith("EKF")]
     for s in scens:

@@ -30,15 +30,18 @@ encoder angles (θ + φ relative to the start-up zero, both wheels), encoder rat
 position predicted from the Kane accelerations, plus bias). Each update is gated by its
 Mahalanobis distance against the χ² quantile for its dimension, and counted.
 
-Built on filterpy's ExtendedKalmanFilter: the textbook symbols (x, P, F, Q, R, H, K, y, S)
-and shapes are filterpy's; predict and update are re-implemented with ``solve`` instead of
-``inv``, the Joseph form and a symmetrized P, without per-step copies of filterpy's.
-Deterministic: the same timestamps, inputs and measurements give bit-identical results.
+Built on filterpy's ExtendedKalmanFilter: the textbook symbols (x, P, F, Q, K, y, S) and
+shapes are filterpy's; predict and update are re-implemented as compiled kernels
+(``estimator.ekf_kernel``, numba): Cholesky solves instead of ``inv``, the Joseph form and
+a symmetrized P, no per-step allocations of filterpy's. This class keeps time, late
+samples, counts and health. Deterministic: the same timestamps, inputs and measurements
+give bit-identical results (no fast-math, fixed summation order).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,13 +49,15 @@ from filterpy.kalman import ExtendedKalmanFilter
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
-from estimator.imu_kinematics import body_rate, sensor_matrix, specific_force_and_partials
+from estimator import ekf_kernel as kern
+from estimator.ekf_kernel import N_SENSOR_ROWS, SENSOR_DIMS, SENSOR_OFFSETS, SENSORS
+from estimator.imu_kinematics import sensor_matrix
 from estimator.model import WipModel
 from estimator.params import ImuParams, RobotParams
-from estimator.plant import wheel_rates_rel_body
 from estimator.sensors import G0
 
-__all__ = ["N_STATE", "EkfTuning", "KrangEkf", "StandingInit", "UpdateResult"]
+__all__ = ["N_STATE", "SENSORS", "EkfTuning", "KrangEkf", "StandingInit", "UpdateResult",
+           "UpdateResults"]
 
 Vec = NDArray[np.float64]
 N_STATE = 16
@@ -144,45 +149,46 @@ class StandingInit:
         return self.robot.phi_from_q_imu(q), np.mean(np.array(self._gyro), axis=0)
 
 
-def _solve_small(S: Vec, y: Vec) -> Vec:
-    """S⁻¹ y for a small symmetric positive definite S (1-3: closed form; else LAPACK)."""
-    n = len(y)
-    if n == 2:
-        a, b, d = S[0, 0], S[0, 1], S[1, 1]
-        det = a * d - b * b
-        return np.array([d * y[0] - b * y[1], a * y[1] - b * y[0]]) / det
-    if n == 3:
-        (a, b, c), (_, d, e), (_, _, f) = S
-        c11, c12, c13 = d * f - e * e, c * e - b * f, b * e - c * d
-        c22, c23, c33 = a * f - c * c, b * c - a * e, a * d - b * b
-        det = a * c11 + b * c12 + c * c13
-        y0, y1, y2 = y
-        return np.array([c11 * y0 + c12 * y1 + c13 * y2, c12 * y0 + c22 * y1 + c23 * y2,
-                         c13 * y0 + c23 * y1 + c33 * y2]) / det
-    if n == 1:
-        return y / S[0, 0]
-    return np.linalg.solve(S, y)
+class UpdateResults(Mapping[str, UpdateResult]):
+    """The per-sensor results of one update, name → UpdateResult, built when looked at
+    (most callers never do, and the 1 kHz cycle should not pay for them)."""
+
+    __slots__ = ("_out", "_t")
+
+    def __init__(self, t: float, out: Vec) -> None:
+        self._t, self._out = t, out
+
+    def __getitem__(self, name: str) -> UpdateResult:
+        slot = SENSORS.index(name) if name in SENSORS else -1
+        out = self._out
+        if slot < 0 or not out[kern.OUT_PRESENT + slot]:
+            raise KeyError(name)
+        off, m = SENSOR_OFFSETS[slot], SENSOR_DIMS[slot]
+        S = out[kern.OUT_S:kern.OUT_NIS].reshape(N_SENSOR_ROWS, N_SENSOR_ROWS)
+        return UpdateResult(name, self._t, out[off:off + m].copy(),
+                            S[off:off + m, off:off + m].copy(),
+                            float(out[kern.OUT_NIS + slot]),
+                            bool(out[kern.OUT_ACCEPTED + slot]))
+
+    def __iter__(self) -> Iterator[str]:
+        out = self._out
+        return (n for i, n in enumerate(SENSORS) if out[kern.OUT_PRESENT + i])
+
+    def __len__(self) -> int:
+        return int(self._out[kern.OUT_PRESENT:kern.OUT_PRESENT + 4].sum())
 
 
-def _block_diag(blocks: list[Vec]) -> Vec:
-    n = sum(len(b) for b in blocks)
-    out = np.zeros((n, n))
-    i = 0
-    for b in blocks:
-        k = len(b)
-        out[i:i + k, i:i + k] = b
-        i += k
-    return out
+_EMPTY = np.empty(0)
 
 
 class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
     """The estimator. Typical use::
 
-        ekf = KrangEkf(robot, imu_params, torque_per_amp)
+        ekf = KrangEkf(robot, imu_params)
         ekf.initialize(t0, phi0, gyro_bias)            # from StandingInit
-        ekf.set_torque(t, (tau_l, tau_r))              # whenever a command is sent
-        ekf.update_encoders(t, (angle_l, angle_r))     # rad, relative to the body
-        ekf.update_imu(t, gyro, accel)                 # rad/s, m/s², sensor axes
+        ekf.set_torque(t, (tau_l, tau_r))              # whenever a command is sent, N·m
+        ekf.update(t, encoders=(angle_l, angle_r),     # rad, relative to the body
+                   gyro=gyro, accel=accel)             # rad/s, m/s², sensor axes
         ekf.state, ekf.covariance
     """
 
@@ -200,53 +206,61 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         self.P = np.diag(np.square(tn.init_sigma))
         self.t: float | None = None
         self.tau = np.zeros(2)
-        self._I = np.eye(N_STATE)
-        self._F = np.eye(N_STATE)
-        self._Q = np.zeros((N_STATE, N_STATE))
-        self._qdd = np.zeros(3)
-        self._dqdd_dtau = np.zeros((3, 2))
-        self._J = np.zeros((3, N_STATE))  # ∂qdd/∂state
-        self._lin_x = np.zeros(N_STATE)
-        self._lin_tau = np.zeros(2)
-        q_rate = np.zeros(N_STATE)  # process noise per second of the slow states
-        q_rate[3:6] = np.square(tn.accel_noise_density)
-        q_rate[6:9] = tn.gyro_bias_walk**2
-        q_rate[9:12] = tn.accel_bias_walk**2
-        q_rate[12] = tn.efficiency_walk**2
-        q_rate[13] = tn.friction_walk**2
-        q_rate[14] = 2.0 * tn.push_sigma**2 / tn.push_time_s
-        self._Q_rate = np.diag(q_rate)
-        self._tcov = np.zeros((2, 2))
-        self._push_point = np.array(tn.push_point, dtype=float)
-        self._unit_x = np.array([1.0, 0.0, 0.0])
-        self._gates = {k: float(chi2.ppf(tn.gate_probability, k)) for k in range(1, 9)}
+        # constants and work buffers of the compiled kernels (estimator.ekf_kernel)
+        self._mc = self.model.consts
+        self._tc = self._kernel_constants(tn)
+        self._lin = np.zeros(kern.LIN_SIZE)
+        self.F = self._F = np.eye(N_STATE)
+        self.Q = self._Q = np.zeros((N_STATE, N_STATE))
+        self._K = np.zeros((N_STATE, N_SENSOR_ROWS))
+        self._stats = np.zeros(kern.STATS_SIZE, dtype=np.int64)
+        self._last_t = np.full(4, np.nan)
+        self._last_out: list[tuple[float, Vec] | None] = [None] * 4
         self.counts = {"predicts": 0, "late_dropped": 0, "late_applied": 0}
-        self.sensor_counts: dict[str, dict[str, int]] = {}
-        self.last_update: dict[str, float] = {}
-        self.last_results: dict[str, UpdateResult] = {}
-        self._recent_gated: dict[str, list[bool]] = {}
-        enc = np.zeros((2, N_STATE))
-        R, Lw = robot.R, robot.L
-        enc[0, 0], enc[0, 1], enc[0, 2] = 1 / R, -Lw / (2 * R), 1.0
-        enc[1, 0], enc[1, 1], enc[1, 2] = 1 / R, Lw / (2 * R), 1.0
-        enc[:, 15] = 1.0
-        self._H_enc = enc
-        rate = np.zeros((2, N_STATE))
-        rate[:, 3:6] = enc[:, 0:3]
-        self._H_rate = rate
-        tn = self.tuning
-        self._H_gyro = np.zeros((3, N_STATE))
-        self._H_gyro[:, 5] = self.S_imu[:, 0]
-        self._H_gyro[:, 6:9] = np.eye(3)
-        self._H_acc = np.zeros((3, N_STATE))
-        self._H_acc[:, 9:12] = np.eye(3)
-        self._R_enc = np.eye(2) * tn.encoder_sigma**2
-        self._R_rate = np.eye(2) * tn.encoder_rate_sigma**2
-        self._R_gyro = np.eye(3) * tn.gyro_sigma**2
-        self._R_acc0 = np.eye(3) * tn.accel_sigma**2
-        self._models = {"encoders": self._model_encoders,
-                        "encoder_rates": self._model_encoder_rates,
-                        "gyro": self._model_gyro, "accel": self._model_accel}
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Run every kernel once on scratch copies: numba loads (or, the first time on a
+        machine, compiles) them here rather than in the first 1 kHz cycle."""
+        x, P, tau = self.x.copy(), self.P.copy(), np.zeros(2)
+        lin, F, Q = np.zeros(kern.LIN_SIZE), np.eye(N_STATE), np.zeros((N_STATE, N_STATE))
+        kern.linearize(self._mc, self._tc, x, tau, lin)
+        kern.predict(self._mc, self._tc, x, P, tau, 1e-3, 1, F, Q, lin)
+        h, H, R = np.zeros(3), np.zeros((3, N_STATE)), np.zeros((3, 3))
+        kern.sensor_model(self._mc, self._tc, 0, x, tau, lin, h, H, R)
+        z2, z3 = np.zeros(2), np.zeros(3)
+        kern.measure(self._mc, self._tc, x, P, tau, lin, z2, z2, z3, z3, 0.0,
+                     np.empty(kern.OUT_SIZE), np.zeros_like(self._K),
+                     np.zeros_like(self._stats), np.full(4, np.nan))
+        kern.measure(self._mc, self._tc, x, P, tau, lin, _EMPTY, _EMPTY, _EMPTY, _EMPTY, 0.0,
+                     np.empty(kern.OUT_SIZE), np.zeros_like(self._K),
+                     np.zeros_like(self._stats), np.full(4, np.nan))
+
+    def _kernel_constants(self, tn: EkfTuning) -> Vec:
+        tc = np.zeros(kern.TC_SIZE)
+        tc[kern.TORQUE_ABS] = tn.torque_abs_sigma
+        tc[kern.TORQUE_REL] = tn.torque_rel_sigma
+        tc[kern.FRICTION] = tn.friction_sigma
+        tc[kern.TORQUE_CORR] = tn.torque_corr_s
+        tc[kern.PUSH_TIME] = tn.push_time_s
+        tc[kern.PUSH_POINT:kern.PUSH_POINT + 3] = tn.push_point
+        tc[kern.R_IMU:kern.R_IMU + 3] = self.r_imu
+        tc[kern.S_IMU:kern.S_IMU + 9] = self.S_imu.ravel()
+        tc[kern.VAR_ENC] = tn.encoder_sigma**2
+        tc[kern.VAR_RATE] = tn.encoder_rate_sigma**2
+        tc[kern.VAR_GYRO] = tn.gyro_sigma**2
+        tc[kern.VAR_ACC] = tn.accel_sigma**2
+        q = tc[kern.Q_RATE:kern.Q_RATE + N_STATE]  # process noise per second, slow states
+        q[3:6] = np.square(tn.accel_noise_density)
+        q[6:9] = tn.gyro_bias_walk**2
+        q[9:12] = tn.accel_bias_walk**2
+        q[12] = tn.efficiency_walk**2
+        q[13] = tn.friction_walk**2
+        q[14] = 2.0 * tn.push_sigma**2 / tn.push_time_s
+        tc[kern.GATES] = math.inf
+        for k in range(1, N_SENSOR_ROWS + 1):
+            tc[kern.GATES + k] = float(chi2.ppf(tn.gate_probability, k))
+        return tc
 
     # --- set-up ---
     def initialize(self, t: float, phi: float, gyro_bias: Vec,
@@ -264,7 +278,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         self.P = np.diag(np.square(self.tuning.init_sigma))
         self.P[15, 15] = self.P[2, 2]
         self.P[2, 15] = self.P[15, 2] = -self.P[2, 2]
-        self._F = np.eye(N_STATE)
+        self.F = self._F = np.eye(N_STATE)
         self._linearize()
 
     @property
@@ -276,78 +290,31 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
     def covariance(self) -> Vec:
         return self.P.copy()
 
+    def _arrays(self) -> tuple[Vec, Vec, Vec]:
+        """x, P and tau as the kernels take them (float64, C order), mending assignments
+        of other shapes or types made from outside."""
+        x, P, tau = self.x, self.P, self.tau
+        if x.dtype != np.float64 or x.shape != (N_STATE,) or not x.flags.c_contiguous:
+            self.x = x = np.ascontiguousarray(x, dtype=np.float64).reshape(N_STATE)
+        if P.dtype != np.float64 or not P.flags.c_contiguous:
+            self.P = P = np.ascontiguousarray(P, dtype=np.float64)
+        if tau.dtype != np.float64 or tau.shape != (2,):
+            self.tau = tau = np.ascontiguousarray(tau, dtype=np.float64).reshape(2)
+        return x, P, tau
+
     # --- process model ---
     def _linearize(self) -> None:
         """Accelerations and their Jacobians at the current state (the one model evaluation
         of a step): used by the next predict and by the accelerometer's model."""
-        s = self.x
-        q = self.robot.kappa - s[2]
-        rel = self._H_rate[:, 3:6] @ s[3:6]  # wheel rates relative to the body
-        tau_eff = s[12] * self.tau - s[13] * rel
-        e_push = self.model.external_force(q, self._push_point, self._unit_x)
-        qdd, dq, dqd, dtau = self.model.qdd_jacobians(q, s[3:6], tau_eff, e_push * s[14])
-        J = self._J
-        J[:, 2] = -dq
-        # friction makes the torque depend on the speeds too
-        J[:, 3:6] = dqd - s[13] * (dtau @ self._H_rate[:, 3:6])
-        J[:, 12] = dtau @ self.tau
-        J[:, 13] = -(dtau @ rel)
-        J[:, 14] = self.model.solve_mass(q, e_push)
-        # the push's generalized force turns with the body: ∂e/∂q = (0, 0, s r_y - c r_z)
-        if s[14] != 0.0:
-            r = self._push_point
-            de = np.array([0.0, 0.0, math.sin(q) * r[1] - math.cos(q) * r[2]])
-            J[:, 2] -= s[14] * self.model.solve_mass(q, de)
-        self._dqdd_dtau = dtau
-        self._qdd = qdd
-        self._lin_x[:] = s
-        self._lin_tau[:] = self.tau
+        x, _, tau = self._arrays()
+        kern.linearize(self._mc, self._tc, x, tau, self._lin)
 
-    def _qdd_now(self) -> Vec:
-        """qdd at the current state, from the last linearization (first order)."""
-        if not np.array_equal(self._lin_tau, self.tau):
-            self._linearize()
-            return self._qdd
-        return self._qdd + self._J @ (self.x - self._lin_x)
-
-    def _torque_cov(self) -> Vec:
-        """Covariance (2,2) of the white wheel-torque error, N·m²."""
-        tn, s = self.tuning, self.x
-        rel_l, rel_r = wheel_rates_rel_body(self.robot, s[3], s[4], s[5])
-        sl = tn.torque_abs_sigma + tn.torque_rel_sigma * abs(self.tau[0]) \
-            + tn.friction_sigma * abs(rel_l)
-        sr = tn.torque_abs_sigma + tn.torque_rel_sigma * abs(self.tau[1]) \
-            + tn.friction_sigma * abs(rel_r)
-        c = self._tcov
-        c[0, 0], c[1, 1] = sl * sl, sr * sr
-        return c
-
-    def _predict_step(self, dt: float) -> None:
-        tn = self.tuning
-        s = self.x
-        qdd = self._qdd_now()
-        J = self._J
-        F = self._F
-        F[0, 3] = F[1, 4] = F[2, 5] = dt
-        F[3:6, 2:6] = J[:, 2:6] * dt
-        F[3, 3] += 1.0
-        F[4, 4] += 1.0
-        F[5, 5] += 1.0
-        F[3:6, 12:15] = J[:, 12:15] * dt
-        decay = 1.0 - dt / tn.push_time_s
-        F[14, 14] = decay
-        # mean: semi-implicit Euler (rates first, then angles), consistent with F to O(dt²)
-        s[3:6] += qdd * dt
-        s[14] *= decay
-        s[0:3] += s[3:6] * dt
-        Q = self._Q
-        Q[:] = self._Q_rate * dt
-        Gt = self._dqdd_dtau
-        Q[3:6, 3:6] += Gt @ self._torque_cov() @ Gt.T * (dt * tn.torque_corr_s)
-        self.P = F @ self.P @ F.T + Q
-        self.F, self.Q = F, Q
-        self.counts["predicts"] += 1
-        self._linearize()  # at the predicted state: for the updates and the next step
+    def _predict_step(self, dt: float, n: int = 1) -> None:
+        """``n`` steps of ``dt`` s (the kernel's ``predict``)."""
+        x, P, tau = self._arrays()
+        kern.predict(self._mc, self._tc, x, P, tau, dt, n, self._F, self._Q, self._lin)
+        self.F, self.Q = self._F, self._Q
+        self.counts["predicts"] += n
 
     def predict_to(self, t: float) -> bool:
         """Propagate to time ``t`` (s). Returns False for a sample too old to use."""
@@ -364,8 +331,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         if dt < tn.min_predict_s:
             return True
         n = max(1, math.ceil(dt / tn.max_step_s - 1e-9))
-        for _ in range(n):
-            self._predict_step(dt / n)
+        self._predict_step(dt / n, n)
         self.t = t
         return True
 
@@ -373,144 +339,118 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         """Wheel torques (N·m) applied from time ``t`` on (zero-order hold)."""
         if self.t is not None and t > self.t:
             self.predict_to(t)
-        self.tau = np.asarray(tau, dtype=float).copy()
+        self.tau = np.array((float(tau[0]), float(tau[1])))
 
-    # --- measurement models: (h, H, R) at the current state ---
-    def _model_encoders(self) -> tuple[Vec, Vec, Vec]:
-        H = self._H_enc
-        return H @ self.x, H, self._R_enc
-
-    def _model_encoder_rates(self) -> tuple[Vec, Vec, Vec]:
-        H = self._H_rate
-        return H @ self.x, H, self._R_rate
-
-    def _model_gyro(self) -> tuple[Vec, Vec, Vec]:
-        s = self.x
-        q = self.robot.kappa - s[2]
-        sq, cq = math.sin(q), math.cos(q)
-        S = self.S_imu
-        h = S @ body_rate(q, s[3:6]) + s[6:9]
-        H = self._H_gyro
-        H[:, 2] = S[:, 1] * (s[4] * sq) - S[:, 2] * (s[4] * cq)
-        H[:, 4] = S[:, 1] * cq + S[:, 2] * sq
-        return h, H, self._R_gyro
-
-    def _model_accel(self) -> tuple[Vec, Vec, Vec]:
-        s = self.x
-        q = self.robot.kappa - s[2]
-        qd = s[3:6]
-        qdd = self._qdd_now()
-        S = self.S_imu
-        f, d_q, d_qd, d_qdd = specific_force_and_partials(q, qd, qdd, self.r_imu,
-                                                          self.robot.g)
-        h = S @ f + s[9:12]
-        SD = S @ d_qdd
-        H = self._H_acc
-        H[:, 0:6] = SD @ self._J[:, 0:6]  # through the dynamics
-        H[:, 2] -= S @ d_q
-        H[:, 3:6] += S @ d_qd
-        H[:, 12:15] = SD @ self._J[:, 12:15]
-        Jt = SD @ self._dqdd_dtau  # the white torque error, seen by the accelerometer
-        R = self._R_acc0 + Jt @ self._torque_cov() @ Jt.T
-        return h, H, R
+    # --- measurement models ---
+    def measurement_model(self, sensor: str) -> tuple[Vec, Vec, Vec]:
+        """(h, H, R) of ``sensor`` at the current state: prediction (m,), Jacobian (m, 16)
+        and noise covariance (m, m); ``sensor`` is one of SENSORS."""
+        if sensor not in SENSORS:
+            raise ValueError(f"unknown measurement '{sensor}'; known: {list(SENSORS)}")
+        h, H, R = np.zeros(3), np.zeros((3, N_STATE)), np.zeros((3, 3))
+        x, _, tau = self._arrays()
+        m = kern.sensor_model(self._mc, self._tc, SENSORS.index(sensor), x, tau, self._lin,
+                              h, H, R)
+        return h[:m].copy(), H[:m].copy(), R[:m, :m].copy()
 
     # --- measurement updates ---
-    def update(self, t: float, **z: tuple[float, ...] | Vec) -> dict[str, UpdateResult] | None:
+    def update(self, t: float, encoders: Sequence[float] | Vec | None = None,
+               encoder_rates: Sequence[float] | Vec | None = None,
+               gyro: Sequence[float] | Vec | None = None,
+               accel: Sequence[float] | Vec | None = None) -> UpdateResults | None:
         """Apply the measurements given, all taken at time ``t`` (s), in one update:
-        ``encoders`` (rad), ``encoder_rates`` (rad/s), ``gyro`` (rad/s), ``accel`` (m/s²).
-        Each sensor is gated on its own NIS (its block of S); the accepted ones update
-        together (Joseph form). Returns the per-sensor results, or None when ``t`` is
-        older than ``max_late_s``."""
+        ``encoders`` (2,) rad and ``encoder_rates`` (2,) rad/s of the wheels relative to the
+        body, ``gyro`` (3,) rad/s and ``accel`` (3,) m/s² in sensor axes. Each sensor is
+        gated on its own NIS (its block of S); the accepted ones update together (Joseph
+        form). Returns the per-sensor results, or None when ``t`` is older than
+        ``max_late_s``."""
+        zs = (_as_measurement("encoders", encoders, 2),
+              _as_measurement("encoder_rates", encoder_rates, 2),
+              _as_measurement("gyro", gyro, 3), _as_measurement("accel", accel, 3))
         if not self.predict_to(t):
             return None
-        blocks = []
-        for name, value in z.items():
-            model = self._models.get(name)
-            if model is None:
-                raise ValueError(f"unknown measurement '{name}'; known: {sorted(self._models)}")
-            h, H, R = model()
-            blocks.append((name, np.asarray(value, dtype=float) - h, H, R))
-        results: dict[str, UpdateResult] = {}
-        P = self.P
-        keep = []
-        for name, y, H, R in blocks:
-            PHt = P @ H.T
-            Sb = H @ PHt + R
-            nis = float(y @ _solve_small(Sb, y))
-            m = len(y)
-            accepted = nis <= self._gates[m]
-            c = self.sensor_counts.setdefault(name, {"updates": 0, "gated": 0})
-            c["updates" if accepted else "gated"] += 1
-            recent = self._recent_gated.setdefault(name, [])
-            recent.append(not accepted)
-            if len(recent) > 200:
-                del recent[0]
-            self.last_update[name] = t
-            res = UpdateResult(name, t, y, Sb, nis, accepted)
-            results[name] = self.last_results[name] = res
-            if accepted:
-                keep.append((y, H, R, PHt))
-        if keep:
-            self._joseph(keep)
-        return results
+        x, P, tau = self._arrays()
+        out = np.empty(kern.OUT_SIZE)
+        m = kern.measure(self._mc, self._tc, x, P, tau, self._lin, *zs, t, out, self._K,
+                         self._stats, self._last_t)
+        last = (t, out)
+        for slot in range(4):
+            if zs[slot].size:
+                self._last_out[slot] = last
+        if m:
+            self.K = self._K[:, :m]
+        return UpdateResults(t, out)
 
-    def _joseph(self, keep: list[tuple[Vec, Vec, Vec, Vec]]) -> None:
-        if len(keep) == 1:
-            y, H, R, PHt = keep[0]
-        else:
-            y = np.concatenate([k[0] for k in keep])
-            H = np.vstack([k[1] for k in keep])
-            R = _block_diag([k[2] for k in keep])
-            PHt = np.hstack([k[3] for k in keep])
-        HPHt = H @ PHt
-        S = HPHt + R
-        K = np.linalg.solve(S, PHt.T).T  # P Hᵀ S⁻¹ without an inverse
-        self.x = self.x + K @ y
-        # Joseph form (I - KH) P (I - KH)ᵀ + K R Kᵀ, expanded so that every product has
-        # the measurement dimension inside: P - K PHtᵀ - (PHt - K HPHt) Kᵀ + K R Kᵀ
-        X = PHt - K @ HPHt
-        P = self.P - K @ PHt.T - X @ K.T + K @ R @ K.T
-        self.P = 0.5 * (P + P.T)
-        self.K, self.y, self.S = K, y, S
-
-    def update_encoders(self, t: float, angles: tuple[float, float] | Vec
-                        ) -> UpdateResult | None:
+    def update_encoders(self, t: float, angles: Sequence[float] | Vec) -> UpdateResult | None:
         """Wheel angles relative to the body (θ + φ, from the start-up zero), rad."""
         r = self.update(t, encoders=angles)
         return None if r is None else r["encoders"]
 
-    def update_encoder_rates(self, t: float,
-                             rates: tuple[float, float] | Vec) -> UpdateResult | None:
+    def update_encoder_rates(self, t: float, rates: Sequence[float] | Vec
+                             ) -> UpdateResult | None:
         """Wheel rates relative to the body (θ̇ + φ̇), rad/s."""
         r = self.update(t, encoder_rates=rates)
         return None if r is None else r["encoder_rates"]
 
-    def update_gyro(self, t: float, gyro: tuple[float, float, float] | Vec
-                    ) -> UpdateResult | None:
+    def update_gyro(self, t: float, gyro: Sequence[float] | Vec) -> UpdateResult | None:
         """Angular rate in sensor axes, rad/s."""
         r = self.update(t, gyro=gyro)
         return None if r is None else r["gyro"]
 
-    def update_accel(self, t: float, accel: tuple[float, float, float] | Vec
-                     ) -> UpdateResult | None:
+    def update_accel(self, t: float, accel: Sequence[float] | Vec) -> UpdateResult | None:
         """Specific force in sensor axes, m/s², predicted from the Kane accelerations."""
         r = self.update(t, accel=accel)
         return None if r is None else r["accel"]
 
-    def update_imu(self, t: float, gyro: tuple[float, float, float] | Vec,
-                   accel: tuple[float, float, float] | Vec) -> dict[str, UpdateResult] | None:
+    def update_imu(self, t: float, gyro: Sequence[float] | Vec,
+                   accel: Sequence[float] | Vec) -> UpdateResults | None:
         """One DMU sample: gyro and accelerometer, each gated on its own."""
         return self.update(t, gyro=gyro, accel=accel)
 
-    # --- health ---
+    # --- statistics and health ---
+    @property
+    def sensor_counts(self) -> dict[str, dict[str, int]]:
+        """Per sensor seen so far: accepted ``updates`` and ``gated`` ones."""
+        st = self._stats
+        return {n: {"updates": int(st[kern.ST_COUNTS + 2 * i]),
+                    "gated": int(st[kern.ST_COUNTS + 2 * i + 1])}
+                for i, n in enumerate(SENSORS) if not math.isnan(self._last_t[i])}
+
+    @property
+    def last_update(self) -> dict[str, float]:
+        """Per sensor seen so far: the time (s) of its last measurement."""
+        return {n: float(self._last_t[i]) for i, n in enumerate(SENSORS)
+                if not math.isnan(self._last_t[i])}
+
+    @property
+    def last_results(self) -> dict[str, UpdateResult]:
+        """Per sensor seen so far: the result of its last update."""
+        return {n: UpdateResults(*last)[n] for n, last in zip(SENSORS, self._last_out,
+                                                               strict=True)
+                if last is not None}
+
     def health(self, now: float) -> dict[str, object]:
         """Flags: ``stale`` sensors (silent for stale_s), sensors ``gated_often`` (> 20% of
         the last 200 updates), ``diverging`` (covariance of φ above (2°)² or not finite)."""
         stale = sorted(k for k, t in self.last_update.items()
                        if now - t > self.tuning.stale_s)
-        often = sorted(k for k, r in self._recent_gated.items()
-                       if len(r) >= 50 and sum(r) > 0.2 * len(r))
+        st = self._stats
+        often = sorted(n for i, n in enumerate(SENSORS)
+                       if st[kern.ST_FILL + i] >= 50
+                       and st[kern.ST_SUM + i] > 0.2 * st[kern.ST_FILL + i])
         diverging = (not np.all(np.isfinite(self.x)) or not np.all(np.isfinite(self.P))
                      or self.P[2, 2] > (2 * DEG) ** 2)
         return {"stale": stale, "gated_often": often, "diverging": bool(diverging),
                 "ok": not (stale or often or diverging)}
+
+
+def _as_measurement(name: str, value: Sequence[float] | Vec | None, m: int) -> Vec:
+    """A measurement as the kernel takes it: (m,) float64, or empty when absent."""
+    if value is None:
+        return _EMPTY
+    v = np.asarray(value, dtype=np.float64)
+    if v.shape != (m,):
+        raise ValueError(f"measurement '{name}' needs {m} values, got shape {v.shape}")
+    if not v.flags.c_contiguous:
+        v = np.ascontiguousarray(v)
+    return v

@@ -11,8 +11,9 @@ Equations of motion, generalized speeds qd = (ẋ, ψ̇, φ̇) [m/s, rad/s, rad/
 with tau = (tau_L, tau_R) [N·m] the motor torques on the wheels (reacting on the body).
 Everything depends on the pose only through q_imu [rad]; φ = κ - q_imu.
 
-The scalar Python arithmetic is deliberate: for 3x3 systems it is several times faster
-than numpy calls (bench/bench_model.py measures both).
+The arithmetic lives in compiled scalar kernels (``estimator.kane_kernel``): for 3x3
+systems scalar code is many times faster than numpy calls (bench/bench_model.py measures
+both), and the EKF's compiled cycle calls the same kernels.
 """
 
 from __future__ import annotations
@@ -23,6 +24,17 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from estimator.kane_kernel import (
+    A11,
+    A12,
+    A22C,
+    A33,
+    INV_M,
+    model_constants,
+    qdd_jacobians_into,
+    solve_acc,
+    terms,
+)
 from estimator.params import RobotParams
 
 __all__ = ["ModelJacobians", "RobotParams", "WipModel"]
@@ -40,51 +52,33 @@ class ModelJacobians:
 
 
 class WipModel:
-    """The Kane model of seed eq. 27 (corrected, docs/model.md), evaluated numerically."""
+    """The Kane model of seed eq. 27 (corrected, docs/model.md), evaluated numerically by the
+    compiled kernels of ``estimator.kane_kernel``."""
 
     def __init__(self, params: RobotParams) -> None:
         self.params = p = params
-        m = p.m_B
-        self._inv_m = 1.0 / m
-        self._a11 = m + 2.0 * p.m_w + 2.0 * p.YY_w / p.R**2
-        self._a12 = p.MX_B
-        self._a33 = (p.MY_B**2 + p.MZ_B**2) / m + p.XX_B
-        # yaw inertia terms that do not depend on q_imu
-        self._a22c = (p.m_w * p.L**2 / 2.0 + p.YY_w * p.L**2 / (2.0 * p.R**2)
-                      + 2.0 * p.ZZ_w + p.MX_B**2 / m)
+        self.consts = model_constants(p)
         self._b = np.array([[1.0 / p.R, 1.0 / p.R],
                             [-p.L / (2.0 * p.R), p.L / (2.0 * p.R)],
                             [1.0, 1.0]])
-        self._b_rows = (1.0 / p.R, p.L / (2.0 * p.R))
         self.kappa = p.kappa
-
-    # --- the seed's auxiliary terms (eq. 27), corrected; s = sin q_imu, c = cos q_imu ---
-    def _terms(self, s: float, c: float) -> tuple[float, ...]:
-        p = self.params
-        M1 = p.MY_B * c + p.MZ_B * s
-        M2 = p.MZ_B * c - p.MY_B * s
-        s2, c2 = 2.0 * s * c, c * c - s * s
-        M3 = p.YY_B * c * c + p.ZZ_B * s * s + 2.0 * p.YZ_B * s * c
-        M4 = p.XY_B * c + p.XZ_B * s - p.MX_B * M1 * self._inv_m
-        M5 = p.XY_B * s - p.XZ_B * c + p.MX_B * M2 * self._inv_m
-        M8 = p.YZ_B * c2 + (p.ZZ_B - p.YY_B) * s2 / 2.0
-        M7 = 2.0 * M1 * M2 * self._inv_m - 2.0 * M8
-        return M1, M2, M3, M4, M5, M7, M8, s2, c2
+        # load (or compile) the kernels now, not in the first real-time step
+        self.qdd_jacobians(self.kappa, np.zeros(3), np.zeros(2))
 
     def mass_matrix(self, q_imu: float) -> Vec:
         """A(q_imu), (3,3), kg / kg·m / kg·m² per row and column of (ẋ, ψ̇, φ̇)."""
-        s, c = math.sin(q_imu), math.cos(q_imu)
-        M1, M2, M3, M4, *_ = self._terms(s, c)
-        a22 = self._a22c + M2 * M2 * self._inv_m + M3
-        return np.array([[self._a11, self._a12, -M1],
-                         [self._a12, a22, M4],
-                         [-M1, M4, self._a33]])
+        mc = self.consts
+        M1, M2, M3, M4, *_ = terms(mc, math.sin(q_imu), math.cos(q_imu))
+        a22 = mc[A22C] + M2 * M2 * mc[INV_M] + M3
+        return np.array([[mc[A11], mc[A12], -M1],
+                         [mc[A12], a22, M4],
+                         [-M1, M4, mc[A33]]])
 
     def coriolis_matrix(self, q_imu: float, qd: Vec) -> Vec:
         """The seed's C(q_imu, qd) factorization (3,3) (seed eq. 27 as its code A.1 builds
         it: squares on the diagonal, cross terms split half and half). Not unique; C @ qd is."""
         xd, psid, phid = float(qd[0]), float(qd[1]), float(qd[2])
-        _, M2, _, _, M5, M7, _, _, _ = self._terms(math.sin(q_imu), math.cos(q_imu))
+        _, M2, _, _, M5, M7, _, _, _ = terms(self.consts, math.sin(q_imu), math.cos(q_imu))
         return np.array([
             [0.0, M2 * psid, M2 * phid],
             [-0.5 * M2 * psid, -0.5 * M2 * xd + 0.5 * M7 * phid, M5 * phid + 0.5 * M7 * psid],
@@ -93,14 +87,11 @@ class WipModel:
 
     def velocity_terms(self, q_imu: float, qd: Vec) -> Vec:
         """C(q_imu, qd) @ qd, (3,): N, N·m, N·m (left-hand side)."""
-        return np.array(self._h(math.sin(q_imu), math.cos(q_imu), qd[0], qd[1], qd[2]))
-
-    def _h(self, s: float, c: float, xd: float, psid: float,
-           phid: float) -> tuple[float, float, float]:
-        _, M2, _, _, M5, M7, _, _, _ = self._terms(s, c)
-        return (M2 * (psid * psid + phid * phid),
-                M5 * phid * phid - M2 * xd * psid + M7 * psid * phid,
-                -0.5 * M7 * psid * psid)
+        xd, psid, phid = float(qd[0]), float(qd[1]), float(qd[2])
+        _, M2, _, _, M5, M7, _, _, _ = terms(self.consts, math.sin(q_imu), math.cos(q_imu))
+        return np.array([M2 * (psid * psid + phid * phid),
+                         M5 * phid * phid - M2 * xd * psid + M7 * psid * phid,
+                         -0.5 * M7 * psid * psid])
 
     def gravity_forces(self, q_imu: float) -> Vec:
         """Generalized gravity (3,), right-hand side: (0, 0, g·(MZ_B cos q - MY_B sin q)) N·m."""
@@ -134,44 +125,13 @@ class WipModel:
         """qdd = (ẍ, ψ̈, φ̈) [m/s², rad/s², rad/s²] solving A qdd = B tau + G - C qd (+ Q_ext).
 
         ``tau`` = (tau_L, tau_R) N·m; ``q_ext`` a generalized external force (3,)."""
-        s, c = math.sin(q_imu), math.cos(q_imu)
-        out = self._solve_acc(s, c, float(qd[0]), float(qd[1]), float(qd[2]),
-                              float(tau[0]), float(tau[1]), q_ext)
-        return np.array(out[0])
-
-    def _solve_acc(self, s: float, c: float, xd: float, psid: float, phid: float,
-                   tl: float, tr: float, q_ext: Vec | None):
-        p = self.params
-        M1, M2, M3, M4, M5, M7, M8, s2, c2 = self._terms(s, c)
-        a11, a12, a13 = self._a11, self._a12, -M1
-        a22, a23, a33 = self._a22c + M2 * M2 * self._inv_m + M3, M4, self._a33
-        br, bl = self._b_rows
-        h1 = M2 * (psid * psid + phid * phid)
-        h2 = M5 * phid * phid - M2 * xd * psid + M7 * psid * phid
-        h3 = -0.5 * M7 * psid * psid
-        g3 = p.g * M2
-        r1 = br * (tl + tr) - h1
-        r2 = bl * (tr - tl) - h2
-        r3 = (tl + tr) + g3 - h3
+        e1 = e2 = e3 = 0.0
         if q_ext is not None:
-            r1 += float(q_ext[0])
-            r2 += float(q_ext[1])
-            r3 += float(q_ext[2])
-        # symmetric 3x3 inverse by cofactors
-        c11 = a22 * a33 - a23 * a23
-        c12 = a13 * a23 - a12 * a33
-        c13 = a12 * a23 - a13 * a22
-        c22 = a11 * a33 - a13 * a13
-        c23 = a12 * a13 - a11 * a23
-        c33 = a11 * a22 - a12 * a12
-        inv_det = 1.0 / (a11 * c11 + a12 * c12 + a13 * c13)
-        i11, i12, i13 = c11 * inv_det, c12 * inv_det, c13 * inv_det
-        i22, i23, i33 = c22 * inv_det, c23 * inv_det, c33 * inv_det
-        acc = (i11 * r1 + i12 * r2 + i13 * r3,
-               i12 * r1 + i22 * r2 + i23 * r3,
-               i13 * r1 + i23 * r2 + i33 * r3)
-        inv = (i11, i12, i13, i22, i23, i33)
-        return acc, inv, (M1, M2, M5, M7, M8, s2, c2)
+            e1, e2, e3 = float(q_ext[0]), float(q_ext[1]), float(q_ext[2])
+        acc, _, _ = solve_acc(self.consts, math.sin(q_imu), math.cos(q_imu), float(qd[0]),
+                              float(qd[1]), float(qd[2]), float(tau[0]), float(tau[1]),
+                              e1, e2, e3)
+        return np.array(acc)
 
     def solve_mass(self, q_imu: float, b: Vec) -> Vec:
         """A(q_imu)⁻¹ b for a generalized force b (3,), by cofactors (A is SPD 3x3)."""
@@ -187,42 +147,14 @@ class WipModel:
         """(qdd, ∂qdd/∂q_imu (3,), ∂qdd/∂qd (3,3), ∂qdd/∂tau (3,2)), analytic.
 
         ∂qdd/∂z = A⁻¹ (∂(B tau + G - h)/∂z - (∂A/∂z) qdd). ``q_ext`` is held constant."""
-        p = self.params
-        s, c = math.sin(q_imu), math.cos(q_imu)
-        xd, psid, phid = float(qd[0]), float(qd[1]), float(qd[2])
-        acc, inv, (M1, M2, M5, M7, M8, s2, c2) = self._solve_acc(
-            s, c, xd, psid, phid, float(tau[0]), float(tau[1]), q_ext)
-        i11, i12, i13, i22, i23, i33 = inv
-        xdd, psidd, phidd = acc
-        im = self._inv_m
-        # derivatives with respect to q_imu: dM1 = M2, dM2 = -M1
-        M4 = p.XY_B * c + p.XZ_B * s - p.MX_B * M1 * im
-        dM8 = -2.0 * p.YZ_B * s2 + (p.ZZ_B - p.YY_B) * c2
-        dM7 = 2.0 * (M2 * M2 - M1 * M1) * im - 2.0 * dM8
-        dM5 = M4
-        dA13 = -M2
-        dA22 = 2.0 * (M8 - M1 * M2 * im)
-        dA23 = -M5
-        dh1 = -M1 * (psid * psid + phid * phid)
-        dh2 = dM5 * phid * phid + M1 * xd * psid + dM7 * psid * phid
-        dh3 = -0.5 * dM7 * psid * psid
-        dg3 = -p.g * M1
-        # (∂A/∂q) qdd
-        dAq1 = dA13 * phidd
-        dAq2 = dA22 * psidd + dA23 * phidd
-        dAq3 = dA13 * xdd + dA23 * psidd
-        v1, v2, v3 = -dh1 - dAq1, -dh2 - dAq2, dg3 - dh3 - dAq3
-        dq = np.array([i11 * v1 + i12 * v2 + i13 * v3,
-                       i12 * v1 + i22 * v2 + i23 * v3,
-                       i13 * v1 + i23 * v2 + i33 * v3])
-        # ∂h/∂qd rows
-        H = ((0.0, 2.0 * M2 * psid, 2.0 * M2 * phid),
-             (-M2 * psid, -M2 * xd + M7 * phid, 2.0 * M5 * phid + M7 * psid),
-             (0.0, -M7 * psid, 0.0))
-        Ainv = np.array([[i11, i12, i13], [i12, i22, i23], [i13, i23, i33]])
-        dqd = -(Ainv @ np.array(H))
-        dtau = Ainv @ self._b
-        return np.array(acc), dq, dqd, dtau
+        e1 = e2 = e3 = 0.0
+        if q_ext is not None:
+            e1, e2, e3 = float(q_ext[0]), float(q_ext[1]), float(q_ext[2])
+        qdd, dq, dqd, dtau = np.empty(3), np.empty(3), np.empty((3, 3)), np.empty((3, 2))
+        qdd_jacobians_into(self.consts, math.sin(q_imu), math.cos(q_imu), float(qd[0]),
+                           float(qd[1]), float(qd[2]), float(tau[0]), float(tau[1]),
+                           e1, e2, e3, qdd, dq, dqd, dtau, np.empty((3, 3)))
+        return qdd, dq, dqd, dtau
 
     # --- reduced state s = (x, ψ, φ, ẋ, ψ̇, φ̇) used by the estimator ---
     def dynamics(self, state: Vec, tau: Vec, q_ext: Vec | None = None) -> Vec:

@@ -29,6 +29,7 @@ class EkfStateSource:
         self._t_cmd: float | None = None
         self.log_P: list[Vec] = []
         self.log_x: list[Vec] = []
+        self.log_nis: list[tuple[float, float, float]] = []  # encoders, gyro, accel
         self.keep_log = False
 
     def __call__(self, t: float, enc: EncoderReading, imu: ImuReading, currents: Vec) -> Vec:
@@ -46,10 +47,13 @@ class EkfStateSource:
         if self._t_cmd is not None:
             ekf.set_torque(self._t_cmd, np.asarray(currents) * self.torque_per_amp)
         # one 1 kHz cycle: the encoders and the DMU sample of this step in one update
-        ekf.update(t, encoders=(enc.angle[0] - self._enc0[0], enc.angle[1] - self._enc0[1]),
-                   gyro=imu.gyro, accel=imu.accel)
+        r = ekf.update(t, encoders=(enc.angle[0] - self._enc0[0],
+                                    enc.angle[1] - self._enc0[1]),
+                       gyro=imu.gyro, accel=imu.accel)
         self._t_cmd = t
         self._log()
+        if self.keep_log and r is not None:
+            self.log_nis.append((r["encoders"].nis, r["gyro"].nis, r["accel"].nis))
         return ekf.state
 
     def _log(self) -> None:

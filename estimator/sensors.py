@@ -89,6 +89,7 @@ class ImuModel:
             self.gyro_bias = np.zeros(3)
             self.accel_bias = np.zeros(3)
         self._dt = 1.0 / p.rate_hz
+        self.ideal(0.0, np.zeros(3), np.zeros(3))  # load the compiled kinematics now
 
     def ideal(self, q_imu: float, qd: Vec, qdd: Vec) -> tuple[Vec, Vec]:
         """Noise-free (gyro rad/s, accel m/s²) in sensor axes."""

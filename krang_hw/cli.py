@@ -52,8 +52,6 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         return 1
     vk = VirtualKrang(bus, time_scale=args.time_scale, imu_rate_hz=args.imu_rate,
                       dmu_streaming=args.dmu_streaming, seed=args.seed, owns_bus=True)
-    print(f"virtual Krang on {args.interface}:{args.channel} (drives 0x20/0x21, DMU), "
-          f"time scale {args.time_scale}; Ctrl-C stops", file=sys.stderr)
     import signal
 
     def _stop(signum: int, frame: object) -> None:
@@ -61,6 +59,9 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, _stop)  # a service manager's stop is as good as Ctrl-C
     vk.start()
+    # the ready line: printed once the devices answer (tests wait for it)
+    print(f"virtual Krang on {args.interface}:{args.channel} (drives 0x20/0x21, DMU), "
+          f"time scale {args.time_scale}; Ctrl-C stops", file=sys.stderr, flush=True)
     try:
         t_end = None if args.duration is None else time.monotonic() + args.duration
         while t_end is None or time.monotonic() < t_end:

@@ -91,6 +91,7 @@ def test_start_read_and_command(vcan_channel: str, krang: VirtualKrang) -> None:
         pos = drv.wheel(Side.LEFT).position
         assert pos is not None and pos > 0  # the wheels turned forward relative to the body
     c = drv.counters()
+    print("COUNTERS", c)
     assert c["frames"]["malformed"] == 0 and c["io"]["tx_errors"] == 0
 
 
@@ -187,7 +188,9 @@ def test_driver_against_krang_sim_process(vcan_channel: str) -> None:
                             vcan_channel, "--imu-rate", "100", "--duration", "30"],
                            stderr=subprocess.PIPE, text=True)
     try:
-        time.sleep(1.5)  # let it import and bind
+        # its ready line comes once it has imported, bound the bus and loaded its kernels
+        ready = sim.stderr.readline() if sim.stderr else ""
+        assert "virtual Krang on socketcan:" in ready, ready
         with KrangDriver(bus(vcan_channel), hil_config(), owns_bus=True) as drv:
             drv.start(timeout_s=20.0)
             for _ in range(30):
@@ -199,4 +202,4 @@ def test_driver_against_krang_sim_process(vcan_channel: str) -> None:
     finally:
         sim.terminate()
         _, err = sim.communicate(timeout=10)
-    assert "virtual Krang on socketcan:" in err
+    assert sim.returncode == 0 and "stopped at t =" in err, err  # SIGTERM: a clean stop

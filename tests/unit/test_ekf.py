@@ -44,14 +44,13 @@ def central_difference(fn, x0: np.ndarray) -> np.ndarray:
 @pytest.mark.parametrize("sensor", ["encoders", "encoder_rates", "gyro", "accel"])
 def test_measurement_jacobians_match_finite_differences(sensor: str) -> None:
     ekf = moving_ekf()
-    model = ekf._models[sensor]
     x0 = ekf.x.copy()
-    H = model()[1].copy()
+    H = ekf.measurement_model(sensor)[1]
 
     def h(x: np.ndarray) -> np.ndarray:
         ekf.x = x.copy()
         ekf._linearize()
-        return model()[0].copy()
+        return ekf.measurement_model(sensor)[0]
 
     np.testing.assert_allclose(H, central_difference(h, x0), rtol=1e-4, atol=1e-6)
 
@@ -118,8 +117,12 @@ def test_late_and_out_of_order_samples() -> None:
     n = ekf.counts["predicts"]
     ekf.update(0.040, encoders=(0.0, 0.0))
     assert ekf.counts["predicts"] - n == 15
-    with pytest.raises(ValueError, match="unknown measurement 'sonar'"):
+    with pytest.raises(TypeError, match="sonar"):
         ekf.update(0.041, sonar=(1.0,))
+    with pytest.raises(ValueError, match="'gyro' needs 3 values"):
+        ekf.update(0.041, gyro=(1.0, 2.0))
+    with pytest.raises(ValueError, match="unknown measurement 'sonar'"):
+        ekf.measurement_model("sonar")
 
 
 def test_health_flags() -> None:

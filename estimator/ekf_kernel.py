@@ -1,0 +1,464 @@
+"""The EKF's numerical cycle as compiled kernels (numba): linearization of the Kane
+dynamics, the prediction step, the four measurement models and the gated Joseph update.
+
+``estimator.ekf.KrangEkf`` owns the state and the bookkeeping (time, late samples, counts,
+health) and calls these with its arrays; the math of each kernel is documented in that
+module's docstring. All arrays are float64 and C-contiguous; kernels write into the arrays
+given and allocate only small temporaries. No fast-math: results are IEEE-exact, so the
+same inputs give bit-identical outputs online and in replay.
+
+Why compiled: one 1 kHz cycle is ~150 operations on 3..16-element arrays; as numpy calls
+they cost 1-4 µs each (532 µs a cycle), compiled the whole cycle is a few µs of arithmetic.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from estimator.imu_kinematics import specific_force_into
+from estimator.kane_kernel import BL, BR, GRAV, KAPPA, qdd_jacobians_into
+
+__all__ = ["LIN_SIZE", "N_SENSOR_ROWS", "OUT_SIZE", "SENSORS", "SENSOR_DIMS",
+           "SENSOR_OFFSETS", "STATS_SIZE", "TC_SIZE", "linearize", "measure", "predict",
+           "sensor_model"]
+
+Vec = NDArray[np.float64]
+N = 16  # state dimension (estimator.ekf.N_STATE)
+
+SENSORS = ("encoders", "encoder_rates", "gyro", "accel")
+SENSOR_DIMS = (2, 2, 3, 3)
+SENSOR_OFFSETS = (0, 2, 4, 7)
+N_SENSOR_ROWS = 10
+
+
+# indices into the kernels' constants vector ``tc`` (built by KrangEkf._kernel_constants)
+TORQUE_ABS, TORQUE_REL, FRICTION, TORQUE_CORR, PUSH_TIME = 0, 1, 2, 3, 4
+PUSH_POINT = 5  # 3 entries, m, x1y1z1
+R_IMU = 8  # 3 entries, m, x1y1z1
+S_IMU = 11  # 9 entries, row-major: rows are the sensor axes in x1y1z1
+VAR_ENC, VAR_RATE, VAR_GYRO, VAR_ACC = 20, 21, 22, 23
+Q_RATE = 24  # 16 entries: process noise per second of each state (diagonal)
+GATES = 40  # 11 entries: χ² gate by measurement dimension 0..10
+TC_SIZE = 51
+
+# the linearization buffer ``lin`` (LIN_SIZE,): J = ∂qdd/∂state (3,16), qdd (3,),
+# dtau = ∂qdd/∂τ (3,2), A⁻¹ (3,3), and the point (x, τ) it was taken at
+LIN_J, LIN_QDD, LIN_DTAU, LIN_AINV, LIN_X, LIN_TAU, LIN_SIZE = 0, 48, 51, 57, 66, 82, 84
+
+# one update's outputs ``out`` (OUT_SIZE,): innovations y at SENSOR_OFFSETS, the innovation
+# covariance (10,10) whose diagonal blocks are each sensor's S, then per sensor slot its
+# NIS, accepted flag (1/0) and present flag (1/0)
+OUT_Y, OUT_S, OUT_NIS, OUT_ACCEPTED, OUT_PRESENT, OUT_SIZE = 0, 10, 110, 114, 118, 122
+
+# per-sensor statistics ``stats`` (STATS_SIZE,) int64: (updates, gated) per slot, then a ring
+# of the last RING gating outcomes per slot with its position, fill and sum
+RING = 200
+ST_COUNTS, ST_POS, ST_FILL, ST_SUM, ST_RING = 0, 8, 12, 16, 20
+STATS_SIZE = ST_RING + 4 * RING
+
+
+@njit(cache=True)
+def _wheel_rates(mc: Vec, x: Vec) -> tuple[float, float]:
+    """Wheel rates relative to the body (θ̇_L + φ̇, θ̇_R + φ̇), rad/s."""
+    a = mc[BR] * x[3] + x[5]
+    b = mc[BL] * x[4]
+    return a - b, a + b
+
+
+@njit(cache=True)
+def linearize(mc: Vec, tc: Vec, x: Vec, tau: Vec, lin: Vec) -> None:
+    """qdd and J = ∂qdd/∂state (3,16) at the state x with the commanded torques tau, into
+    ``lin`` (layout above), with the point they were taken at.
+
+    Wheel torques τ_i = η τ_cmd,i - b (θ̇_i + φ̇) and a push F along x0 at the push point."""
+    J = lin[LIN_J:LIN_QDD].reshape((3, N))
+    qdd = lin[LIN_QDD:LIN_DTAU]
+    dtau = lin[LIN_DTAU:LIN_AINV].reshape((3, 2))
+    ainv = lin[LIN_AINV:LIN_X].reshape((3, 3))
+    q = mc[KAPPA] - x[2]
+    s, c = math.sin(q), math.cos(q)
+    eta, fric, push = x[12], x[13], x[14]
+    rel_l, rel_r = _wheel_rates(mc, x)
+    tl = eta * tau[0] - fric * rel_l
+    tr = eta * tau[1] - fric * rel_r
+    px, py, pz = tc[PUSH_POINT], tc[PUSH_POINT + 1], tc[PUSH_POINT + 2]
+    # generalized force of a unit force along x0 at the push point (seed §5.3)
+    e1, e2, e3 = 1.0, px, -(c * py + s * pz)
+    dq = np.empty(3)
+    dqd = np.empty((3, 3))
+    qdd_jacobians_into(mc, s, c, x[3], x[4], x[5], tl, tr, push * e1, push * e2, push * e3,
+                       qdd, dq, dqd, dtau, ainv)
+    de3 = s * py - c * pz  # the push's generalized force turns with the body: ∂e3/∂q
+    for i in range(N):
+        J[0, i] = J[1, i] = J[2, i] = 0.0
+    for i in range(3):
+        d0, d1 = dtau[i, 0], dtau[i, 1]
+        a1, a2, a3 = ainv[i, 0], ainv[i, 1], ainv[i, 2]
+        J[i, 2] = -(dq[i] + push * a3 * de3)  # ∂/∂φ = -∂/∂q_imu
+        # friction makes the torque depend on the speeds too: ∂rel/∂(ẋ, ψ̇, φ̇)
+        J[i, 3] = dqd[i, 0] - fric * (d0 + d1) * mc[BR]
+        J[i, 4] = dqd[i, 1] - fric * (d1 - d0) * mc[BL]
+        J[i, 5] = dqd[i, 2] - fric * (d0 + d1)
+        J[i, 12] = d0 * tau[0] + d1 * tau[1]
+        J[i, 13] = -(d0 * rel_l + d1 * rel_r)
+        J[i, 14] = a1 * e1 + a2 * e2 + a3 * e3
+    for i in range(N):
+        lin[LIN_X + i] = x[i]
+    lin[LIN_TAU], lin[LIN_TAU + 1] = tau[0], tau[1]
+
+
+@njit(cache=True)
+def _qdd_now(mc: Vec, tc: Vec, x: Vec, tau: Vec, lin: Vec, out: Vec) -> None:
+    """qdd at the current state: the last linearization to first order, or a new one when
+    the torque changed since."""
+    if lin[LIN_TAU] != tau[0] or lin[LIN_TAU + 1] != tau[1]:
+        linearize(mc, tc, x, tau, lin)
+        for i in range(3):
+            out[i] = lin[LIN_QDD + i]
+        return
+    for i in range(3):
+        acc = lin[LIN_QDD + i]
+        for k in range(N):
+            acc += lin[LIN_J + N * i + k] * (x[k] - lin[LIN_X + k])
+        out[i] = acc
+
+
+@njit(cache=True)
+def _torque_var(mc: Vec, tc: Vec, x: Vec, tau: Vec) -> tuple[float, float]:
+    """Variances (N·m²) of the white wheel-torque error left after η and b, per wheel."""
+    rel_l, rel_r = _wheel_rates(mc, x)
+    sl = tc[TORQUE_ABS] + tc[TORQUE_REL] * abs(tau[0]) + tc[FRICTION] * abs(rel_l)
+    sr = tc[TORQUE_ABS] + tc[TORQUE_REL] * abs(tau[1]) + tc[FRICTION] * abs(rel_r)
+    return sl * sl, sr * sr
+
+
+@njit(cache=True)
+def predict(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, dt: float, n: int, F: Vec, Q: Vec,
+            lin: Vec) -> None:
+    """``n`` prediction steps of ``dt`` s each: mean by semi-implicit Euler (rates first,
+    then angles), F_d = I + F dt, P = F_d P F_dᵀ + Q, then a new linearization.
+
+    F (16,16) must be the identity outside the entries written here; Q (16,16) receives the
+    last step's process noise: q_rate dt on the diagonal plus the torque error
+    Gt diag(var) Gtᵀ dt τ_c on the rates."""
+    J = lin[LIN_J:LIN_QDD].reshape((3, N))
+    dtau = lin[LIN_DTAU:LIN_AINV].reshape((3, 2))
+    acc = np.empty(3)
+    A = np.empty((N, N))
+    decay = 1.0 - dt / tc[PUSH_TIME]
+    for _ in range(n):
+        _qdd_now(mc, tc, x, tau, lin, acc)
+        F[0, 3] = F[1, 4] = F[2, 5] = dt
+        for i in range(3):
+            for k in range(2, 6):
+                F[3 + i, k] = J[i, k] * dt
+            F[3 + i, 3 + i] += 1.0
+            for k in range(12, 15):
+                F[3 + i, k] = J[i, k] * dt
+        F[14, 14] = decay
+        x[3] += acc[0] * dt
+        x[4] += acc[1] * dt
+        x[5] += acc[2] * dt
+        x[14] *= decay
+        x[0] += x[3] * dt
+        x[1] += x[4] * dt
+        x[2] += x[5] * dt
+        for i in range(N):
+            for j in range(N):
+                Q[i, j] = 0.0
+            Q[i, i] = tc[Q_RATE + i] * dt
+        vl, vr = _torque_var(mc, tc, x, tau)
+        scale = dt * tc[TORQUE_CORR]
+        for i in range(3):
+            for j in range(3):
+                Q[3 + i, 3 + j] += (dtau[i, 0] * vl * dtau[j, 0]
+                                    + dtau[i, 1] * vr * dtau[j, 1]) * scale
+        # A = F P, skipping F's zeros (F is the identity plus 3 + 3x7 + 1 entries)
+        for i in range(N):
+            for j in range(N):
+                A[i, j] = 0.0
+            for k in range(N):
+                f = F[i, k]
+                if f != 0.0:
+                    for j in range(N):
+                        A[i, j] += f * P[k, j]
+        # P = A Fᵀ + Q, symmetrized
+        for i in range(N):
+            for j in range(N):
+                P[i, j] = Q[i, j]
+        for j in range(N):
+            for k in range(N):
+                f = F[j, k]
+                if f != 0.0:
+                    for i in range(N):
+                        P[i, j] += A[i, k] * f
+        for i in range(N):
+            for j in range(i + 1, N):
+                m = 0.5 * (P[i, j] + P[j, i])
+                P[i, j] = m
+                P[j, i] = m
+        linearize(mc, tc, x, tau, lin)
+
+
+@njit(cache=True)
+def sensor_model(mc: Vec, tc: Vec, slot: int, x: Vec, tau: Vec, lin: Vec, h: Vec, H: Vec,
+                 R: Vec) -> int:
+    """Prediction h, Jacobian H (rows, 16) and noise R of sensor ``slot`` (index into
+    SENSORS) at the state x; returns its dimension. Rows of h, H and R beyond it are left."""
+    m = SENSOR_DIMS[slot]
+    for i in range(m):
+        for k in range(N):
+            H[i, k] = 0.0
+        for k in range(m):
+            R[i, k] = 0.0
+    if slot == 0 or slot == 1:  # wheel angles θ + φ + c, or rates θ̇ + φ̇, relative to the body
+        base = 0 if slot == 0 else 3
+        for i in range(2):
+            sign = -1.0 if i == 0 else 1.0
+            H[i, base] = mc[BR]
+            H[i, base + 1] = sign * mc[BL]
+            H[i, base + 2] = 1.0
+            if slot == 0:
+                H[i, 15] = 1.0
+            h[i] = H[i, base] * x[base] + H[i, base + 1] * x[base + 1] + x[base + 2]
+            if slot == 0:
+                h[i] += x[15]
+            R[i, i] = tc[VAR_ENC] if slot == 0 else tc[VAR_RATE]
+        return m
+    q = mc[KAPPA] - x[2]
+    sq, cq = math.sin(q), math.cos(q)
+    S = tc[S_IMU:S_IMU + 9]
+    if slot == 2:  # gyro: S ω_B + bias, ω_B = (φ̇, ψ̇ c, ψ̇ s) in x1y1z1
+        psid, phid = x[4], x[5]
+        for i in range(3):
+            s0, s1, s2 = S[3 * i], S[3 * i + 1], S[3 * i + 2]
+            h[i] = s0 * phid + s1 * psid * cq + s2 * psid * sq + x[6 + i]
+            H[i, 2] = s1 * (psid * sq) - s2 * (psid * cq)
+            H[i, 4] = s1 * cq + s2 * sq
+            H[i, 5] = s0
+            H[i, 6 + i] = 1.0
+            R[i, i] = tc[VAR_GYRO]
+        return m
+    # accelerometer: S f(q, qd, qdd) + bias with qdd from the Kane dynamics
+    acc = np.empty(3)
+    _qdd_now(mc, tc, x, tau, lin, acc)  # may relinearize: J and dtau after it
+    J = lin[LIN_J:LIN_QDD].reshape((3, N))
+    dtau = lin[LIN_DTAU:LIN_AINV].reshape((3, 2))
+    f = np.empty(3)
+    d_q = np.empty(3)
+    d_qd = np.empty((3, 3))
+    d_qdd = np.empty((3, 3))
+    ri = R_IMU
+    specific_force_into(sq, cq, x[3], x[4], x[5], acc[0], acc[1], acc[2], tc[ri],
+                        tc[ri + 1], tc[ri + 2], mc[GRAV], f, d_q, d_qd, d_qdd)
+    SD = np.empty((3, 3))  # S ∂f/∂qdd
+    jt = np.empty((3, 2))  # the white torque error as the accelerometer sees it
+    for i in range(3):
+        s0, s1, s2 = S[3 * i], S[3 * i + 1], S[3 * i + 2]
+        h[i] = s0 * f[0] + s1 * f[1] + s2 * f[2] + x[9 + i]
+        for k in range(3):
+            SD[i, k] = s0 * d_qdd[0, k] + s1 * d_qdd[1, k] + s2 * d_qdd[2, k]
+        for k in range(N):
+            H[i, k] = SD[i, 0] * J[0, k] + SD[i, 1] * J[1, k] + SD[i, 2] * J[2, k]
+        H[i, 2] -= s0 * d_q[0] + s1 * d_q[1] + s2 * d_q[2]
+        for k in range(3):
+            H[i, 3 + k] += s0 * d_qd[0, k] + s1 * d_qd[1, k] + s2 * d_qd[2, k]
+        H[i, 9 + i] = 1.0
+        for k in range(2):
+            jt[i, k] = SD[i, 0] * dtau[0, k] + SD[i, 1] * dtau[1, k] + SD[i, 2] * dtau[2, k]
+    vl, vr = _torque_var(mc, tc, x, tau)
+    for i in range(3):
+        for k in range(3):
+            R[i, k] = jt[i, 0] * vl * jt[k, 0] + jt[i, 1] * vr * jt[k, 1]
+        R[i, i] += tc[VAR_ACC]
+    return m
+
+
+@njit(cache=True)
+def _cholesky(A: Vec, n: int) -> bool:
+    """In-place lower Cholesky factor of the leading n x n block; False if not SPD."""
+    for j in range(n):
+        d = A[j, j]
+        for k in range(j):
+            d -= A[j, k] * A[j, k]
+        if not d > 0.0:  # also catches NaN
+            return False
+        d = math.sqrt(d)
+        A[j, j] = d
+        for i in range(j + 1, n):
+            v = A[i, j]
+            for k in range(j):
+                v -= A[i, k] * A[j, k]
+            A[i, j] = v / d
+    return True
+
+
+@njit(cache=True)
+def _chol_solve(L: Vec, n: int, b: Vec) -> None:
+    """b := (L Lᵀ)⁻¹ b in place, for the leading n entries."""
+    for i in range(n):
+        v = b[i]
+        for k in range(i):
+            v -= L[i, k] * b[k]
+        b[i] = v / L[i, i]
+    for i in range(n - 1, -1, -1):
+        v = b[i]
+        for k in range(i + 1, n):
+            v -= L[k, i] * b[k]
+        b[i] = v / L[i, i]
+
+
+@njit(cache=True)
+def measure(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, enc: Vec, rate: Vec,
+            gyro: Vec, accel: Vec, t: float, out: Vec, K: Vec, stats: Vec,
+            last_t: Vec) -> int:
+    """One batched update with the sensors whose arrays are not empty: ``enc`` (2,) rad,
+    ``rate`` (2,) rad/s, ``gyro`` (3,) rad/s, ``accel`` (3,) m/s², all taken at ``t`` s.
+    Each is gated on its own NIS against the gate for its dimension; the accepted ones
+    update x and P together (Joseph form, P symmetrized).
+
+    Writes ``out`` (layout above), the gain into K[:, :m], the per-sensor counts and gating
+    ring into ``stats`` and ``t`` into last_t[slot]. Returns m, the number of rows applied.
+    A non-positive-definite S is gated (NIS = inf)."""
+    z = np.empty(N_SENSOR_ROWS)
+    present = np.zeros(4, dtype=np.bool_)
+    for slot in range(4):
+        out[OUT_NIS + slot] = math.nan
+        out[OUT_ACCEPTED + slot] = 0.0
+        out[OUT_PRESENT + slot] = 0.0
+    for slot, v in enumerate((enc, rate, gyro, accel)):
+        if v.size == 0:
+            continue
+        present[slot] = True
+        for i in range(SENSOR_DIMS[slot]):
+            z[SENSOR_OFFSETS[slot] + i] = v[i]
+    y_out = out[OUT_Y:OUT_S]
+    S_out = out[OUT_S:OUT_NIS].reshape((N_SENSOR_ROWS, N_SENSOR_ROWS))
+    accepted = np.zeros(4, dtype=np.bool_)
+    Hs = np.empty((N_SENSOR_ROWS, N))
+    Rs = np.zeros((N_SENSOR_ROWS, N_SENSOR_ROWS))
+    h = np.empty(3)
+    Hb = np.empty((3, N))
+    Rb = np.empty((3, 3))
+    PHt = np.empty((N, N_SENSOR_ROWS))
+    for slot in range(4):
+        if not present[slot]:
+            continue
+        off = SENSOR_OFFSETS[slot]
+        m = sensor_model(mc, tc, slot, x, tau, lin, h, Hb, Rb)
+        for i in range(m):
+            y_out[off + i] = z[off + i] - h[i]
+            for k in range(N):
+                Hs[off + i, k] = Hb[i, k]
+            for k in range(m):
+                Rs[off + i, off + k] = Rb[i, k]
+        # P Hᵀ for these rows, and the sensor's own block of S
+        for r in range(off, off + m):
+            for i in range(N):
+                v = 0.0
+                for k in range(N):
+                    v += P[i, k] * Hs[r, k]
+                PHt[i, r] = v
+        Sb = np.empty((3, 3))
+        for a in range(m):
+            for b in range(m):
+                v = Rs[off + a, off + b]
+                for k in range(N):
+                    v += Hs[off + a, k] * PHt[k, off + b]
+                Sb[a, b] = v
+                S_out[off + a, off + b] = v
+        yb = np.empty(3)
+        for a in range(m):
+            yb[a] = y_out[off + a]
+        nis = math.inf
+        if _cholesky(Sb, m):
+            _chol_solve(Sb, m, yb)
+            nis = 0.0
+            for a in range(m):
+                nis += y_out[off + a] * yb[a]
+            if not math.isfinite(nis):
+                nis = math.inf
+        ok = nis <= tc[GATES + m]
+        accepted[slot] = ok
+        out[OUT_NIS + slot] = nis
+        out[OUT_ACCEPTED + slot] = 1.0 if ok else 0.0
+        out[OUT_PRESENT + slot] = 1.0
+        last_t[slot] = t
+        stats[ST_COUNTS + 2 * slot + (0 if ok else 1)] += 1
+        # ring of the last RING outcomes (1 = gated), with a running sum
+        pos = stats[ST_POS + slot]
+        cell = ST_RING + RING * slot + pos
+        stats[ST_SUM + slot] += (0 if ok else 1) - stats[cell]
+        stats[cell] = 0 if ok else 1
+        stats[ST_POS + slot] = (pos + 1) % RING
+        if stats[ST_FILL + slot] < RING:
+            stats[ST_FILL + slot] += 1
+    # the accepted rows, stacked
+    rows = np.empty(N_SENSOR_ROWS, dtype=np.int64)
+    m = 0
+    for slot in range(4):
+        if accepted[slot]:
+            for i in range(SENSOR_DIMS[slot]):
+                rows[m] = SENSOR_OFFSETS[slot] + i
+                m += 1
+    if m == 0:
+        return 0
+    S = np.empty((m, m))
+    HPHt = np.empty((m, m))
+    for a in range(m):
+        for b in range(m):
+            v = 0.0
+            for k in range(N):
+                v += Hs[rows[a], k] * PHt[k, rows[b]]
+            HPHt[a, b] = v
+            S[a, b] = v + Rs[rows[a], rows[b]]
+    if not _cholesky(S, m):  # the blocks were SPD, the whole is not: apply nothing
+        for slot in range(4):
+            if accepted[slot]:  # and count them as gated
+                out[OUT_ACCEPTED + slot] = 0.0
+                stats[ST_COUNTS + 2 * slot] -= 1
+                stats[ST_COUNTS + 2 * slot + 1] += 1
+                cell = ST_RING + RING * slot + (stats[ST_POS + slot] - 1) % RING
+                stats[cell] = 1
+                stats[ST_SUM + slot] += 1
+        return 0
+    # K = P Hᵀ S⁻¹, row by row: S K[i]ᵀ = (P Hᵀ)[i]ᵀ
+    col = np.empty(m)
+    for i in range(N):
+        for a in range(m):
+            col[a] = PHt[i, rows[a]]
+        _chol_solve(S, m, col)
+        for a in range(m):
+            K[i, a] = col[a]
+    for i in range(N):
+        v = 0.0
+        for a in range(m):
+            v += K[i, a] * y_out[rows[a]]
+        x[i] += v
+    # Joseph form (I - KH) P (I - KH)ᵀ + K R Kᵀ, expanded so that every product has the
+    # measurement dimension inside: P - K PHtᵀ - (PHt - K HPHt) Kᵀ + K R Kᵀ
+    X = np.empty((N, m))  # PHt - K HPHt
+    KR = np.empty((N, m))
+    for i in range(N):
+        for b in range(m):
+            v = PHt[i, rows[b]]
+            w = 0.0
+            for a in range(m):
+                v -= K[i, a] * HPHt[a, b]
+                w += K[i, a] * Rs[rows[a], rows[b]]
+            X[i, b] = v
+            KR[i, b] = w
+    for i in range(N):
+        for j in range(i, N):
+            v = P[i, j]
+            for a in range(m):
+                v += -K[i, a] * PHt[j, rows[a]] - X[i, a] * K[j, a] + KR[i, a] * K[j, a]
+            w = P[j, i]
+            for a in range(m):
+                w += -K[j, a] * PHt[i, rows[a]] - X[j, a] * K[i, a] + KR[j, a] * K[i, a]
+            P[i, j] = P[j, i] = 0.5 * (v + w)
+    return m
