@@ -111,7 +111,7 @@ class UpdateResult:
 @dataclass
 class StandingInit:
     """Initialization from ≥ ``duration_s`` of standing data: pitch from the mean specific
-    force (gravity), gyro bias from the mean rate."""
+    force (gravity), gyro bias from the mean rate, and the covariance of both."""
 
     imu: ImuParams
     robot: RobotParams
@@ -142,11 +142,37 @@ class StandingInit:
         if not self.ready:
             raise ValueError(f"standing initialization needs {self.duration_s} s of IMU "
                              f"data; have {len(self._gyro)} samples")
+        q, _ = self._q_and_gradient()
+        return self.robot.phi_from_q_imu(q), np.mean(np.array(self._gyro), axis=0)
+
+    def _q_and_gradient(self) -> tuple[float, Vec]:
+        """q_imu from the mean specific force, and ∂q_imu/∂f (3,) in sensor axes."""
         p = self.imu
         S = sensor_matrix(np.array(p.x_axis), np.array(p.y_axis), np.array(p.z_axis))
         f1 = S.T @ self.mean_accel()
         q = math.atan2(f1[2], f1[1])
-        return self.robot.phi_from_q_imu(q), np.mean(np.array(self._gyro), axis=0)
+        n2 = f1[1] ** 2 + f1[2] ** 2
+        return q, np.array([0.0, -f1[2] / n2, f1[1] / n2]) @ S.T
+
+    def covariance(self) -> Vec:
+        """Covariance (7,7) of the errors of (φ, gyro bias (3), accel bias (3)) after this
+        initialization, from the IMU's specifications: the gyro bias is a mean of N noisy
+        samples (and drifted over the window); the accelerometer bias is unknown (its turn-on
+        spread) and tilts the measured gravity, so φ's error is correlated with it."""
+        p, n = self.imu, len(self._gyro)
+        T = 0.0 if self._t0 is None or self._t1 is None else self._t1 - self._t0
+        var_g = ((p.gyro_noise_dps * DEG) ** 2 / n
+                 + (p.gyro_bias_walk_dps_rt_s * DEG) ** 2 * T / 3.0)
+        var_b = (p.accel_bias_g * G0) ** 2
+        var_n = (p.accel_noise_g * G0) ** 2 / n
+        _, dq = self._q_and_gradient()
+        j = -dq  # e_φ = j (b + mean noise), e_b = -b
+        C = np.zeros((7, 7))
+        C[0, 0] = var_b * float(j @ j) + var_n * float(j @ j)
+        C[1:4, 1:4] = np.eye(3) * var_g
+        C[4:7, 4:7] = np.eye(3) * var_b
+        C[0, 4:7] = C[4:7, 0] = -j * var_b
+        return C
 
 
 class UpdateResults(Mapping[str, UpdateResult]):
@@ -179,6 +205,7 @@ class UpdateResults(Mapping[str, UpdateResult]):
 
 
 _EMPTY = np.empty(0)
+_INIT_IX = [2, 6, 7, 8, 9, 10, 11]  # φ, gyro bias, accel bias: StandingInit.covariance
 
 
 class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
@@ -264,9 +291,11 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
 
     # --- set-up ---
     def initialize(self, t: float, phi: float, gyro_bias: Vec,
-                   accel_bias: Vec | None = None) -> None:
+                   accel_bias: Vec | None = None, cov: Vec | None = None) -> None:
         """Start at rest at time ``t`` (s) with pitch ``phi`` (rad) and biases; the encoders'
-        zero is taken to be this pose."""
+        zero is taken to be this pose. ``cov`` (7,7) is the covariance of (φ, gyro bias,
+        accel bias), as ``StandingInit.covariance`` gives it; without it the tuning's
+        ``init_sigma`` is used."""
         self.t = t
         self.x = np.zeros(N_STATE)
         self.x[2] = phi
@@ -275,9 +304,14 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         if accel_bias is not None:
             self.x[9:12] = accel_bias
         self.x[15] = -phi  # the encoders' zero is this pose
-        self.P = np.diag(np.square(self.tuning.init_sigma))
-        self.P[15, 15] = self.P[2, 2]
-        self.P[2, 15] = self.P[15, 2] = -self.P[2, 2]
+        P = np.diag(np.square(self.tuning.init_sigma))
+        if cov is not None:
+            P[np.ix_(_INIT_IX, _INIT_IX)] = cov
+        # c = -φ at the start: its row and column are φ's, negated
+        P[15, :] = -P[2, :]
+        P[:, 15] = -P[:, 2]
+        P[15, 15] = P[2, 2]
+        self.P = P
         self.F = self._F = np.eye(N_STATE)
         self._linearize()
 

@@ -139,12 +139,13 @@ def _torque_var(mc: Vec, tc: Vec, x: Vec, tau: Vec) -> tuple[float, float]:
 @njit(cache=True)
 def predict(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, dt: float, n: int, F: Vec, Q: Vec,
             lin: Vec) -> None:
-    """``n`` prediction steps of ``dt`` s each: mean by semi-implicit Euler (rates first,
-    then angles), F_d = I + F dt, P = F_d P F_dᵀ + Q, then a new linearization.
+    """``n`` prediction steps of ``dt`` s each: the mean with the step's acceleration held
+    constant, F_d its Jacobian (I + F dt + the dt²/2 terms of the positions),
+    P = F_d P F_dᵀ + Q, then a new linearization.
 
     F (16,16) must be the identity outside the entries written here; Q (16,16) receives the
     last step's process noise: q_rate dt on the diagonal plus the torque error
-    Gt diag(var) Gtᵀ dt τ_c on the rates."""
+    Gt diag(var) Gtᵀ 2 τ_c dt on the rates."""
     J = lin[LIN_J:LIN_QDD].reshape((3, N))
     dtau = lin[LIN_DTAU:LIN_AINV].reshape((3, 2))
     acc = np.empty(3)
@@ -152,32 +153,37 @@ def predict(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, dt: float, n: int, F: Ve
     decay = 1.0 - dt / tc[PUSH_TIME]
     for _ in range(n):
         _qdd_now(mc, tc, x, tau, lin, acc)
-        F[0, 3] = F[1, 4] = F[2, 5] = dt
+        half = 0.5 * dt * dt
         for i in range(3):
             for k in range(2, 6):
+                F[i, k] = J[i, k] * half
                 F[3 + i, k] = J[i, k] * dt
+            F[i, 3 + i] += dt
             F[3 + i, 3 + i] += 1.0
             for k in range(12, 15):
+                F[i, k] = J[i, k] * half
                 F[3 + i, k] = J[i, k] * dt
+        F[2, 2] += 1.0  # the one diagonal entry the loop above overwrote
         F[14, 14] = decay
-        x[3] += acc[0] * dt
-        x[4] += acc[1] * dt
-        x[5] += acc[2] * dt
+        # constant acceleration over the step: q += qd dt + qdd dt²/2, qd += qdd dt. (Euler's
+        # q += qd_new dt would leave the rates behind by qdd dt/2: 1.4 mm/s at 2.7 m/s².)
+        for i in range(3):
+            x[i] += x[3 + i] * dt + acc[i] * half
+            x[3 + i] += acc[i] * dt
         x[14] *= decay
-        x[0] += x[3] * dt
-        x[1] += x[4] * dt
-        x[2] += x[5] * dt
         for i in range(N):
             for j in range(N):
                 Q[i, j] = 0.0
             Q[i, i] = tc[Q_RATE + i] * dt
         vl, vr = _torque_var(mc, tc, x, tau)
-        scale = dt * tc[TORQUE_CORR]
+        # a Gauss-Markov error of variance σ² and correlation time τ_c acts on the rates
+        # like white noise of spectral density 2 σ² τ_c
+        scale = 2.0 * dt * tc[TORQUE_CORR]
         for i in range(3):
             for j in range(3):
                 Q[3 + i, 3 + j] += (dtau[i, 0] * vl * dtau[j, 0]
                                     + dtau[i, 1] * vr * dtau[j, 1]) * scale
-        # A = F P, skipping F's zeros (F is the identity plus 3 + 3x7 + 1 entries)
+        # A = F P, skipping F's zeros (F is the identity plus 6x7 + 1 entries)
         for i in range(N):
             for j in range(N):
                 A[i, j] = 0.0

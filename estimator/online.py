@@ -39,7 +39,7 @@ class EkfStateSource:
             if not self.init.ready:
                 return np.zeros(6)
             phi, bias = self.init.result()
-            ekf.initialize(t, phi, bias)
+            ekf.initialize(t, phi, bias, cov=self.init.covariance())
             self._enc0 = enc.angle  # the encoders' zero: this pose
             self._t_cmd = t
             self._log()

@@ -12,7 +12,8 @@ from dataclasses import asdict, dataclass, fields, replace
 from importlib import resources
 from typing import Any
 
-__all__ = ["DriveTrain", "ImuParams", "RobotParams", "load_reference_toml"]
+__all__ = ["DriveTrain", "ImuParams", "RobotParams", "TorqueDisturbance",
+           "load_reference_toml"]
 
 
 def load_reference_toml() -> dict[str, Any]:
@@ -136,6 +137,23 @@ class DriveTrain:
         """N·m at the wheel per A of motor current."""
         eff = self.efficiency_model if efficiency is None else efficiency
         return self.torque_constant * self.gear_ratio * eff
+
+
+@dataclass(frozen=True)
+class TorqueDisturbance:
+    """Random wheel-torque disturbance of the simulated plant, per wheel
+    (torque_abs_sigma + torque_rel_sigma·|motor torque|)·u(t) N·m, with u(t) a unit
+    first-order Gauss-Markov process of correlation time ``corr_s`` s. It stands for what
+    the model leaves out on a real robot (current-loop noise, cogging and gear ripple,
+    uneven floor); the EKF's process noise models the same (EkfTuning.torque_*)."""
+
+    torque_abs_sigma: float  # N·m
+    torque_rel_sigma: float  # fraction of the motor torque
+    corr_s: float  # s
+
+    @classmethod
+    def reference(cls) -> TorqueDisturbance:
+        return cls(**load_reference_toml()["disturbance"])
 
 
 @dataclass(frozen=True)

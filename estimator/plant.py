@@ -1,5 +1,6 @@
 """Plant simulator of Krang: the Kane model integrated by fixed-step RK4, with the drive
-train (current → wheel torque), viscous friction and external pushes.
+train (current → wheel torque), viscous friction, external pushes and, optionally, a random
+wheel-torque disturbance (``TorqueDisturbance``).
 
 Full state (10,), SI units::
 
@@ -24,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimator.model import WipModel
-from estimator.params import DriveTrain, RobotParams
+from estimator.params import DriveTrain, RobotParams, TorqueDisturbance
 
 __all__ = ["IX", "Plant", "Push", "wheel_rates_rel_body"]
 
@@ -64,7 +65,10 @@ class Plant:
 
     def __init__(self, params: RobotParams, drivetrain: DriveTrain, dt: float = 1e-3,
                  friction: bool = True, efficiency: float | None = None,
-                 pushes: Sequence[Push] = ()) -> None:
+                 pushes: Sequence[Push] = (), disturbance: TorqueDisturbance | None = None,
+                 rng: np.random.Generator | None = None) -> None:
+        """``disturbance`` adds a random wheel-torque disturbance drawn from ``rng`` (held
+        over each step, like the currents); without it the plant is deterministic."""
         if not (dt > 0 and dt <= 1e-3):
             raise ValueError(f"dt must be in (0, 1 ms] for a >= 1 kHz simulation, got {dt}")
         self.params = params
@@ -80,6 +84,14 @@ class Plant:
         self.state[IX.Q_IMU] = params.kappa
         self.last_qdd = np.zeros(3)
         self.last_tau = np.zeros(2)
+        self.disturbance = disturbance
+        if disturbance is not None and rng is None:
+            raise ValueError("a plant with a torque disturbance needs an rng")
+        self._rng = rng
+        self._u = np.zeros(2)  # the disturbance's unit Gauss-Markov processes
+        if disturbance is not None and rng is not None:
+            self._u = rng.standard_normal(2)  # stationary from the start
+            self._a = math.exp(-dt / disturbance.corr_s)
 
     # --- state access ---
     def set_pitch(self, phi: float, phid: float = 0.0) -> None:
@@ -114,8 +126,13 @@ class Plant:
         friction on the wheel's rate relative to the body."""
         rel_l, rel_r = wheel_rates_rel_body(self.params, float(qd[0]), float(qd[1]),
                                             float(qd[2]))
-        return np.array([currents[0] * self.torque_per_amp - self.friction * rel_l,
-                         currents[1] * self.torque_per_amp - self.friction * rel_r])
+        m_l, m_r = currents[0] * self.torque_per_amp, currents[1] * self.torque_per_amp
+        tau = np.array([m_l - self.friction * rel_l, m_r - self.friction * rel_r])
+        d = self.disturbance
+        if d is not None:
+            tau[0] += (d.torque_abs_sigma + d.torque_rel_sigma * abs(m_l)) * self._u[0]
+            tau[1] += (d.torque_abs_sigma + d.torque_rel_sigma * abs(m_r)) * self._u[1]
+        return tau
 
     def _q_ext(self, t: float, q_imu: float) -> Vec | None:
         total = None
@@ -156,5 +173,8 @@ class Plant:
         k4, _, _ = self._deriv(t + h, s + h * k3, i)
         self.state = s + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         self.t = t + h
+        if self.disturbance is not None and self._rng is not None:
+            a = self._a
+            self._u = a * self._u + math.sqrt(1.0 - a * a) * self._rng.standard_normal(2)
         # accelerations and torques at the new state, for the sensor models
         _, self.last_qdd, self.last_tau = self._deriv(self.t, self.state, i)

@@ -10,13 +10,14 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from estimator.control import LqrController, Reference
 from estimator.model import WipModel
-from estimator.params import DriveTrain, ImuParams, RobotParams
+from estimator.params import DriveTrain, ImuParams, RobotParams, TorqueDisturbance
 from estimator.plant import Plant, Push
 from estimator.sensors import EncoderModel, EncoderReading, ImuModel, ImuReading
 
@@ -146,7 +147,8 @@ def run_closed_loop(scenario: Scenario, *, robot: RobotParams | None = None,
                     drivetrain: DriveTrain | None = None, imu: ImuParams | None = None,
                     seed: int = 0, dt: float = 1e-3, estimator: StateSource | None = None,
                     duration: float | None = None, init_s: float = 0.0,
-                    progress: Callable[[Iterable[int]], Iterable[int]] | None = None
+                    progress: Callable[[Iterable[int]], Iterable[int]] | None = None,
+                    disturbance: TorqueDisturbance | Literal["reference"] | None = "reference"
                     ) -> SimLog:
     """Simulate ``scenario`` under the reference LQR.
 
@@ -160,7 +162,10 @@ def run_closed_loop(scenario: Scenario, *, robot: RobotParams | None = None,
     drivetrain = drivetrain or DriveTrain.reference()
     imu = imu or ImuParams.reference()
     rng = np.random.default_rng(seed)
-    plant = Plant(plant_robot, drivetrain, dt=dt, pushes=scenario.pushes)
+    if isinstance(disturbance, str):
+        disturbance = TorqueDisturbance.reference()
+    plant = Plant(plant_robot, drivetrain, dt=dt, pushes=scenario.pushes,
+                  disturbance=disturbance, rng=np.random.default_rng([seed, 1]))
     plant.set_pitch(scenario.phi0)
     ctrl = LqrController(WipModel(robot), drivetrain)
     enc = EncoderModel(drivetrain)

@@ -69,8 +69,8 @@ def test_process_jacobian_matches_finite_differences() -> None:
         ekf._predict_step(1e-3)
         return ekf.x.copy()
 
-    # the mean is semi-implicit Euler; F = I + Fc dt agrees to O(dt²)
-    np.testing.assert_allclose(F, central_difference(step, x0), atol=5e-5)
+    # F is the exact Jacobian of the step's mean (acceleration held over the step)
+    np.testing.assert_allclose(F, central_difference(step, x0), rtol=1e-5, atol=1e-8)
 
 
 def test_standing_initialization() -> None:
