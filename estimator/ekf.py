@@ -1,7 +1,7 @@
 """Extended Kalman filter on the Kane model: fuses wheel encoders, gyro and accelerometer
 into x, ψ, φ and their rates, with gyro and accelerometer biases.
 
-State (14,), SI units::
+State (18,), SI units::
 
     0 x     forward distance, m        3 ẋ   m/s      6-8   gyro bias, rad/s (sensor axes)
     1 ψ     heading, rad               4 ψ̇   rad/s    9-11  accel bias, m/s² (sensor axes)
@@ -9,16 +9,21 @@ State (14,), SI units::
                                                        13 b viscous friction, N·m·s/rad
                                                        14 F push force on the body, N
                                                        15 c encoders' zero, rad
+                                                       16-17 d_L, d_R torque disturbance, N·m
 
 Process model: the Kane dynamics (``WipModel``) driven by the wheel torques
-τ_i = η τ_cmd,i - b (θ̇_i + φ̇), with the efficiency η (torque constant × gearbox) and the
-wheel-to-body friction b estimated as nearly constant parameters (the model itself has
-η = 1 and no friction), discretized per step (semi-implicit Euler mean, F_d = I + F dt with
-the analytic Jacobian). What remains of the torque error is white noise that enters the
-process noise and, through the accelerations, the accelerometer's measurement noise.
-Pushes are a state too: a horizontal force F along x0 at a nominal point of the body
-(``push_point``), a first-order Gauss-Markov process; without it the small model noise that
-makes the accelerometer bias observable through the dynamics could not follow a push.
+τ_i = η τ_cmd,i - b (θ̇_i + φ̇) + d_i, with the efficiency η (torque constant × gearbox)
+and the wheel-to-body friction b estimated as nearly constant parameters (the model itself
+has η = 1 and no friction), and d_i what the model leaves out (current-loop noise, cogging,
+gear ripple, floor), a first-order Gauss-Markov process of spread torque_abs_sigma +
+torque_rel_sigma·|τ_cmd| and correlation time torque_corr_s. As states rather than white
+process noise they keep the rates from being over-noised at high frequency while the slow
+part of the error still informs the pitch (``docs/estimator.md``, "Consistency").
+Discretized per step with the acceleration held over the step; F_d is its exact Jacobian
+given the analytic ∂qdd/∂state. Pushes are a state too: a horizontal force F along x0 at a
+nominal point of the body (``push_point``), a first-order Gauss-Markov process; without it
+the small model noise that makes the accelerometer bias observable through the dynamics
+could not follow a push.
 
 The encoders measure θ + φ + c, with c = -φ at their start-up zero. c is a state because
 that φ is itself only estimated: c starts perfectly anti-correlated with the initial pitch
@@ -60,7 +65,7 @@ __all__ = ["N_STATE", "SENSORS", "EkfTuning", "KrangEkf", "StandingInit", "Updat
            "UpdateResults"]
 
 Vec = NDArray[np.float64]
-N_STATE = 16
+N_STATE = 18
 DEG = math.pi / 180.0
 
 
@@ -68,32 +73,35 @@ DEG = math.pi / 180.0
 class EkfTuning:
     """Noise model and filter behaviour. Defaults fit the reference robot's sensors."""
 
-    torque_rel_sigma: float = 0.01  # relative torque error left after η and b
+    # torque disturbance states d_L, d_R (Gauss-Markov): spread and correlation time
     torque_abs_sigma: float = 0.05  # N·m per wheel
-    friction_sigma: float = 0.02  # N·m·s/rad × |wheel rate relative to the body|
-    torque_corr_s: float = 0.02  # correlation time of the torque error, s
-    efficiency_walk: float = 1e-3  # 1/√s
-    friction_walk: float = 1e-2  # N·m·s/rad/√s
-    push_sigma: float = 12.0  # N, stationary spread of the push force
+    torque_rel_sigma: float = 0.01  # of the commanded torque
+    friction_sigma: float = 0.002  # N·m·s/rad × |wheel rate relative to the body|
+    torque_corr_s: float = 0.02  # s
+    efficiency_walk: float = 2e-4  # 1/√s (η, b: nearly constant; temperature, wear)
+    friction_walk: float = 2e-3  # N·m·s/rad/√s
+    push_sigma: float = 10.0  # N, stationary spread of the push force
     push_time_s: float = 0.3  # its correlation time
     push_point: tuple[float, float, float] = (0.0, 0.9, 0.0)  # m, x1y1z1
     # small: the model is trusted, which is what makes the accelerometer bias along the
     # pitch observable through the dynamics (a wrong φ would make the model fall over)
-    accel_noise_density: tuple[float, float, float] = (0.002, 0.002, 0.003)  # ẍ, ψ̈, φ̈ per √s
+    accel_noise_density: tuple[float, float, float] = (2e-4, 2e-4, 3e-4)  # ẍ, ψ̈, φ̈ per √s
     gyro_sigma: float = 0.1 * DEG  # rad/s per sample
     accel_sigma: float = 0.005 * G0  # m/s² per sample
-    gyro_bias_walk: float = 0.0015 * DEG  # rad/s/√s
+    gyro_bias_walk: float = 0.001 * DEG  # rad/s/√s
     accel_bias_walk: float = 1e-4  # m/s²/√s
-    encoder_sigma: float = 3.5e-5  # rad (quantization 2π/60000/√12 = 3.0e-5)
+    encoder_sigma: float = 3.0e-5  # rad: the quantization, 2π/60000/√12
     encoder_rate_sigma: float = 0.01  # rad/s
     gate_probability: float = 0.99999
     max_late_s: float = 0.005  # older samples are dropped
     min_predict_s: float = 2e-4  # closer samples are applied without a predict
     max_step_s: float = 2e-3  # longer gaps are integrated in steps of this
     stale_s: float = 0.05  # a sensor silent for longer is reported stale
+    # initial spreads; φ and the biases are replaced by StandingInit.covariance when given
     init_sigma: tuple[float, ...] = (1e-4, 1e-4, 3e-3, 0.02, 0.02, 0.02,
                                      0.02 * DEG, 0.02 * DEG, 0.02 * DEG,
-                                     0.004 * G0, 0.004 * G0, 0.004 * G0, 0.1, 0.5, 5.0, 0.0)
+                                     0.004 * G0, 0.004 * G0, 0.004 * G0, 0.1, 0.5, 5.0, 0.0,
+                                     0.05, 0.05)
 
 
 @dataclass(frozen=True)
@@ -377,7 +385,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
 
     # --- measurement models ---
     def measurement_model(self, sensor: str) -> tuple[Vec, Vec, Vec]:
-        """(h, H, R) of ``sensor`` at the current state: prediction (m,), Jacobian (m, 16)
+        """(h, H, R) of ``sensor`` at the current state: prediction (m,), Jacobian (m, 18)
         and noise covariance (m, m); ``sensor`` is one of SENSORS."""
         if sensor not in SENSORS:
             raise ValueError(f"unknown measurement '{sensor}'; known: {list(SENSORS)}")

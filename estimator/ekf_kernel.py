@@ -27,7 +27,8 @@ __all__ = ["LIN_SIZE", "N_SENSOR_ROWS", "OUT_SIZE", "SENSORS", "SENSOR_DIMS",
            "sensor_model"]
 
 Vec = NDArray[np.float64]
-N = 16  # state dimension (estimator.ekf.N_STATE)
+N = 18  # state dimension (estimator.ekf.N_STATE)
+PARAM_COLS = (12, 13, 14, 16, 17)  # η, b, push, torque disturbances: enter through qdd
 
 SENSORS = ("encoders", "encoder_rates", "gyro", "accel")
 SENSOR_DIMS = (2, 2, 3, 3)
@@ -41,13 +42,13 @@ PUSH_POINT = 5  # 3 entries, m, x1y1z1
 R_IMU = 8  # 3 entries, m, x1y1z1
 S_IMU = 11  # 9 entries, row-major: rows are the sensor axes in x1y1z1
 VAR_ENC, VAR_RATE, VAR_GYRO, VAR_ACC = 20, 21, 22, 23
-Q_RATE = 24  # 16 entries: process noise per second of each state (diagonal)
-GATES = 40  # 11 entries: χ² gate by measurement dimension 0..10
-TC_SIZE = 51
+Q_RATE = 24  # 18 entries: process noise per second of each state (diagonal)
+GATES = 42  # 11 entries: χ² gate by measurement dimension 0..10
+TC_SIZE = 53
 
-# the linearization buffer ``lin`` (LIN_SIZE,): J = ∂qdd/∂state (3,16), qdd (3,),
+# the linearization buffer ``lin`` (LIN_SIZE,): J = ∂qdd/∂state (3,18), qdd (3,),
 # dtau = ∂qdd/∂τ (3,2), A⁻¹ (3,3), and the point (x, τ) it was taken at
-LIN_J, LIN_QDD, LIN_DTAU, LIN_AINV, LIN_X, LIN_TAU, LIN_SIZE = 0, 48, 51, 57, 66, 82, 84
+LIN_J, LIN_QDD, LIN_DTAU, LIN_AINV, LIN_X, LIN_TAU, LIN_SIZE = 0, 54, 57, 63, 72, 90, 92
 
 # one update's outputs ``out`` (OUT_SIZE,): innovations y at SENSOR_OFFSETS, the innovation
 # covariance (10,10) whose diagonal blocks are each sensor's S, then per sensor slot its
@@ -71,10 +72,11 @@ def _wheel_rates(mc: Vec, x: Vec) -> tuple[float, float]:
 
 @njit(cache=True)
 def linearize(mc: Vec, tc: Vec, x: Vec, tau: Vec, lin: Vec) -> None:
-    """qdd and J = ∂qdd/∂state (3,16) at the state x with the commanded torques tau, into
+    """qdd and J = ∂qdd/∂state (3,18) at the state x with the commanded torques tau, into
     ``lin`` (layout above), with the point they were taken at.
 
-    Wheel torques τ_i = η τ_cmd,i - b (θ̇_i + φ̇) and a push F along x0 at the push point."""
+    Wheel torques τ_i = η τ_cmd,i - b (θ̇_i + φ̇) + d_i and a push F along x0 at the push
+    point."""
     J = lin[LIN_J:LIN_QDD].reshape((3, N))
     qdd = lin[LIN_QDD:LIN_DTAU]
     dtau = lin[LIN_DTAU:LIN_AINV].reshape((3, 2))
@@ -83,8 +85,8 @@ def linearize(mc: Vec, tc: Vec, x: Vec, tau: Vec, lin: Vec) -> None:
     s, c = math.sin(q), math.cos(q)
     eta, fric, push = x[12], x[13], x[14]
     rel_l, rel_r = _wheel_rates(mc, x)
-    tl = eta * tau[0] - fric * rel_l
-    tr = eta * tau[1] - fric * rel_r
+    tl = eta * tau[0] - fric * rel_l + x[16]
+    tr = eta * tau[1] - fric * rel_r + x[17]
     px, py, pz = tc[PUSH_POINT], tc[PUSH_POINT + 1], tc[PUSH_POINT + 2]
     # generalized force of a unit force along x0 at the push point (seed §5.3)
     e1, e2, e3 = 1.0, px, -(c * py + s * pz)
@@ -106,6 +108,8 @@ def linearize(mc: Vec, tc: Vec, x: Vec, tau: Vec, lin: Vec) -> None:
         J[i, 12] = d0 * tau[0] + d1 * tau[1]
         J[i, 13] = -(d0 * rel_l + d1 * rel_r)
         J[i, 14] = a1 * e1 + a2 * e2 + a3 * e3
+        J[i, 16] = d0
+        J[i, 17] = d1
     for i in range(N):
         lin[LIN_X + i] = x[i]
     lin[LIN_TAU], lin[LIN_TAU + 1] = tau[0], tau[1]
@@ -129,7 +133,7 @@ def _qdd_now(mc: Vec, tc: Vec, x: Vec, tau: Vec, lin: Vec, out: Vec) -> None:
 
 @njit(cache=True)
 def _torque_var(mc: Vec, tc: Vec, x: Vec, tau: Vec) -> tuple[float, float]:
-    """Variances (N·m²) of the white wheel-torque error left after η and b, per wheel."""
+    """Stationary variances (N·m²) of the wheel-torque disturbances d_L, d_R."""
     rel_l, rel_r = _wheel_rates(mc, x)
     sl = tc[TORQUE_ABS] + tc[TORQUE_REL] * abs(tau[0]) + tc[FRICTION] * abs(rel_l)
     sr = tc[TORQUE_ABS] + tc[TORQUE_REL] * abs(tau[1]) + tc[FRICTION] * abs(rel_r)
@@ -143,14 +147,15 @@ def predict(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, dt: float, n: int, F: Ve
     constant, F_d its Jacobian (I + F dt + the dt²/2 terms of the positions),
     P = F_d P F_dᵀ + Q, then a new linearization.
 
-    F (16,16) must be the identity outside the entries written here; Q (16,16) receives the
-    last step's process noise: q_rate dt on the diagonal plus the torque error
-    Gt diag(var) Gtᵀ 2 τ_c dt on the rates."""
+    F (18,18) must be the identity outside the entries written here; Q (18,18) receives the
+    last step's process noise: q_rate dt on the diagonal, and for the torque disturbances,
+    first-order Gauss-Markov processes of correlation time τ_c, σ²(1 - a²) with
+    a = exp(-dt/τ_c) and σ² from ``_torque_var``."""
     J = lin[LIN_J:LIN_QDD].reshape((3, N))
-    dtau = lin[LIN_DTAU:LIN_AINV].reshape((3, 2))
     acc = np.empty(3)
     A = np.empty((N, N))
     decay = 1.0 - dt / tc[PUSH_TIME]
+    a_d = math.exp(-dt / tc[TORQUE_CORR])
     for _ in range(n):
         _qdd_now(mc, tc, x, tau, lin, acc)
         half = 0.5 * dt * dt
@@ -160,30 +165,28 @@ def predict(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, dt: float, n: int, F: Ve
                 F[3 + i, k] = J[i, k] * dt
             F[i, 3 + i] += dt
             F[3 + i, 3 + i] += 1.0
-            for k in range(12, 15):
+            for k in PARAM_COLS:
                 F[i, k] = J[i, k] * half
                 F[3 + i, k] = J[i, k] * dt
         F[2, 2] += 1.0  # the one diagonal entry the loop above overwrote
         F[14, 14] = decay
+        F[16, 16] = F[17, 17] = a_d
         # constant acceleration over the step: q += qd dt + qdd dt²/2, qd += qdd dt. (Euler's
         # q += qd_new dt would leave the rates behind by qdd dt/2: 1.4 mm/s at 2.7 m/s².)
         for i in range(3):
             x[i] += x[3 + i] * dt + acc[i] * half
             x[3 + i] += acc[i] * dt
         x[14] *= decay
+        x[16] *= a_d
+        x[17] *= a_d
         for i in range(N):
             for j in range(N):
                 Q[i, j] = 0.0
             Q[i, i] = tc[Q_RATE + i] * dt
         vl, vr = _torque_var(mc, tc, x, tau)
-        # a Gauss-Markov error of variance σ² and correlation time τ_c acts on the rates
-        # like white noise of spectral density 2 σ² τ_c
-        scale = 2.0 * dt * tc[TORQUE_CORR]
-        for i in range(3):
-            for j in range(3):
-                Q[3 + i, 3 + j] += (dtau[i, 0] * vl * dtau[j, 0]
-                                    + dtau[i, 1] * vr * dtau[j, 1]) * scale
-        # A = F P, skipping F's zeros (F is the identity plus 6x7 + 1 entries)
+        Q[16, 16] += vl * (1.0 - a_d * a_d)
+        Q[17, 17] += vr * (1.0 - a_d * a_d)
+        # A = F P, skipping F's zeros (F is the identity plus 6x9 + 3 entries)
         for i in range(N):
             for j in range(N):
                 A[i, j] = 0.0
@@ -251,9 +254,8 @@ def sensor_model(mc: Vec, tc: Vec, slot: int, x: Vec, tau: Vec, lin: Vec, h: Vec
         return m
     # accelerometer: S f(q, qd, qdd) + bias with qdd from the Kane dynamics
     acc = np.empty(3)
-    _qdd_now(mc, tc, x, tau, lin, acc)  # may relinearize: J and dtau after it
+    _qdd_now(mc, tc, x, tau, lin, acc)  # may relinearize: J after it
     J = lin[LIN_J:LIN_QDD].reshape((3, N))
-    dtau = lin[LIN_DTAU:LIN_AINV].reshape((3, 2))
     f = np.empty(3)
     d_q = np.empty(3)
     d_qd = np.empty((3, 3))
@@ -262,7 +264,6 @@ def sensor_model(mc: Vec, tc: Vec, slot: int, x: Vec, tau: Vec, lin: Vec, h: Vec
     specific_force_into(sq, cq, x[3], x[4], x[5], acc[0], acc[1], acc[2], tc[ri],
                         tc[ri + 1], tc[ri + 2], mc[GRAV], f, d_q, d_qd, d_qdd)
     SD = np.empty((3, 3))  # S ∂f/∂qdd
-    jt = np.empty((3, 2))  # the white torque error as the accelerometer sees it
     for i in range(3):
         s0, s1, s2 = S[3 * i], S[3 * i + 1], S[3 * i + 2]
         h[i] = s0 * f[0] + s1 * f[1] + s2 * f[2] + x[9 + i]
@@ -274,13 +275,7 @@ def sensor_model(mc: Vec, tc: Vec, slot: int, x: Vec, tau: Vec, lin: Vec, h: Vec
         for k in range(3):
             H[i, 3 + k] += s0 * d_qd[0, k] + s1 * d_qd[1, k] + s2 * d_qd[2, k]
         H[i, 9 + i] = 1.0
-        for k in range(2):
-            jt[i, k] = SD[i, 0] * dtau[0, k] + SD[i, 1] * dtau[1, k] + SD[i, 2] * dtau[2, k]
-    vl, vr = _torque_var(mc, tc, x, tau)
-    for i in range(3):
-        for k in range(3):
-            R[i, k] = jt[i, 0] * vl * jt[k, 0] + jt[i, 1] * vr * jt[k, 1]
-        R[i, i] += tc[VAR_ACC]
+        R[i, i] = tc[VAR_ACC]
     return m
 
 

@@ -24,7 +24,7 @@ def moving_ekf(seed: int = 0) -> KrangEkf:
     ekf.initialize(0.0, 0.02, np.zeros(3))
     ekf.x[:6] = [0.3, 0.2, rng.normal(0, 0.1), 0.8, 0.5, -0.4]
     ekf.x[6:12] = rng.normal(0, 0.01, 6)
-    ekf.x[12:16] = [0.95, 0.4, 12.0, -0.02]
+    ekf.x[12:18] = [0.95, 0.4, 12.0, -0.02, 0.03, -0.04]
     ekf.tau = np.array([10.0, -4.0])
     ekf._linearize()
     return ekf
