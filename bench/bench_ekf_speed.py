@@ -3,9 +3,10 @@ beside a straightforward filterpy EKF with finite-difference Jacobians in the sa
 
     python bench/bench_ekf_speed.py
 
-Both filters have the same 16 states, noise and measurement models; the baseline uses
-filterpy's own ``update`` (inverse of S, no Joseph form) three times per cycle and central
-finite differences for F and every H. Target (issue 5): median ≤ 60 µs and ≥ 3× faster
+Both filters have the same 18 states, noise and measurement models and call the same
+compiled model code for f(x) and h(x); the baseline uses filterpy's own ``update`` (inverse
+of S, no Joseph form) three times per cycle and central finite differences for F and every
+H, where ours uses the analytic Jacobians, one batched Joseph update and the compiled cycle. Target (issue 5): median ≤ 60 µs and ≥ 3× faster
 than the baseline.
 """
 
@@ -113,6 +114,9 @@ def time_baseline() -> np.ndarray:
 
 
 def main() -> None:
+    t0 = time.perf_counter()
+    KrangEkf(RobotParams.reference(), ImuParams.reference())  # loads the compiled kernels
+    load_s = time.perf_counter() - t0
     ours, base = time_ours(), time_baseline()
     print(f"One 1 kHz cycle (predict + encoders + gyro + accelerometer), {N_STATE} states, "
           f"numpy {np.__version__}")
@@ -121,6 +125,7 @@ def main() -> None:
           f"{np.percentile(base, 99):7.0f} µs")
     print(f"  {'krang-hw KrangEkf (analytic, Joseph, batched)':44s} {np.median(ours):7.0f} µs "
           f"{np.percentile(ours, 99):7.0f} µs")
+    print(f"  first KrangEkf of the process (loads the compiled kernels): {load_s:.2f} s")
     speedup = np.median(base) / np.median(ours)
     print(f"  speed-up {speedup:.1f}x (target ≥ 3x: {'ok' if speedup >= 3 else 'MISSED'}); "
           f"median target ≤ 60 µs: {'ok' if np.median(ours) <= 60 else 'MISSED'}")

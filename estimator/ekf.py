@@ -473,7 +473,8 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
 
     def health(self, now: float) -> dict[str, object]:
         """Flags: ``stale`` sensors (silent for stale_s), sensors ``gated_often`` (> 20% of
-        the last 200 updates), ``diverging`` (covariance of φ above (2°)² or not finite)."""
+        the last 200 updates), ``diverging`` (covariance of φ above (2°)², a negative
+        variance, or anything not finite)."""
         stale = sorted(k for k, t in self.last_update.items()
                        if now - t > self.tuning.stale_s)
         st = self._stats
@@ -481,7 +482,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
                        if st[kern.ST_FILL + i] >= 50
                        and st[kern.ST_SUM + i] > 0.2 * st[kern.ST_FILL + i])
         diverging = (not np.all(np.isfinite(self.x)) or not np.all(np.isfinite(self.P))
-                     or self.P[2, 2] > (2 * DEG) ** 2)
+                     or bool(np.any(np.diag(self.P) < 0.0)) or self.P[2, 2] > (2 * DEG) ** 2)
         return {"stale": stale, "gated_often": often, "diverging": bool(diverging),
                 "ok": not (stale or often or diverging)}
 

@@ -11,7 +11,7 @@ from estimator.ekf import EkfTuning, KrangEkf, StandingInit
 from estimator.params import DriveTrain, ImuParams, RobotParams
 from estimator.sensors import EncoderReading, ImuReading
 
-__all__ = ["EkfStateSource"]
+__all__ = ["EkfStateSource", "TorqueInput"]
 
 Vec = NDArray[np.float64]
 
@@ -60,3 +60,42 @@ class EkfStateSource:
         if self.keep_log:
             self.log_x.append(self.ekf.x.copy())
             self.log_P.append(self.ekf.P.copy())
+
+
+class TorqueInput:
+    """Chooses the wheel torques the EKF integrates: the commanded ones while commands flow,
+    the drives' measured currents when they do not (the motors driven by another process,
+    a log replayed without its commands, the moments after a watchdog trip).
+
+    ``commanded(t, tau)`` for every command sent [N·m at the wheels, the driver's
+    convention]; ``measured(t, currents)`` for every current feedback [A, same convention].
+    Measured currents are used once no command has come for ``command_timeout_s``."""
+
+    def __init__(self, ekf: KrangEkf, torque_per_amp: float,
+                 command_timeout_s: float = 0.1) -> None:
+        self.ekf = ekf
+        self.torque_per_amp = torque_per_amp  # N·m per A, the model's drive train
+        self.command_timeout_s = command_timeout_s
+        self.last_command_t: float | None = None
+        self.source = "none"  # what the EKF's torque came from last: commanded / measured
+        self.counts = {"commanded": 0, "measured": 0, "measured_ignored": 0}
+
+    def commanded(self, t: float, tau: tuple[float, float] | Vec) -> None:
+        """A torque command (N·m per wheel) sent at ``t`` s."""
+        self.ekf.set_torque(t, tau)
+        self.last_command_t = t
+        self.source = "commanded"
+        self.counts["commanded"] += 1
+
+    def measured(self, t: float, currents: tuple[float, float] | Vec) -> bool:
+        """The drives' measured currents (A) at ``t`` s; True when the EKF now uses them."""
+        fresh = (self.last_command_t is not None
+                 and t - self.last_command_t <= self.command_timeout_s)
+        if fresh:
+            self.counts["measured_ignored"] += 1
+            return False
+        k = self.torque_per_amp
+        self.ekf.set_torque(t, (float(currents[0]) * k, float(currents[1]) * k))
+        self.source = "measured"
+        self.counts["measured"] += 1
+        return True

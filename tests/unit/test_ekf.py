@@ -179,3 +179,46 @@ def test_baselines_share_the_conventions(make) -> None:
     err0 = abs(math.radians(1.0) - phi)
     err = abs(ROBOT.phi_from_q_imu(q_est) - phi)
     assert err < 0.5 * err0
+
+
+def test_torque_input_falls_back_to_measured_currents() -> None:
+    """Commands drive the EKF while they flow; 0.1 s after the last one the drives'
+    measured currents take over; a new command takes back over at once."""
+    from estimator.online import TorqueInput
+
+    ekf = KrangEkf(ROBOT, IMU)
+    ekf.initialize(0.0, 0.0, np.zeros(3))
+    k = DRIVE.wheel_torque_per_amp()
+    src = TorqueInput(ekf, k, command_timeout_s=0.1)
+    assert src.measured(0.001, (2.0, 2.0))  # no command yet: measured
+    np.testing.assert_allclose(ekf.tau, [2.0 * k, 2.0 * k])
+    src.commanded(0.002, (5.0, -5.0))
+    assert not src.measured(0.050, (1.0, 1.0))  # command fresh: ignored
+    np.testing.assert_array_equal(ekf.tau, [5.0, -5.0])
+    assert src.source == "commanded"
+    assert src.measured(0.103, (1.0, -1.0))  # 101 ms since the command
+    np.testing.assert_allclose(ekf.tau, [k, -k])
+    assert src.source == "measured" and ekf.t == pytest.approx(0.103)
+    src.commanded(0.104, (0.0, 0.0))
+    assert src.source == "commanded"
+    assert src.counts == {"commanded": 2, "measured": 2, "measured_ignored": 1}
+
+
+def test_bad_numbers_are_gated_not_applied() -> None:
+    """A NaN measurement or a covariance gone indefinite is gated (NIS = inf) and counted;
+    the state is left as it was."""
+    ekf = KrangEkf(ROBOT, IMU)
+    ekf.initialize(0.0, 0.01, np.zeros(3))
+    ekf.update(0.001, encoders=(0.0, 0.0))
+    x0 = ekf.x.copy()
+    r = ekf.update(0.001, gyro=(math.nan, 0.0, 0.0), encoders=(0.0, 0.0))
+    assert r is not None and not r["gyro"].accepted and r["gyro"].nis == math.inf
+    assert r["encoders"].accepted  # the good sensor of the batch still applies
+    assert np.all(np.isfinite(ekf.x)) and np.all(np.isfinite(ekf.P))
+    ekf.x[:] = x0
+    ekf.P = -np.eye(N_STATE)
+    r = ekf.update(0.001, encoders=(0.0, 0.0))
+    assert not r["encoders"].accepted and r["encoders"].nis == math.inf
+    np.testing.assert_array_equal(ekf.x, x0)
+    assert ekf.sensor_counts["gyro"] == {"updates": 0, "gated": 1}
+    assert ekf.health(0.001)["diverging"]  # a negative variance is a broken filter
