@@ -6,8 +6,8 @@ beside a straightforward filterpy EKF with finite-difference Jacobians in the sa
 Both filters have the same 18 states, noise and measurement models and call the same
 compiled model code for f(x) and h(x); the baseline uses filterpy's own ``update`` (inverse
 of S, no Joseph form) three times per cycle and central finite differences for F and every
-H, where ours uses the analytic Jacobians, one batched Joseph update and the compiled cycle. Target (issue 5): median ≤ 60 µs and ≥ 3× faster
-than the baseline.
+H, where ours uses the analytic Jacobians, one batched Joseph update and the compiled cycle.
+Target (issue 5): median ≤ 60 µs and ≥ 3× faster than the baseline.
 """
 
 from __future__ import annotations
