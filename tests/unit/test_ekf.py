@@ -222,3 +222,31 @@ def test_bad_numbers_are_gated_not_applied() -> None:
     np.testing.assert_array_equal(ekf.x, x0)
     assert ekf.sensor_counts["gyro"] == {"updates": 0, "gated": 1}
     assert ekf.health(0.001)["diverging"]  # a negative variance is a broken filter
+
+
+def test_batched_update_equals_the_textbook_joseph_update() -> None:
+    """The compiled update against plain numpy: stacked H and R of the three sensors,
+    K = P Hᵀ S⁻¹, x + K y, (I - KH) P (I - KH)ᵀ + K R Kᵀ, and each sensor's NIS."""
+    ekf = moving_ekf(2)
+    ekf.t = 0.0
+    ekf.P = ekf.P + 1e-6 * np.eye(N_STATE)  # moving_ekf's P: the initial one, plus a little
+    x0, P0 = ekf.x.copy(), ekf.P.copy()
+    models = {s: ekf.measurement_model(s) for s in ("encoders", "gyro", "accel")}
+    z = {s: m[0] + np.linspace(-1, 1, len(m[0])) * math.sqrt(m[2][0, 0])
+         for s, m in models.items()}
+    H = np.vstack([m[1] for m in models.values()])
+    R = np.zeros((8, 8))
+    R[:2, :2], R[2:5, 2:5], R[5:, 5:] = (m[2] for m in models.values())
+    y = np.concatenate([z[s] - models[s][0] for s in models])
+    S = H @ P0 @ H.T + R
+    K = P0 @ H.T @ np.linalg.inv(S)
+    IKH = np.eye(N_STATE) - K @ H
+    P_ref = IKH @ P0 @ IKH.T + K @ R @ K.T
+    r = ekf.update(0.0, **z)  # same time: no predict
+    assert r is not None and all(v.accepted for v in r.values())
+    np.testing.assert_allclose(ekf.x, x0 + K @ y, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(ekf.P, P_ref, rtol=1e-7, atol=1e-14)
+    for sl, s in ((slice(0, 2), "encoders"), (slice(2, 5), "gyro"), (slice(5, 8), "accel")):
+        Sb = S[sl, sl]
+        assert r[s].nis == pytest.approx(float(y[sl] @ np.linalg.solve(Sb, y[sl])), rel=1e-9)
+        np.testing.assert_allclose(r[s].S, Sb, rtol=1e-12)
