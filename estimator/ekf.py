@@ -209,7 +209,7 @@ class UpdateResults(Mapping[str, UpdateResult]):
         return (n for i, n in enumerate(SENSORS) if out[kern.OUT_PRESENT + i])
 
     def __len__(self) -> int:
-        return int(self._out[kern.OUT_PRESENT:kern.OUT_PRESENT + 4].sum())
+        return int(self._out[kern.OUT_PRESENT:kern.OUT_PRESENT + kern.N_SLOTS].sum())
 
 
 _EMPTY = np.empty(0)
@@ -249,8 +249,8 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         self.Q = self._Q = np.zeros((N_STATE, N_STATE))
         self._K = np.zeros((N_STATE, N_SENSOR_ROWS))
         self._stats = np.zeros(kern.STATS_SIZE, dtype=np.int64)
-        self._last_t = np.full(4, np.nan)
-        self._last_out: list[tuple[float, Vec] | None] = [None] * 4
+        self._last_t = np.full(kern.N_SLOTS, np.nan)
+        self._last_out: list[tuple[float, Vec] | None] = [None] * kern.N_SLOTS
         self.counts = {"predicts": 0, "late_dropped": 0, "late_applied": 0}
         self._warm_up()
 
@@ -264,12 +264,14 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         h, H, R = np.zeros(3), np.zeros((3, N_STATE)), np.zeros((3, 3))
         kern.sensor_model(self._mc, self._tc, 0, x, tau, lin, h, H, R)
         z2, z3 = np.zeros(2), np.zeros(3)
-        kern.measure(self._mc, self._tc, x, P, tau, lin, z2, z2, z3, z3, 0.0,
+        z1 = np.zeros(1)
+        kern.measure(self._mc, self._tc, x, P, tau, lin, z2, z2, z3, z3, z1, z1, 0.0,
                      np.empty(kern.OUT_SIZE), np.zeros_like(self._K),
-                     np.zeros_like(self._stats), np.full(4, np.nan))
-        kern.measure(self._mc, self._tc, x, P, tau, lin, _EMPTY, _EMPTY, _EMPTY, _EMPTY, 0.0,
+                     np.zeros_like(self._stats), np.full(kern.N_SLOTS, np.nan))
+        kern.measure(self._mc, self._tc, x, P, tau, lin, _EMPTY, _EMPTY, _EMPTY, _EMPTY,
+                     _EMPTY, _EMPTY, 0.0,
                      np.empty(kern.OUT_SIZE), np.zeros_like(self._K),
-                     np.zeros_like(self._stats), np.full(4, np.nan))
+                     np.zeros_like(self._stats), np.full(kern.N_SLOTS, np.nan))
 
     def _kernel_constants(self, tn: EkfTuning) -> Vec:
         tc = np.zeros(kern.TC_SIZE)
@@ -399,16 +401,21 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
     def update(self, t: float, encoders: Sequence[float] | Vec | None = None,
                encoder_rates: Sequence[float] | Vec | None = None,
                gyro: Sequence[float] | Vec | None = None,
-               accel: Sequence[float] | Vec | None = None) -> UpdateResults | None:
+               accel: Sequence[float] | Vec | None = None,
+               encoder_left: float | None = None,
+               encoder_right: float | None = None) -> UpdateResults | None:
         """Apply the measurements given, all taken at time ``t`` (s), in one update:
         ``encoders`` (2,) rad and ``encoder_rates`` (2,) rad/s of the wheels relative to the
-        body, ``gyro`` (3,) rad/s and ``accel`` (3,) m/s² in sensor axes. Each sensor is
-        gated on its own NIS (its block of S); the accepted ones update together (Joseph
-        form). Returns the per-sensor results, or None when ``t`` is older than
-        ``max_late_s``."""
+        body, ``gyro`` (3,) rad/s and ``accel`` (3,) m/s² in sensor axes, or one wheel's
+        angle alone, ``encoder_left`` / ``encoder_right`` rad (each drive's position comes
+        in its own frame). Each sensor is gated on its own NIS (its block of S); the
+        accepted ones update together (Joseph form). Returns the per-sensor results, or None
+        when ``t`` is older than ``max_late_s``."""
         zs = (_as_measurement("encoders", encoders, 2),
               _as_measurement("encoder_rates", encoder_rates, 2),
-              _as_measurement("gyro", gyro, 3), _as_measurement("accel", accel, 3))
+              _as_measurement("gyro", gyro, 3), _as_measurement("accel", accel, 3),
+              _as_measurement("encoder_left", encoder_left, 1),
+              _as_measurement("encoder_right", encoder_right, 1))
         if not self.predict_to(t):
             return None
         x, P, tau = self._arrays()
@@ -416,7 +423,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         m = kern.measure(self._mc, self._tc, x, P, tau, self._lin, *zs, t, out, self._K,
                          self._stats, self._last_t)
         last = (t, out)
-        for slot in range(4):
+        for slot in range(kern.N_SLOTS):
             if zs[slot].size:
                 self._last_out[slot] = last
         if m:
@@ -487,11 +494,13 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
                 "ok": not (stale or often or diverging)}
 
 
-def _as_measurement(name: str, value: Sequence[float] | Vec | None, m: int) -> Vec:
+def _as_measurement(name: str, value: float | Sequence[float] | Vec | None, m: int) -> Vec:
     """A measurement as the kernel takes it: (m,) float64, or empty when absent."""
     if value is None:
         return _EMPTY
     v = np.asarray(value, dtype=np.float64)
+    if m == 1 and v.ndim == 0:
+        v = v.reshape(1)
     if v.shape != (m,):
         raise ValueError(f"measurement '{name}' needs {m} values, got shape {v.shape}")
     if not v.flags.c_contiguous:

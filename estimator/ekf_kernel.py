@@ -30,10 +30,13 @@ Vec = NDArray[np.float64]
 N = 18  # state dimension (estimator.ekf.N_STATE)
 PARAM_COLS = (12, 13, 14, 16, 17)  # η, b, push, torque disturbances: enter through qdd
 
-SENSORS = ("encoders", "encoder_rates", "gyro", "accel")
-SENSOR_DIMS = (2, 2, 3, 3)
-SENSOR_OFFSETS = (0, 2, 4, 7)
-N_SENSOR_ROWS = 10
+# measurement slots: both wheels' angles, both wheels' rates, gyro, accelerometer, and each
+# wheel's angle alone (the drives send their positions in separate frames, each timestamped)
+SENSORS = ("encoders", "encoder_rates", "gyro", "accel", "encoder_left", "encoder_right")
+SENSOR_DIMS = (2, 2, 3, 3, 1, 1)
+SENSOR_OFFSETS = (0, 2, 4, 7, 10, 11)
+N_SENSOR_ROWS = 12
+N_SLOTS = 6
 
 
 # indices into the kernels' constants vector ``tc`` (built by KrangEkf._kernel_constants)
@@ -43,23 +46,23 @@ R_IMU = 8  # 3 entries, m, x1y1z1
 S_IMU = 11  # 9 entries, row-major: rows are the sensor axes in x1y1z1
 VAR_ENC, VAR_RATE, VAR_GYRO, VAR_ACC = 20, 21, 22, 23
 Q_RATE = 24  # 18 entries: process noise per second of each state (diagonal)
-GATES = 42  # 11 entries: χ² gate by measurement dimension 0..10
-TC_SIZE = 53
+GATES = 42  # 13 entries: χ² gate by measurement dimension 0..12
+TC_SIZE = 55
 
 # the linearization buffer ``lin`` (LIN_SIZE,): J = ∂qdd/∂state (3,18), qdd (3,),
 # dtau = ∂qdd/∂τ (3,2), A⁻¹ (3,3), and the point (x, τ) it was taken at
 LIN_J, LIN_QDD, LIN_DTAU, LIN_AINV, LIN_X, LIN_TAU, LIN_SIZE = 0, 54, 57, 63, 72, 90, 92
 
 # one update's outputs ``out`` (OUT_SIZE,): innovations y at SENSOR_OFFSETS, the innovation
-# covariance (10,10) whose diagonal blocks are each sensor's S, then per sensor slot its
+# covariance (12,12) whose diagonal blocks are each sensor's S, then per sensor slot its
 # NIS, accepted flag (1/0) and present flag (1/0)
-OUT_Y, OUT_S, OUT_NIS, OUT_ACCEPTED, OUT_PRESENT, OUT_SIZE = 0, 10, 110, 114, 118, 122
+OUT_Y, OUT_S, OUT_NIS, OUT_ACCEPTED, OUT_PRESENT, OUT_SIZE = 0, 12, 156, 162, 168, 174
 
 # per-sensor statistics ``stats`` (STATS_SIZE,) int64: (updates, gated) per slot, then a ring
 # of the last RING gating outcomes per slot with its position, fill and sum
 RING = 200
-ST_COUNTS, ST_POS, ST_FILL, ST_SUM, ST_RING = 0, 8, 12, 16, 20
-STATS_SIZE = ST_RING + 4 * RING
+ST_COUNTS, ST_POS, ST_FILL, ST_SUM, ST_RING = 0, 12, 18, 24, 30
+STATS_SIZE = ST_RING + N_SLOTS * RING
 
 
 @njit(cache=True)
@@ -216,7 +219,7 @@ def predict(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, dt: float, n: int, F: Ve
 @njit(cache=True)
 def sensor_model(mc: Vec, tc: Vec, slot: int, x: Vec, tau: Vec, lin: Vec, h: Vec, H: Vec,
                  R: Vec) -> int:
-    """Prediction h, Jacobian H (rows, 16) and noise R of sensor ``slot`` (index into
+    """Prediction h, Jacobian H (rows, 18) and noise R of sensor ``slot`` (index into
     SENSORS) at the state x; returns its dimension. Rows of h, H and R beyond it are left."""
     m = SENSOR_DIMS[slot]
     for i in range(m):
@@ -237,6 +240,15 @@ def sensor_model(mc: Vec, tc: Vec, slot: int, x: Vec, tau: Vec, lin: Vec, h: Vec
             if slot == 0:
                 h[i] += x[15]
             R[i, i] = tc[VAR_ENC] if slot == 0 else tc[VAR_RATE]
+        return m
+    if slot == 4 or slot == 5:  # one wheel's angle θ + φ + c relative to the body
+        sign = -1.0 if slot == 4 else 1.0
+        H[0, 0] = mc[BR]
+        H[0, 1] = sign * mc[BL]
+        H[0, 2] = 1.0
+        H[0, 15] = 1.0
+        h[0] = H[0, 0] * x[0] + H[0, 1] * x[1] + x[2] + x[15]
+        R[0, 0] = tc[VAR_ENC]
         return m
     q = mc[KAPPA] - x[2]
     sq, cq = math.sin(q), math.cos(q)
@@ -315,10 +327,11 @@ def _chol_solve(L: Vec, n: int, b: Vec) -> None:
 
 @njit(cache=True)
 def measure(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, enc: Vec, rate: Vec,
-            gyro: Vec, accel: Vec, t: float, out: Vec, K: Vec, stats: Vec,
-            last_t: Vec) -> int:
+            gyro: Vec, accel: Vec, enc_l: Vec, enc_r: Vec, t: float, out: Vec, K: Vec,
+            stats: Vec, last_t: Vec) -> int:
     """One batched update with the sensors whose arrays are not empty: ``enc`` (2,) rad,
-    ``rate`` (2,) rad/s, ``gyro`` (3,) rad/s, ``accel`` (3,) m/s², all taken at ``t`` s.
+    ``rate`` (2,) rad/s, ``gyro`` (3,) rad/s, ``accel`` (3,) m/s², ``enc_l`` and ``enc_r``
+    (1,) rad, all taken at ``t`` s.
     Each is gated on its own NIS against the gate for its dimension; the accepted ones
     update x and P together (Joseph form, P symmetrized).
 
@@ -326,12 +339,12 @@ def measure(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, enc: Vec, rate
     ring into ``stats`` and ``t`` into last_t[slot]. Returns m, the number of rows applied.
     A non-positive-definite S is gated (NIS = inf)."""
     z = np.empty(N_SENSOR_ROWS)
-    present = np.zeros(4, dtype=np.bool_)
-    for slot in range(4):
+    present = np.zeros(N_SLOTS, dtype=np.bool_)
+    for slot in range(N_SLOTS):
         out[OUT_NIS + slot] = math.nan
         out[OUT_ACCEPTED + slot] = 0.0
         out[OUT_PRESENT + slot] = 0.0
-    for slot, v in enumerate((enc, rate, gyro, accel)):
+    for slot, v in enumerate((enc, rate, gyro, accel, enc_l, enc_r)):
         if v.size == 0:
             continue
         present[slot] = True
@@ -339,14 +352,14 @@ def measure(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, enc: Vec, rate
             z[SENSOR_OFFSETS[slot] + i] = v[i]
     y_out = out[OUT_Y:OUT_S]
     S_out = out[OUT_S:OUT_NIS].reshape((N_SENSOR_ROWS, N_SENSOR_ROWS))
-    accepted = np.zeros(4, dtype=np.bool_)
+    accepted = np.zeros(N_SLOTS, dtype=np.bool_)
     Hs = np.empty((N_SENSOR_ROWS, N))
     Rs = np.zeros((N_SENSOR_ROWS, N_SENSOR_ROWS))
     h = np.empty(3)
     Hb = np.empty((3, N))
     Rb = np.empty((3, 3))
     PHt = np.empty((N, N_SENSOR_ROWS))
-    for slot in range(4):
+    for slot in range(N_SLOTS):
         if not present[slot]:
             continue
         off = SENSOR_OFFSETS[slot]
@@ -401,7 +414,7 @@ def measure(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, enc: Vec, rate
     # the accepted rows, stacked
     rows = np.empty(N_SENSOR_ROWS, dtype=np.int64)
     m = 0
-    for slot in range(4):
+    for slot in range(N_SLOTS):
         if accepted[slot]:
             for i in range(SENSOR_DIMS[slot]):
                 rows[m] = SENSOR_OFFSETS[slot] + i
@@ -418,7 +431,7 @@ def measure(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, enc: Vec, rate
             HPHt[a, b] = v
             S[a, b] = v + Rs[rows[a], rows[b]]
     if not _cholesky(S, m):  # the blocks were SPD, the whole is not: apply nothing
-        for slot in range(4):
+        for slot in range(N_SLOTS):
             if accepted[slot]:  # and count them as gated
                 out[OUT_ACCEPTED + slot] = 0.0
                 stats[ST_COUNTS + 2 * slot] -= 1

@@ -161,6 +161,13 @@ class Plant:
         d[IX.XD:] = qdd
         return d, qdd, tau
 
+    def hold(self) -> None:
+        """Advance one step ``dt`` on the stand: the pose kept, at rest, no acceleration."""
+        self.state[IX.XD:] = 0.0
+        self.last_qdd = np.zeros(3)
+        self.last_tau = np.zeros(2)
+        self.t += self.dt
+
     def step(self, currents: Sequence[float] = (0.0, 0.0)) -> None:
         """Advance one step ``dt`` with motor currents (i_L, i_R) A held constant."""
         i = np.asarray(currents, dtype=float)

@@ -60,6 +60,7 @@ class VirtualKrang:
         self._threads: list[threading.Thread] = []
         self._next_imu = 0.0
         self._enc0 = self.plant.wheel_angles_rel_body()
+        self.on_stand = False  # True: held still at its pose (the plant is not integrated)
 
     @property
     def t(self) -> float:
@@ -76,7 +77,10 @@ class VirtualKrang:
     def step(self) -> list[Frame]:
         """One plant step with the drives' currents; returns the frames now due."""
         with self._lock:
-            self.plant.step((self.left.current, self.right.current))
+            if self.on_stand:
+                self.plant.hold()
+            else:
+                self.plant.step((self.left.current, self.right.current))
             s, t = self.plant.state, self.plant.t
             xd, psid, phid = (float(v) for v in s[IX.XD:])
             rate_l, rate_r = wheel_rates_rel_body(self.plant.params, xd, psid, phid)

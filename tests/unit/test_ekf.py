@@ -41,7 +41,8 @@ def central_difference(fn, x0: np.ndarray) -> np.ndarray:
     return np.array(cols).T
 
 
-@pytest.mark.parametrize("sensor", ["encoders", "encoder_rates", "gyro", "accel"])
+@pytest.mark.parametrize("sensor", ["encoders", "encoder_rates", "gyro", "accel",
+                                    "encoder_left", "encoder_right"])
 def test_measurement_jacobians_match_finite_differences(sensor: str) -> None:
     ekf = moving_ekf()
     x0 = ekf.x.copy()
@@ -250,3 +251,18 @@ def test_batched_update_equals_the_textbook_joseph_update() -> None:
         Sb = S[sl, sl]
         assert r[s].nis == pytest.approx(float(y[sl] @ np.linalg.solve(Sb, y[sl])), rel=1e-9)
         np.testing.assert_allclose(r[s].S, Sb, rtol=1e-12)
+
+
+def test_one_wheel_at_a_time_equals_both_together() -> None:
+    """Each drive's position comes in its own frame: two one-wheel updates at the same time
+    give what one two-wheel update gives (the encoders' model is linear)."""
+    a, b = moving_ekf(4), moving_ekf(4)
+    a.t = b.t = 0.0
+    z = a.measurement_model("encoders")[0] + np.array([4e-5, -3e-5])
+    a.update(0.0, encoders=z)
+    b.update(0.0, encoder_left=z[0])
+    b.update(0.0, encoder_right=float(z[1]))
+    np.testing.assert_allclose(b.x, a.x, rtol=1e-9, atol=1e-13)
+    np.testing.assert_allclose(b.P, a.P, rtol=1e-6, atol=1e-15)
+    assert b.sensor_counts == {"encoder_left": {"updates": 1, "gated": 0},
+                               "encoder_right": {"updates": 1, "gated": 0}}

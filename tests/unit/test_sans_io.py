@@ -12,9 +12,11 @@ PURE = ["frames", "scaling", "canopen_codec", "amc_codec", "dmu_codec", "ds402",
         "imu_stream", "torque", "protocol", "virtual/devices"]
 FORBIDDEN = {"socket", "can", "zenoh", "asyncio", "threading", "time", "select", "selectors"}
 ROOT = Path(__file__).resolve().parents[2] / "krang_hw"
+# the estimator's run-time path too: online and in replay it must read no clock and no bus
+ESTIMATOR = ["ekf", "ekf_kernel", "kane_kernel", "imu_kinematics", "model", "feed", "online"]
 
 
-@pytest.mark.parametrize("name", PURE)
+@pytest.mark.parametrize("name", PURE + [f"../estimator/{n}" for n in ESTIMATOR])
 def test_module_is_sans_io(name: str) -> None:
     tree = ast.parse((ROOT / f"{name}.py").read_text())
     imported = set()
