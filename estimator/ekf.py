@@ -35,12 +35,12 @@ encoder angles (θ + φ relative to the start-up zero, both wheels), encoder rat
 position predicted from the Kane accelerations, plus bias). Each update is gated by its
 Mahalanobis distance against the χ² quantile for its dimension, and counted.
 
-Built on filterpy's ExtendedKalmanFilter: the textbook symbols (x, P, F, Q, K, y, S) and
-shapes are filterpy's; predict and update are re-implemented as compiled kernels
-(``estimator.ekf_kernel``, numba): Cholesky solves instead of ``inv``, the Joseph form and
-a symmetrized P, no per-step allocations of filterpy's. This class keeps time, late
-samples, counts and health. Deterministic: the same timestamps, inputs and measurements
-give bit-identical results (no fast-math, fixed summation order).
+Built on filterpy's ExtendedKalmanFilter: the textbook symbols (x, P, F, Q, K) and shapes
+are filterpy's (each sensor's y and S are in its ``UpdateResult``); predict and update are
+re-implemented as compiled kernels (``estimator.ekf_kernel``, numba): Cholesky solves
+instead of ``inv``, the Joseph form and a symmetrized P, no per-step allocations. This
+class keeps time, late samples, counts and health. Deterministic: the same timestamps,
+inputs and measurements give bit-identical results (no fast-math, fixed summation order).
 """
 
 from __future__ import annotations
