@@ -46,6 +46,7 @@ inputs and measurements give bit-identical results (no fast-math, fixed summatio
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 
@@ -119,27 +120,56 @@ class UpdateResult:
 @dataclass
 class StandingInit:
     """Initialization from ≥ ``duration_s`` of standing data: pitch from the mean specific
-    force (gravity), gyro bias from the mean rate, and the covariance of both."""
+    force (gravity), gyro bias from the mean rate, and the covariance of both.
+
+    The robot must stand still: the window slides until the spread of every axis is within
+    ``still_factor`` times the IMU's specified noise (a robot rocking on its stand, or being
+    carried, would bias the pitch and the gyro bias)."""
 
     imu: ImuParams
     robot: RobotParams
     duration_s: float = 1.0
-    _gyro: list[tuple[float, float, float]] = field(default_factory=list)
-    _accel: list[tuple[float, float, float]] = field(default_factory=list)
-    _t0: float | None = None
-    _t1: float | None = None
+    still_factor: float = 3.0
+    _t: deque[float] = field(default_factory=deque)
+    _gyro: deque[tuple[float, float, float]] = field(default_factory=deque)
+    _accel: deque[tuple[float, float, float]] = field(default_factory=deque)
+    restarts: int = 0  # windows given up because the robot was moving
 
     def add(self, t: float, gyro: tuple[float, float, float],
             accel: tuple[float, float, float]) -> None:
-        self._t0 = t if self._t0 is None else self._t0
-        self._t1 = t
+        """One IMU sample: time s, rate rad/s and specific force m/s² in sensor axes."""
+        self._t.append(t)
         self._gyro.append(gyro)
         self._accel.append(accel)
+        while self._t and t - self._t[0] > self.duration_s:
+            self._t.popleft()
+            self._gyro.popleft()
+            self._accel.popleft()
+
+    def _span_ok(self) -> bool:
+        return len(self._t) > 1 and self._t[-1] - self._t[0] >= self.duration_s - 1e-9
+
+    def motion(self) -> tuple[float, float]:
+        """The largest per-axis standard deviation of the window, as multiples of the
+        specified noise: (gyro, accelerometer)."""
+        p = self.imu
+        g = float(np.max(np.std(np.array(self._gyro), axis=0))) / (p.gyro_noise_dps * DEG)
+        a = float(np.max(np.std(np.array(self._accel), axis=0))) / (p.accel_noise_g * G0)
+        return g, a
 
     @property
     def ready(self) -> bool:
-        return (self._t0 is not None and self._t1 is not None
-                and self._t1 - self._t0 >= self.duration_s)
+        """A full window, and the robot still during it (else the window starts over)."""
+        if not self._span_ok():
+            return False
+        g, a = self.motion()
+        if g <= self.still_factor and a <= self.still_factor:
+            return True
+        self.restarts += 1
+        self._t.clear()
+        self._gyro.clear()
+        self._accel.clear()
+        return False
 
     def mean_accel(self) -> Vec:
         """Mean specific force of the standing data, sensor axes, m/s²."""
@@ -147,7 +177,7 @@ class StandingInit:
 
     def result(self) -> tuple[float, Vec]:
         """(φ rad, gyro bias (3,) rad/s)."""
-        if not self.ready:
+        if not self._span_ok():
             raise ValueError(f"standing initialization needs {self.duration_s} s of IMU "
                              f"data; have {len(self._gyro)} samples")
         q, _ = self._q_and_gradient()
@@ -168,7 +198,7 @@ class StandingInit:
         samples (and drifted over the window); the accelerometer bias is unknown (its turn-on
         spread) and tilts the measured gravity, so φ's error is correlated with it."""
         p, n = self.imu, len(self._gyro)
-        T = 0.0 if self._t0 is None or self._t1 is None else self._t1 - self._t0
+        T = self._t[-1] - self._t[0] if self._t else 0.0
         var_g = ((p.gyro_noise_dps * DEG) ** 2 / n
                  + (p.gyro_bias_walk_dps_rt_s * DEG) ** 2 * T / 3.0)
         var_b = (p.accel_bias_g * G0) ** 2

@@ -266,3 +266,20 @@ def test_one_wheel_at_a_time_equals_both_together() -> None:
     np.testing.assert_allclose(b.P, a.P, rtol=1e-6, atol=1e-15)
     assert b.sensor_counts == {"encoder_left": {"updates": 1, "gated": 0},
                                "encoder_right": {"updates": 1, "gated": 0}}
+
+
+def test_standing_initialization_waits_for_the_robot_to_be_still() -> None:
+    """Rocking (rates 10x the gyro noise) restarts the window; 1 s of stillness then
+    initializes."""
+    rng = np.random.default_rng(5)
+    init = StandingInit(IMU, ROBOT, duration_s=1.0)
+    f = (6.9, 6.9, 0.1)
+    for k in range(1500):
+        rock = 0.05 * math.sin(2 * math.pi * 2.0 * k * 1e-3)  # 2 Hz, 0.05 rad/s ≈ 3 °/s
+        init.add(k * 1e-3, (rock, 0.0, 0.0), f)
+        assert not init.ready
+    assert init.restarts >= 1 and init.motion()[0] > 3.0
+    sd = math.radians(IMU.gyro_noise_dps)
+    for k in range(1500, 2502):
+        init.add(k * 1e-3, tuple(rng.normal(0.0, sd, 3)), f)
+    assert init.ready and init.motion()[0] < 1.5
