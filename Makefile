@@ -14,7 +14,7 @@ help:
 	@echo "make test-hil   hardware-in-the-loop tests only (scripts/with-vcan)"
 	@echo "make lint       ruff"
 	@echo "make bench      speed benches (native), each beside its baseline"
-	@echo "make bench-accuracy  Monte-Carlo estimator accuracy (about 40 min on 2 cores)"
+	@echo "make bench-accuracy  Monte-Carlo estimator accuracy (about 38 min on 2 cores)"
 
 $(STAMP): pyproject.toml
 	scripts/bootstrap "$(PYTHON)" "$(VENV)"
