@@ -2,16 +2,18 @@
 (../shared/docs/reference-robot.md via estimator/reference_robot.toml) and the protocol
 facts of docs/krang-hardware.md; a user file overrides any subset of keys.
 
-Sections: [bus], [drives], [imu_bus], [limits], [robot] (mechanics), [drivetrain], [imu].
+Sections: [bus], [drives], [imu_bus], [limits], [robot] (mechanics), [drivetrain], [imu],
+[estimator] (the EKF's noise model and behaviour, ``estimator.ekf.EkfTuning``, plus the
+standing-initialization time and the command timeout of its torque input).
 """
 
 from __future__ import annotations
 
 import copy
 import tomllib
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import can
 
@@ -21,6 +23,10 @@ from krang_hw.imu_stream import ImuStreamParams
 from krang_hw.protocol import ProtocolConfig
 from krang_hw.startup import StartupParams
 from krang_hw.torque import TorqueLimits
+
+if TYPE_CHECKING:
+    from estimator.ekf import EkfTuning
+    from estimator.feed import EstimatorFeed
 
 __all__ = ["KrangConfig"]
 
@@ -48,6 +54,11 @@ class KrangConfig:
         tables["robot"] = dict(ref["mechanics"])
         tables["drivetrain"] = dict(ref["drivetrain"])
         tables["imu"] = dict(ref["imu"])
+        from estimator.ekf import EkfTuning  # not at import time: it loads numba
+
+        est: dict[str, Any] = {k: list(v) if isinstance(v, tuple) else v
+                               for k, v in asdict(EkfTuning()).items()}
+        tables["estimator"] = {"init_s": 1.0, "command_timeout_s": 0.1, **est}
         return cls(tables)
 
     @classmethod
@@ -74,6 +85,11 @@ class KrangConfig:
                         and not isinstance(value, (int, float)):
                     raise ValueError(f"{path}: [{section}] {key} must be a number, "
                                      f"got {value!r}")
+                if isinstance(default, list) and (
+                        not isinstance(value, list) or len(value) != len(default)
+                        or not all(isinstance(v, (int, float)) for v in value)):
+                    raise ValueError(f"{path}: [{section}] {key} must be a list of "
+                                     f"{len(default)} numbers, got {value!r}")
                 base[section][key] = value
         cfg = cls(base)
         cfg.robot()  # validates the mechanics
@@ -90,6 +106,25 @@ class KrangConfig:
         for k in ("position", "x_axis", "y_axis", "z_axis"):
             t[k] = tuple(float(v) for v in t[k])
         return ImuParams(**t)
+
+    def ekf_tuning(self) -> EkfTuning:
+        """The EKF's tuning from [estimator] (units as in ``EkfTuning``)."""
+        from estimator.ekf import EkfTuning
+
+        t = {k: tuple(float(x) for x in v) if isinstance(v, list) else v
+             for k, v in self.tables["estimator"].items()
+             if k not in ("init_s", "command_timeout_s")}
+        return EkfTuning(**t)
+
+    def estimator_feed(self) -> EstimatorFeed:
+        """The EKF driven by the protocol's events, configured from [robot], [drivetrain],
+        [imu] and [estimator]: what the daemon and replay run."""
+        from estimator.feed import EstimatorFeed
+
+        e = self.tables["estimator"]
+        return EstimatorFeed(self.robot(), self.imu(), self.drivetrain(), self.ekf_tuning(),
+                             init_s=float(e["init_s"]),
+                             command_timeout_s=float(e["command_timeout_s"]))
 
     def protocol_config(self) -> ProtocolConfig:
         """The driver's configuration from [drives], [imu_bus], [limits], [drivetrain]."""

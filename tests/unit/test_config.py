@@ -72,3 +72,22 @@ def test_open_bus_error_says_what_to_do() -> None:
     cfg.tables["bus"]["channel"] = "nosuchcan9"
     with pytest.raises(BusError, match="ip link set nosuchcan9 type can bitrate 1000000"):
         cfg.open_bus()
+
+
+def test_estimator_section(tmp_path: Path) -> None:
+    """[estimator] holds the EKF's tuning: defaults are EkfTuning's, overrides reach the
+    filter, and a list of the wrong length is refused with the key named."""
+    from estimator.ekf import EkfTuning
+
+    assert KrangConfig.default().ekf_tuning() == EkfTuning()
+    f = tmp_path / "k.toml"
+    f.write_text("[estimator]\ntorque_abs_sigma = 0.08\ninit_s = 2.0\n"
+                 "accel_noise_density = [1e-4, 1e-4, 2e-4]\n")
+    cfg = KrangConfig.load(f)
+    feed = cfg.estimator_feed()
+    assert feed.ekf.tuning.torque_abs_sigma == 0.08
+    assert feed.ekf.tuning.accel_noise_density == (1e-4, 1e-4, 2e-4)
+    assert feed.init.duration_s == 2.0
+    f.write_text("[estimator]\naccel_noise_density = [1e-4, 1e-4]\n")
+    with pytest.raises(ValueError, match="accel_noise_density must be a list of 3 numbers"):
+        KrangConfig.load(f)
