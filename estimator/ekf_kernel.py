@@ -20,7 +20,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from estimator.imu_kinematics import specific_force_into
-from estimator.kane_kernel import BL, BR, GRAV, KAPPA, qdd_jacobians_into
+from estimator.kane_kernel import BL, BR, GRAV, KAPPA, qdd_jacobians_into, wheel_rates
 
 __all__ = ["LIN_SIZE", "N_SENSOR_ROWS", "OUT_SIZE", "SENSORS", "SENSOR_DIMS",
            "SENSOR_OFFSETS", "STATS_SIZE", "TC_SIZE", "linearize", "measure", "predict",
@@ -66,14 +66,6 @@ STATS_SIZE = ST_RING + N_SLOTS * RING
 
 
 @njit(cache=True)
-def _wheel_rates(mc: Vec, x: Vec) -> tuple[float, float]:
-    """Wheel rates relative to the body (θ̇_L + φ̇, θ̇_R + φ̇), rad/s."""
-    a = mc[BR] * x[3] + x[5]
-    b = mc[BL] * x[4]
-    return a - b, a + b
-
-
-@njit(cache=True)
 def linearize(mc: Vec, tc: Vec, x: Vec, tau: Vec, lin: Vec) -> None:
     """qdd and J = ∂qdd/∂state (3,18) at the state x with the commanded torques tau, into
     ``lin`` (layout above), with the point they were taken at.
@@ -87,7 +79,7 @@ def linearize(mc: Vec, tc: Vec, x: Vec, tau: Vec, lin: Vec) -> None:
     q = mc[KAPPA] - x[2]
     s, c = math.sin(q), math.cos(q)
     eta, fric, push = x[12], x[13], x[14]
-    rel_l, rel_r = _wheel_rates(mc, x)
+    rel_l, rel_r = wheel_rates(mc, x[3], x[4], x[5])
     tl = eta * tau[0] - fric * rel_l + x[16]
     tr = eta * tau[1] - fric * rel_r + x[17]
     px, py, pz = tc[PUSH_POINT], tc[PUSH_POINT + 1], tc[PUSH_POINT + 2]
@@ -137,7 +129,7 @@ def _qdd_now(mc: Vec, tc: Vec, x: Vec, tau: Vec, lin: Vec, out: Vec) -> None:
 @njit(cache=True)
 def _torque_var(mc: Vec, tc: Vec, x: Vec, tau: Vec) -> tuple[float, float]:
     """Stationary variances (N·m²) of the wheel-torque disturbances d_L, d_R."""
-    rel_l, rel_r = _wheel_rates(mc, x)
+    rel_l, rel_r = wheel_rates(mc, x[3], x[4], x[5])
     sl = tc[TORQUE_ABS] + tc[TORQUE_REL] * abs(tau[0]) + tc[FRICTION] * abs(rel_l)
     sr = tc[TORQUE_ABS] + tc[TORQUE_REL] * abs(tau[1]) + tc[FRICTION] * abs(rel_r)
     return sl * sl, sr * sr

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from estimator.params import RobotParams
 
-__all__ = ["model_constants", "qdd_jacobians_into", "solve_acc", "terms"]
+__all__ = ["model_constants", "qdd_jacobians_into", "solve_acc", "terms", "wheel_rates"]
 
 Vec = NDArray[np.float64]
 
@@ -47,6 +47,15 @@ def model_constants(p: RobotParams) -> Vec:
     c[GRAV] = p.g
     c[KAPPA] = p.kappa
     return c
+
+
+@njit(cache=True)
+def wheel_rates(mc: Vec, xd: float, psid: float, phid: float) -> tuple[float, float]:
+    """(θ̇_L + φ̇, θ̇_R + φ̇), rad/s: each wheel's rate relative to the body, what the
+    body-mounted encoders and the motors' friction see (seed eqs. 10-11; the rows of B)."""
+    a = mc[BR] * xd + phid
+    b = mc[BL] * psid
+    return a - b, a + b
 
 
 @njit(cache=True)

@@ -34,6 +34,7 @@ from estimator.kane_kernel import (
     qdd_jacobians_into,
     solve_acc,
     terms,
+    wheel_rates,
 )
 from estimator.params import RobotParams
 
@@ -64,6 +65,7 @@ class WipModel:
         self.kappa = p.kappa
         # load (or compile) the kernels now, not in the first real-time step
         self.qdd_jacobians(self.kappa, np.zeros(3), np.zeros(2))
+        self.wheel_rates(0.0, 0.0, 0.0)
 
     def mass_matrix(self, q_imu: float) -> Vec:
         """A(q_imu), (3,3), kg / kg·m / kg·m² per row and column of (ẋ, ψ̇, φ̇)."""
@@ -133,14 +135,10 @@ class WipModel:
                               e1, e2, e3)
         return np.array(acc)
 
-    def solve_mass(self, q_imu: float, b: Vec) -> Vec:
-        """A(q_imu)⁻¹ b for a generalized force b (3,), by cofactors (A is SPD 3x3)."""
-        A = self.mass_matrix(q_imu)
-        (a11, a12, a13), (_, a22, a23), (_, _, a33) = A
-        c11, c12, c13 = a22 * a33 - a23 * a23, a13 * a23 - a12 * a33, a12 * a23 - a13 * a22
-        c22, c23, c33 = a11 * a33 - a13 * a13, a12 * a13 - a11 * a23, a11 * a22 - a12 * a12
-        inv = np.array([[c11, c12, c13], [c12, c22, c23], [c13, c23, c33]])
-        return inv @ np.asarray(b, dtype=float) / (a11 * c11 + a12 * c12 + a13 * c13)
+    def wheel_rates(self, xd: float, psid: float, phid: float) -> tuple[float, float]:
+        """(θ̇_L + φ̇, θ̇_R + φ̇), rad/s: each wheel's rate relative to the body (what the
+        body-mounted encoders and the motors' friction see), from the speeds."""
+        return wheel_rates(self.consts, float(xd), float(psid), float(phid))
 
     def qdd_jacobians(self, q_imu: float, qd: Vec, tau: Vec,
                       q_ext: Vec | None = None) -> tuple[Vec, Vec, Vec, Vec]:

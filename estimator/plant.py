@@ -27,17 +27,9 @@ from numpy.typing import NDArray
 from estimator.model import WipModel
 from estimator.params import DriveTrain, RobotParams, TorqueDisturbance
 
-__all__ = ["IX", "Plant", "Push", "wheel_rates_rel_body"]
+__all__ = ["IX", "Plant", "Push"]
 
 Vec = NDArray[np.float64]
-
-
-def wheel_rates_rel_body(p: RobotParams, xd: float, psid: float,
-                         phid: float) -> tuple[float, float]:
-    """(θ̇_L + φ̇, θ̇_R + φ̇), rad/s: each wheel's rate relative to the body, what the
-    body-mounted encoders and the motors' friction see (seed eqs. 10-11)."""
-    return (xd / p.R - p.L * psid / (2 * p.R) + phid,
-            xd / p.R + p.L * psid / (2 * p.R) + phid)
 
 
 class IX:
@@ -124,8 +116,7 @@ class Plant:
     def wheel_torques(self, currents: Vec, qd: Vec) -> Vec:
         """Net torque on each wheel, N·m: motor current × torque per amp minus viscous
         friction on the wheel's rate relative to the body."""
-        rel_l, rel_r = wheel_rates_rel_body(self.params, float(qd[0]), float(qd[1]),
-                                            float(qd[2]))
+        rel_l, rel_r = self.model.wheel_rates(qd[0], qd[1], qd[2])
         m_l, m_r = currents[0] * self.torque_per_amp, currents[1] * self.torque_per_amp
         tau = np.array([m_l - self.friction * rel_l, m_r - self.friction * rel_r])
         d = self.disturbance

@@ -16,7 +16,7 @@ from numpy.typing import NDArray
 
 from estimator.imu_kinematics import body_rate, sensor_matrix, specific_force
 from estimator.params import DriveTrain, ImuParams, RobotParams
-from estimator.plant import IX, Plant, wheel_rates_rel_body
+from estimator.plant import IX, Plant
 
 __all__ = ["G0", "EncoderModel", "EncoderReading", "ImuModel", "ImuReading"]
 
@@ -53,7 +53,7 @@ class EncoderModel:
         k = self.rad_per_count
         ang = tuple(round((a - z) / k) * k for a, z in zip(rel, self.zero, strict=True))
         xd, psid, phid = (float(v) for v in plant.state[IX.XD:])
-        rate = wheel_rates_rel_body(plant.params, xd, psid, phid)
+        rate = plant.model.wheel_rates(xd, psid, phid)
         return EncoderReading(plant.t, (ang[0], ang[1]), rate)
 
 

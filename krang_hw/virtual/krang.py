@@ -19,7 +19,7 @@ import can
 import numpy as np
 
 from estimator.params import DriveTrain, ImuParams, RobotParams
-from estimator.plant import IX, Plant, Push, wheel_rates_rel_body
+from estimator.plant import IX, Plant, Push
 from estimator.sensors import ImuModel
 from krang_hw.driver import from_message, to_message
 from krang_hw.frames import Frame
@@ -83,7 +83,7 @@ class VirtualKrang:
                 self.plant.step((self.left.current, self.right.current))
             s, t = self.plant.state, self.plant.t
             xd, psid, phid = (float(v) for v in s[IX.XD:])
-            rate_l, rate_r = wheel_rates_rel_body(self.plant.params, xd, psid, phid)
+            rate_l, rate_r = self.plant.model.wheel_rates(xd, psid, phid)
             ang_l, ang_r = self.plant.wheel_angles_rel_body()
             self.left.set_motion(ang_l - self._enc0[0], rate_l)
             self.right.set_motion(ang_r - self._enc0[1], rate_r)
