@@ -141,10 +141,22 @@ class StandingInit:
         self._t.append(t)
         self._gyro.append(gyro)
         self._accel.append(accel)
-        while self._t and t - self._t[0] > self.duration_s:
+        # drop the oldest while the rest still spans duration_s: the window is the shortest
+        # tail at least duration_s long (sample times need not fall on a grid)
+        while len(self._t) > 1 and t - self._t[1] >= self.duration_s:
             self._t.popleft()
             self._gyro.popleft()
             self._accel.popleft()
+
+    def span_s(self) -> float:
+        """Time covered by the window, s."""
+        return self._t[-1] - self._t[0] if self._t else 0.0
+
+    def last_t(self) -> float:
+        """Time of the newest sample, s."""
+        if not self._t:
+            raise ValueError("StandingInit: no samples yet")
+        return self._t[-1]
 
     def _span_ok(self) -> bool:
         return len(self._t) > 1 and self._t[-1] - self._t[0] >= self.duration_s - 1e-9

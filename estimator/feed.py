@@ -5,9 +5,13 @@ Sans-I/O like the protocol: it takes the events of ``krang_hw.protocol.KrangProt
 (each with the kernel timestamp of its frame) and the torque commands as they are sent, and
 reads no clock, so the same frames give bit-identical estimates online and offline.
 
-- ``ImuSample``: the first ``init_s`` seconds of samples initialize the filter
-  (``StandingInit``: the robot must stand still, on its stand), then each sample is one
-  gyro + accelerometer update at its own timestamp.
+- ``ImuSample``: while the robot stands on its stand, the last ``init_s`` seconds of
+  samples are the standing data (``StandingInit``: it must stand still); ``start()``, when
+  the robot leaves the stand, initializes the filter from them. From then on each sample is
+  one gyro + accelerometer update at its own timestamp. The filter does not run while the
+  robot is held: the Kane model assumes it is free, and a held robot that does not fall
+  would be explained away as an accelerometer bias. ``auto_start`` starts as soon as the
+  standing data are complete (a simulation that releases the robot then).
 - ``WheelFeedback`` POSITION (rad, wheel relative to the body, robot signs): one wheel's
   encoder update at its frame's timestamp, relative to the positions at initialization.
 - ``WheelFeedback`` CURRENT (A): the torque the EKF integrates when no command has been
@@ -51,7 +55,8 @@ class EstimatorFeed:
 
     def __init__(self, robot: RobotParams, imu: ImuParams, drivetrain: DriveTrain,
                  tuning: EkfTuning | None = None, init_s: float = 1.0,
-                 command_timeout_s: float = 0.1) -> None:
+                 command_timeout_s: float = 0.1, auto_start: bool = False) -> None:
+        self.auto_start = auto_start
         self.ekf = KrangEkf(robot, imu, tuning)
         self.init = StandingInit(imu, robot, duration_s=init_s)
         self.torque = TorqueInput(self.ekf, drivetrain.wheel_torque_per_amp(),
@@ -65,6 +70,33 @@ class EstimatorFeed:
     @property
     def initialized(self) -> bool:
         return self.ekf.t is not None
+
+    @property
+    def ready(self) -> bool:
+        """Standing data complete (``init_s`` of still IMU samples, both wheels' positions):
+        ``start()`` may be called."""
+        return (self._position[Side.LEFT] is not None and self._position[Side.RIGHT] is not None
+                and self.init.ready)
+
+    def start(self, t: float | None = None) -> Estimate:
+        """The robot leaves its stand at ``t`` s (default: the last standing sample's time,
+        on the frames' clock): initialize the filter from the standing data."""
+        if self.initialized:
+            raise RuntimeError("EstimatorFeed.start: already started")
+        if not self.ready:
+            raise RuntimeError(
+                f"EstimatorFeed.start: standing data incomplete (need {self.init.duration_s} s "
+                f"of still IMU samples and both wheels' positions; have "
+                f"{self.init.span_s():.2f} s, restarts for motion: {self.init.restarts})")
+        left, right = self._position[Side.LEFT], self._position[Side.RIGHT]
+        assert left is not None and right is not None
+        phi, bias = self.init.result()
+        t0 = self.init.last_t() if t is None else t
+        self.ekf.initialize(t0, phi, bias, cov=self.init.covariance())
+        self._zero = {Side.LEFT: left, Side.RIGHT: right}
+        est = self.estimate()
+        assert est is not None
+        return est
 
     def command(self, t: float, tau_l: float, tau_r: float) -> None:
         """A torque command (N·m per wheel) sent at ``t`` s."""
@@ -89,13 +121,9 @@ class EstimatorFeed:
     def _imu(self, ev: ImuSample) -> bool:
         if not self.initialized:
             self.init.add(ev.t, ev.gyro, ev.accel)
-            left, right = self._position[Side.LEFT], self._position[Side.RIGHT]
-            if self.init.ready and left is not None and right is not None:
-                phi, bias = self.init.result()
-                self.ekf.initialize(ev.t, phi, bias, cov=self.init.covariance())
-                self._zero = {Side.LEFT: left, Side.RIGHT: right}
-            else:
-                self.counts["before_init"] += 1
+            self.counts["before_init"] += 1
+            if self.auto_start and self.ready:
+                self.start(ev.t)
             return False
         if self.ekf.update(ev.t, gyro=ev.gyro, accel=ev.accel) is None:
             self.counts["late_dropped"] += 1

@@ -203,3 +203,52 @@ def test_driver_against_krang_sim_process(vcan_channel: str) -> None:
         sim.terminate()
         _, err = sim.communicate(timeout=10)
     assert sim.returncode == 0 and "stopped at t =" in err, err  # SIGTERM: a clean stop
+
+
+def test_ekf_from_live_frames(vcan_channel: str) -> None:
+    """The EKF fed by the running driver's events (EstimatorFeed on on_event), frames with
+    kernel timestamps from real SocketCAN: the virtual Krang stands on its stand at 2°; once
+    a second of still DMU samples is in, start() gives the pitch to within the accelerometer
+    bias (0.003 g ≈ 0.17° per axis, σ), and the updates that follow are accepted."""
+    import math
+
+    from estimator.feed import EstimatorFeed
+    from estimator.params import DriveTrain, ImuParams, RobotParams
+
+    vk = VirtualKrang(bus(vcan_channel), imu_rate_hz=100.0, owns_bus=True, seed=4,
+                      initial_pitch=math.radians(2.0))
+    vk.on_stand = True
+    feed = EstimatorFeed(RobotParams.reference(), ImuParams.reference(),
+                         DriveTrain.reference())
+    lock = threading.Lock()  # on_event runs in the driver's I/O thread
+
+    def on_event(ev: object) -> None:
+        with lock:
+            feed.on_event(ev)  # type: ignore[arg-type]
+
+    vk.start()
+    try:
+        with KrangDriver(bus(vcan_channel), hil_config(), owns_bus=True,
+                         on_event=on_event) as drv:
+            drv.start(timeout_s=20.0)
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline:
+                with lock:
+                    if feed.ready:
+                        start = feed.start()
+                        break
+                time.sleep(0.05)
+            time.sleep(0.2)  # updates from live frames, still on the stand
+            with lock:
+                est = feed.estimate()
+                counts = dict(feed.counts)
+                sensor_counts = feed.ekf.sensor_counts
+    finally:
+        vk.stop()
+    assert est is not None, (counts, feed.init.restarts)
+    assert abs(start.state[2] - math.radians(2.0)) < math.radians(0.6), start.state
+    assert abs(est.state[0]) < 1e-3 and abs(est.state[3]) < 0.01  # standing still
+    assert counts["position_updates"] > 10 and counts["imu_updates"] > 5
+    assert counts["late_dropped"] == 0
+    assert sum(c["gated"] for c in sensor_counts.values()) == 0, sensor_counts
+    assert est.torque_source == "measured"  # nobody commands: the drives' currents (0 A)

@@ -283,3 +283,16 @@ def test_standing_initialization_waits_for_the_robot_to_be_still() -> None:
     for k in range(1500, 2502):
         init.add(k * 1e-3, tuple(rng.normal(0.0, sd, 3)), f)
     assert init.ready and init.motion()[0] < 1.5
+
+
+def test_standing_initialization_with_jittery_timestamps() -> None:
+    """Real frames do not arrive on a grid: 100 Hz with ±3 ms jitter still gives a full
+    window after about a second."""
+    rng = np.random.default_rng(6)
+    init = StandingInit(IMU, ROBOT, duration_s=1.0)
+    t, n = 0.0, 0
+    while not init.ready and n < 200:
+        t += 0.01 + rng.uniform(-0.003, 0.003)
+        init.add(t, (0.0, 0.0, 0.0), (6.9, 6.9, 0.1))
+        n += 1
+    assert init.ready and 95 <= n <= 106 and init.span_s() >= 1.0

@@ -8,6 +8,7 @@ import math
 
 import can
 import numpy as np
+import pytest
 
 from estimator.control import LqrController, Reference
 from estimator.feed import EstimatorFeed
@@ -49,8 +50,10 @@ def run(seconds: float, push_at: float | None = None) -> tuple[EstimatorFeed, li
             feed.on_event(ev)
         deliver(out)
         if not feed.initialized:
-            continue
-        vk.on_stand = False
+            if not feed.ready:
+                continue
+            feed.start(now)  # the robot leaves its stand
+            vk.on_stand = False
         if t_balance is None:
             t_balance = now
         est = feed.estimate()
@@ -108,10 +111,18 @@ def test_measured_currents_take_over_without_commands() -> None:
         for side in (Side.LEFT, Side.RIGHT):
             feed.on_event(WheelFeedback(side, Pdo.POSITION, t, 0.0, 0x637))
         feed.on_event(ImuSample(t, k, g, (9.81 * f[0], 9.81 * f[1], 9.81 * f[2]), 0, 0))
-    assert feed.initialized
+    assert feed.ready and not feed.initialized  # standing data, but still on the stand
+    feed.start()
+    assert feed.initialized and feed.ekf.t == pytest.approx(1.199)
     t = 1.5  # 0.3 s after the last sample, and no command ever
     feed.on_event(WheelFeedback(Side.LEFT, Pdo.CURRENT, t, 2.0, 0x637))
     feed.on_event(WheelFeedback(Side.RIGHT, Pdo.CURRENT, t, -2.0, 0x637))
     k = DRIVE.wheel_torque_per_amp()
     np.testing.assert_allclose(feed.ekf.tau, [2.0 * k, -2.0 * k])
     assert feed.estimate().torque_source == "measured"
+
+
+def test_start_needs_the_standing_data() -> None:
+    feed = EstimatorFeed(ROBOT, IMU, DRIVE)
+    with pytest.raises(RuntimeError, match=r"standing data incomplete \(need 1\.0 s"):
+        feed.start(0.0)
