@@ -159,7 +159,7 @@ class StandingInit:
         return self._t[-1]
 
     def _span_ok(self) -> bool:
-        return len(self._t) > 1 and self._t[-1] - self._t[0] >= self.duration_s - 1e-9
+        return len(self._t) > 1 and self.span_s() >= self.duration_s - 1e-9
 
     def motion(self) -> tuple[float, float]:
         """The largest per-axis standard deviation of the window, as multiples of the
@@ -210,7 +210,7 @@ class StandingInit:
         samples (and drifted over the window); the accelerometer bias is unknown (its turn-on
         spread) and tilts the measured gravity, so φ's error is correlated with it."""
         p, n = self.imu, len(self._gyro)
-        T = self._t[-1] - self._t[0] if self._t else 0.0
+        T = self.span_s()
         var_g = ((p.gyro_noise_dps * DEG) ** 2 / n
                  + (p.gyro_bias_walk_dps_rt_s * DEG) ** 2 * T / 3.0)
         var_b = (p.accel_bias_g * G0) ** 2

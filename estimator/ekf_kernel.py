@@ -209,6 +209,22 @@ def predict(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, dt: float, n: int, F: Ve
 
 
 @njit(cache=True)
+def _wheel_row(mc: Vec, tc: Vec, x: Vec, row: int, base: int, sign: float, h: Vec, H: Vec,
+               R: Vec) -> None:
+    """One wheel's row of the encoder models: with ``base`` 0 its angle θ + φ + c (the
+    encoders' zero c is state 15), with ``base`` 3 its rate θ̇ + φ̇; ``sign`` -1 left, +1
+    right (the rows of B applied to (x, ψ, φ) or (ẋ, ψ̇, φ̇))."""
+    H[row, base] = mc[BR]
+    H[row, base + 1] = sign * mc[BL]
+    H[row, base + 2] = 1.0
+    h[row] = H[row, base] * x[base] + H[row, base + 1] * x[base + 1] + x[base + 2]
+    if base == 0:
+        H[row, 15] = 1.0
+        h[row] += x[15]
+    R[row, row] = tc[VAR_ENC] if base == 0 else tc[VAR_RATE]
+
+
+@njit(cache=True)
 def sensor_model(mc: Vec, tc: Vec, slot: int, x: Vec, tau: Vec, lin: Vec, h: Vec, H: Vec,
                  R: Vec) -> int:
     """Prediction h, Jacobian H (rows, 18) and noise R of sensor ``slot`` (index into
@@ -220,27 +236,11 @@ def sensor_model(mc: Vec, tc: Vec, slot: int, x: Vec, tau: Vec, lin: Vec, h: Vec
         for k in range(m):
             R[i, k] = 0.0
     if slot == 0 or slot == 1:  # wheel angles θ + φ + c, or rates θ̇ + φ̇, relative to the body
-        base = 0 if slot == 0 else 3
         for i in range(2):
-            sign = -1.0 if i == 0 else 1.0
-            H[i, base] = mc[BR]
-            H[i, base + 1] = sign * mc[BL]
-            H[i, base + 2] = 1.0
-            if slot == 0:
-                H[i, 15] = 1.0
-            h[i] = H[i, base] * x[base] + H[i, base + 1] * x[base + 1] + x[base + 2]
-            if slot == 0:
-                h[i] += x[15]
-            R[i, i] = tc[VAR_ENC] if slot == 0 else tc[VAR_RATE]
+            _wheel_row(mc, tc, x, i, 0 if slot == 0 else 3, -1.0 if i == 0 else 1.0, h, H, R)
         return m
     if slot == 4 or slot == 5:  # one wheel's angle θ + φ + c relative to the body
-        sign = -1.0 if slot == 4 else 1.0
-        H[0, 0] = mc[BR]
-        H[0, 1] = sign * mc[BL]
-        H[0, 2] = 1.0
-        H[0, 15] = 1.0
-        h[0] = H[0, 0] * x[0] + H[0, 1] * x[1] + x[2] + x[15]
-        R[0, 0] = tc[VAR_ENC]
+        _wheel_row(mc, tc, x, 0, 0, -1.0 if slot == 4 else 1.0, h, H, R)
         return m
     q = mc[KAPPA] - x[2]
     sq, cq = math.sin(q), math.cos(q)
