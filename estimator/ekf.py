@@ -367,6 +367,12 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         self.F = self._F = np.eye(N_STATE)
         self._linearize()
 
+    def initialize_standing(self, t: float, init: StandingInit) -> None:
+        """``initialize`` at ``t`` s from complete standing data: their pitch, gyro bias and
+        covariance."""
+        phi, bias = init.result()
+        self.initialize(t, phi, bias, cov=init.covariance())
+
     @property
     def state(self) -> Vec:
         """(x, ψ, φ, ẋ, ψ̇, φ̇) m, rad, rad, m/s, rad/s, rad/s."""

@@ -90,9 +90,7 @@ class EstimatorFeed:
                 f"{self.init.span_s():.2f} s, restarts for motion: {self.init.restarts})")
         left, right = self._position[Side.LEFT], self._position[Side.RIGHT]
         assert left is not None and right is not None
-        phi, bias = self.init.result()
-        t0 = self.init.last_t() if t is None else t
-        self.ekf.initialize(t0, phi, bias, cov=self.init.covariance())
+        self.ekf.initialize_standing(self.init.last_t() if t is None else t, self.init)
         self._zero = {Side.LEFT: left, Side.RIGHT: right}
         est = self.estimate()
         assert est is not None

@@ -38,8 +38,7 @@ class EkfStateSource:
             self.init.add(t, imu.gyro, imu.accel)
             if not self.init.ready:
                 return np.zeros(6)
-            phi, bias = self.init.result()
-            ekf.initialize(t, phi, bias, cov=self.init.covariance())
+            ekf.initialize_standing(t, self.init)
             self._enc0 = enc.angle  # the encoders' zero: this pose
             self._t_cmd = t
             self._log()
