@@ -28,9 +28,15 @@ test: test-unit test-hil
 test-unit: $(STAMP)
 	$(PY) -m pytest -m "not hil" -q --color=no
 
+# HIL kernels are compiled for a generic x86-64 CPU and cached before the suite: a guest's
+# CPU (QEMU's emulated one) differs from the host's, and would otherwise recompile every numba
+# kernel, for minutes, in each test process.
+HIL_ENV = NUMBA_CPU_NAME=generic
+
 test-hil: $(STAMP)
 	scripts/ensure-hil-deps
-	scripts/with-vcan -- $(PY) -m pytest -m hil -q -p no:cacheprovider --color=no
+	$(HIL_ENV) $(PY) scripts/warm-kernels
+	$(HIL_ENV) scripts/with-vcan -- $(PY) -m pytest -m hil -q -p no:cacheprovider --color=no
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -35,3 +35,22 @@ def vcan_pair() -> tuple[str, str]:
         if not _iface_exists(name):
             pytest.fail(f"{name} does not exist: run the HIL tests through scripts/with-vcan")
     return ("vcan0", "vcan1")
+
+
+@pytest.fixture(scope="session")
+def hil_scale() -> float:
+    """How much slower than real time the HIL tests run their timing (KRANG_HIL_TIME_SCALE,
+    set by scripts/with-vcan per backend: 1 native, 2 UML, 10 under QEMU's software
+    emulation, where Python runs 20-40x slower). The virtual Krang's clock, the driver's
+    deadlines and the tests' sleeps and tolerances all stretch by it, so each test checks
+    the same timing relation in stretched time instead of racing a slow guest."""
+    import os
+
+    raw = os.environ.get("KRANG_HIL_TIME_SCALE", "1")
+    try:
+        scale = float(raw)
+    except ValueError:
+        pytest.fail(f"KRANG_HIL_TIME_SCALE={raw!r} is not a number")
+    if not scale >= 1.0:
+        pytest.fail(f"KRANG_HIL_TIME_SCALE={raw!r} must be >= 1 (1 = real time)")
+    return scale

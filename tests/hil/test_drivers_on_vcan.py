@@ -2,7 +2,10 @@
 candump (can-utils) and a separate raw python-can socket.
 
 Rates are modest for User-Mode Linux: TPDOs every 10 ms per drive (the client configures
-Timer 1), DMU at 100 Hz, about 1,000 frames/s in all.
+Timer 1), DMU at 100 Hz, about 1,000 frames/s in all. Under a slower guest every period,
+deadline, sleep and tolerance is stretched by ``hil_scale`` (KRANG_HIL_TIME_SCALE, set by
+scripts/with-vcan): the virtual Krang runs its clock that much slower and the driver's
+deadlines are that much longer, so each test checks the same timing relation.
 """
 
 from __future__ import annotations
@@ -28,10 +31,16 @@ pytestmark = pytest.mark.hil
 CURRENT_IDS = (0x2E2, 0x2E9)
 
 
-def hil_config(**startup: float) -> ProtocolConfig:
-    return ProtocolConfig(startup=StartupParams(tpdo_period_ms=10, **startup),
-                          drive_timeout_s=0.25, imu=ImuStreamParams(stall_s=0.25),
-                          limits=TorqueLimits(watchdog_s=0.05))
+def hil_config(scale: float, **startup: float) -> ProtocolConfig:
+    """The driver's configuration for HIL, its wall-clock deadlines stretched by scale (the
+    TPDO period is in the virtual drives' own, already stretched, time)."""
+    return ProtocolConfig(
+        startup=StartupParams(tpdo_period_ms=10, sdo_timeout_s=0.1 * scale,
+                              retry_interval_s=0.1 * scale, **startup),
+        drive_timeout_s=0.25 * scale,
+        imu=ImuStreamParams(stall_s=0.25 * scale, listen_s=0.2 * scale,
+                            toggle_wait_s=0.2 * scale),
+        limits=TorqueLimits(watchdog_s=0.05 * scale, zero_repeat_s=0.01 * scale))
 
 
 def bus(channel: str) -> can.BusABC:
@@ -61,32 +70,35 @@ class Observer:
 
 
 @pytest.fixture
-def krang(vcan_channel: str):
-    vk = VirtualKrang(bus(vcan_channel), imu_rate_hz=100.0, owns_bus=True).start()
+def krang(vcan_channel: str, hil_scale: float):
+    vk = VirtualKrang(bus(vcan_channel), imu_rate_hz=100.0, owns_bus=True,
+                      time_scale=hil_scale).start()
     yield vk
     vk.stop()
 
 
-def test_start_read_and_command(vcan_channel: str, krang: VirtualKrang) -> None:
-    with KrangDriver(bus(vcan_channel), hil_config(), owns_bus=True) as drv:
-        drv.start(timeout_s=20.0)
-        time.sleep(0.3)
+def test_start_read_and_command(vcan_channel: str, krang: VirtualKrang,
+                                hil_scale: float) -> None:
+    s = hil_scale
+    with KrangDriver(bus(vcan_channel), hil_config(s), owns_bus=True) as drv:
+        drv.start(timeout_s=20.0 * s)
+        time.sleep(0.3 * s)
         left, right = drv.wheel(Side.LEFT), drv.wheel(Side.RIGHT)
         assert left.state == right.state == "operation enabled"
-        assert left.age_s is not None and left.age_s < 0.1
+        assert left.age_s is not None and left.age_s < 0.1 * s
         assert drv.last_imu is not None
         # at rest the accelerometer sees +1 g, tilted by q_imu = κ about the mounting
         ax, ay, az = drv.last_imu.accel
         assert (ax * ax + ay * ay + az * az) ** 0.5 == pytest.approx(9.81, abs=0.2)
         for _ in range(20):
             drv.command(12.705, 12.705)  # 10 A per wheel
-            time.sleep(0.01)
+            time.sleep(0.01 * s)
         assert krang.left.current == pytest.approx(10.0, abs=0.01)
         assert krang.right.current == pytest.approx(10.0, abs=0.01)
         assert krang.right.command_counts < 0  # mirrored on the bus
         for _ in range(5):  # keep commanding: 50 ms of silence would trip the watchdog
             drv.command(12.705, 12.705)
-            time.sleep(0.01)
+            time.sleep(0.01 * s)
         assert drv.wheel(Side.LEFT).current == pytest.approx(10.0, abs=0.05)
         pos = drv.wheel(Side.LEFT).position
         assert pos is not None and pos > 0  # the wheels turned forward relative to the body
@@ -95,18 +107,21 @@ def test_start_read_and_command(vcan_channel: str, krang: VirtualKrang) -> None:
     assert c["frames"]["malformed"] == 0 and c["io"]["tx_errors"] == 0
 
 
-def test_watchdog_zeroes_current_seen_by_candump(vcan_channel: str, krang: VirtualKrang) -> None:
-    with KrangDriver(bus(vcan_channel), hil_config(), owns_bus=True) as drv:
-        drv.start(timeout_s=20.0)
+def test_watchdog_zeroes_current_seen_by_candump(vcan_channel: str, krang: VirtualKrang,
+                                                  hil_scale: float) -> None:
+    s = hil_scale
+    cfg = hil_config(s)
+    with KrangDriver(bus(vcan_channel), cfg, owns_bus=True) as drv:
+        drv.start(timeout_s=20.0 * s)
         dump = subprocess.Popen(["candump", "-L", f"{vcan_channel},2E2:7FF,2E9:7FF"],
                                 stdout=subprocess.PIPE, text=True)
-        time.sleep(0.3)
+        time.sleep(0.3 * s)
         for _ in range(30):
             drv.command(20.0, -20.0)
-            time.sleep(0.01)
-        time.sleep(0.4)  # the controller went silent
+            time.sleep(0.01 * s)
+        time.sleep(0.4 * s)  # the controller went silent
         dump.terminate()
-        out, _ = dump.communicate(timeout=5)
+        out, _ = dump.communicate(timeout=5 * s)
         assert drv.proto.torque.counts["watchdog_trips"] == 1
     frames = []
     for line in out.splitlines():
@@ -117,33 +132,36 @@ def test_watchdog_zeroes_current_seen_by_candump(vcan_channel: str, krang: Virtu
     t_last = max(f[0] for f in nonzero)
     first_zero = {cid: min(f[0] for f in frames if f[1] == cid and f[0] > t_last)
                   for cid in CURRENT_IDS}
-    latency = {cid: t - (t_last + 0.05) for cid, t in first_zero.items()}
+    deadline = cfg.limits.watchdog_s
+    latency = {cid: t - (t_last + deadline) for cid, t in first_zero.items()}
     print(f"\nwatchdog: zero current {latency[0x2E2] * 1e3:.1f} ms (left), "
-          f"{latency[0x2E9] * 1e3:.1f} ms (right) after the 50 ms deadline")
+          f"{latency[0x2E9] * 1e3:.1f} ms (right) after the {deadline * 1e3:.0f} ms deadline")
     for cid in CURRENT_IDS:
-        assert -0.002 <= latency[cid] <= 0.03, latency
+        assert -0.002 * s <= latency[cid] <= 0.03 * s, latency
     assert krang.left.current == 0.0 and krang.right.current == 0.0
 
 
-def test_drive_fault_zeroes_both_motors(vcan_channel: str, krang: VirtualKrang) -> None:
+def test_drive_fault_zeroes_both_motors(vcan_channel: str, krang: VirtualKrang,
+                                       hil_scale: float) -> None:
+    s = hil_scale
     obs = Observer(vcan_channel)
     try:
-        with KrangDriver(bus(vcan_channel), hil_config(), owns_bus=True) as drv:
-            drv.start(timeout_s=20.0)
+        with KrangDriver(bus(vcan_channel), hil_config(s), owns_bus=True) as drv:
+            drv.start(timeout_s=20.0 * s)
             stop = threading.Event()
 
             def controller() -> None:
                 while not stop.is_set():
                     drv.command(15.0, 15.0)
-                    time.sleep(0.01)
+                    time.sleep(0.01 * s)
 
             th = threading.Thread(target=controller, daemon=True)
             th.start()
-            time.sleep(0.3)
+            time.sleep(0.3 * s)
             assert krang.right.current > 10.0
             t_fault = time.time()
             krang.left.fault()
-            time.sleep(0.3)
+            time.sleep(0.3 * s)
             stop.set()
             th.join()
             assert drv.proto.torque.tripped == TripReason.DRIVE_FAULT
@@ -163,82 +181,96 @@ def test_drive_fault_zeroes_both_motors(vcan_channel: str, krang: VirtualKrang) 
     assert all(parse_current_command(f)[1] == 0 for f in after if f.timestamp >= first[f.can_id])
     print(f"\ndrive fault: both zeroed {max(first.values()) - fault_tpdo:.4f} s after the "
           "fault statusword")
-    assert max(first.values()) - fault_tpdo < 0.03
+    assert max(first.values()) - fault_tpdo < 0.03 * s
 
 
-def test_startup_against_a_late_drive(vcan_channel: str, krang: VirtualKrang) -> None:
-    krang.left.sdo_delay_s = 0.15  # every answer after the 100 ms timeout
-    with KrangDriver(bus(vcan_channel), hil_config(), owns_bus=True) as drv:
-        drv.start(timeout_s=60.0)
+def test_startup_against_a_late_drive(vcan_channel: str, krang: VirtualKrang,
+                                      hil_scale: float) -> None:
+    krang.left.sdo_delay_s = 0.15  # every answer after the 100 ms timeout (both stretched)
+    with KrangDriver(bus(vcan_channel), hil_config(hil_scale), owns_bus=True) as drv:
+        drv.start(timeout_s=60.0 * hil_scale)
         assert drv.proto.drives_ready
 
 
-def test_startup_error_against_a_silent_drive(vcan_channel: str, krang: VirtualKrang) -> None:
+def test_startup_error_against_a_silent_drive(vcan_channel: str, krang: VirtualKrang,
+                                              hil_scale: float) -> None:
     krang.right.silent = True
-    drv = KrangDriver(bus(vcan_channel), hil_config(attempts=2), owns_bus=True)
+    drv = KrangDriver(bus(vcan_channel), hil_config(hil_scale, attempts=2), owns_bus=True)
     with pytest.raises(StartupError, match=r"right drive \(node 0x21\) did not start after 2"):
-        drv.start(timeout_s=30.0)
+        drv.start(timeout_s=30.0 * hil_scale)
 
 
-def test_driver_against_krang_sim_process(vcan_channel: str) -> None:
+def test_driver_against_krang_sim_process(vcan_channel: str, hil_scale: float) -> None:
     """`krang sim` as a separate process is the peer: the same protocol across processes."""
     import sys
 
+    s = hil_scale
     sim = subprocess.Popen([sys.executable, "-m", "krang_hw.cli", "sim", "--channel",
-                            vcan_channel, "--imu-rate", "100", "--duration", "30"],
+                            vcan_channel, "--imu-rate", "100", "--duration", f"{30 * s:g}",
+                            "--time-scale", f"{s:g}"],
                            stderr=subprocess.PIPE, text=True)
     try:
         # its ready line comes once it has imported, bound the bus and loaded its kernels
         ready = sim.stderr.readline() if sim.stderr else ""
         assert "virtual Krang on socketcan:" in ready, ready
-        with KrangDriver(bus(vcan_channel), hil_config(), owns_bus=True) as drv:
-            drv.start(timeout_s=20.0)
+        with KrangDriver(bus(vcan_channel), hil_config(s), owns_bus=True) as drv:
+            drv.start(timeout_s=20.0 * s)
             for _ in range(30):
                 drv.command(6.0, 6.0)
-                time.sleep(0.01)
+                time.sleep(0.01 * s)
             w = drv.wheel(Side.LEFT)
             assert w.current == pytest.approx(6.0 / 1.2705, abs=0.05)
             assert drv.last_imu is not None
     finally:
         sim.terminate()
-        _, err = sim.communicate(timeout=10)
+        _, err = sim.communicate(timeout=10 * s)
     assert sim.returncode == 0 and "stopped at t =" in err, err  # SIGTERM: a clean stop
 
 
-def test_ekf_from_live_frames(vcan_channel: str) -> None:
+def test_ekf_from_live_frames(vcan_channel: str, hil_scale: float) -> None:
     """The EKF fed by the running driver's events (EstimatorFeed on on_event), frames with
     kernel timestamps from real SocketCAN: the virtual Krang stands on its stand at 2°; once
     a second of still DMU samples is in, start() gives the pitch to within the accelerometer
-    bias (0.003 g ≈ 0.17° per axis, σ), and the updates that follow are accepted."""
+    bias (0.003 g ≈ 0.17° per axis, σ), and the updates that follow are accepted. Under a
+    stretched clock the feed gets the frames' kernel timestamps mapped back onto the virtual
+    Krang's time (offsets divided by the scale), so the EKF's physics stays real time."""
+    import dataclasses
     import math
 
     from estimator.feed import EstimatorFeed
     from estimator.params import DriveTrain, ImuParams, RobotParams
 
+    s = hil_scale
     vk = VirtualKrang(bus(vcan_channel), imu_rate_hz=100.0, owns_bus=True, seed=4,
-                      initial_pitch=math.radians(2.0))
+                      initial_pitch=math.radians(2.0), time_scale=s)
     vk.on_stand = True
     feed = EstimatorFeed(RobotParams.reference(), ImuParams.reference(),
                          DriveTrain.reference())
     lock = threading.Lock()  # on_event runs in the driver's I/O thread
+    t0: list[float] = []
 
     def on_event(ev: object) -> None:
+        t = getattr(ev, "t", None)
+        if s != 1.0 and t is not None:
+            if not t0:
+                t0.append(t)
+            ev = dataclasses.replace(ev, t=t0[0] + (t - t0[0]) / s)  # type: ignore[type-var]
         with lock:
             feed.on_event(ev)  # type: ignore[arg-type]
 
     vk.start()
     try:
-        with KrangDriver(bus(vcan_channel), hil_config(), owns_bus=True,
+        with KrangDriver(bus(vcan_channel), hil_config(s), owns_bus=True,
                          on_event=on_event) as drv:
-            drv.start(timeout_s=20.0)
-            deadline = time.monotonic() + 10.0
+            drv.start(timeout_s=20.0 * s)
+            deadline = time.monotonic() + 10.0 * s
             while time.monotonic() < deadline:
                 with lock:
                     if feed.ready:
                         start = feed.start()
                         break
-                time.sleep(0.05)
-            time.sleep(0.2)  # updates from live frames, still on the stand
+                time.sleep(0.05 * s)
+            time.sleep(0.2 * s)  # updates from live frames, still on the stand
             with lock:
                 est = feed.estimate()
                 counts = dict(feed.counts)

@@ -50,16 +50,16 @@ def test_cansend_reaches_python_can(vcan_channel: str) -> None:
     assert bytes(msg.data) == bytes.fromhex("0100FEFF")
 
 
-def test_candump_sees_python_can(vcan_channel: str) -> None:
+def test_candump_sees_python_can(vcan_channel: str, hil_scale: float) -> None:
     dump = subprocess.Popen(["candump", "-L", "-n", "3", vcan_channel],
                             stdout=subprocess.PIPE, text=True)
     try:
-        time.sleep(0.5)  # let candump bind before we send
+        time.sleep(0.5 * hil_scale)  # let candump bind before we send
         with _bus(vcan_channel) as tx:
             for i in range(3):
                 tx.send(can.Message(arbitration_id=0x40, data=bytes(range(i, i + 8)),
                                     is_extended_id=False))
-        out, _ = dump.communicate(timeout=10)
+        out, _ = dump.communicate(timeout=10 * hil_scale)
     finally:
         dump.kill()
     lines = out.strip().splitlines()
