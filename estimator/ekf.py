@@ -49,6 +49,7 @@ import math
 from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
@@ -62,8 +63,8 @@ from estimator.model import WipModel
 from estimator.params import ImuParams, RobotParams
 from estimator.sensors import G0
 
-__all__ = ["N_STATE", "SENSORS", "EkfTuning", "KrangEkf", "StandingInit", "UpdateResult",
-           "UpdateResults"]
+__all__ = ["N_STATE", "SENSORS", "EkfTuning", "FlyingInit", "KrangEkf", "StandingInit",
+           "UpdateResult", "UpdateResults"]
 
 Vec = NDArray[np.float64]
 N_STATE = 18
@@ -93,6 +94,21 @@ class EkfTuning:
     accel_bias_walk: float = 1e-4  # m/s²/√s
     encoder_sigma: float = 3.0e-5  # rad: the quantization, 2π/60000/√12
     encoder_rate_sigma: float = 0.01  # rad/s
+    # frame timing on a real bus: a frame trails its sampling instant by a latency (the
+    # feed dates each measurement frame time - latency) that varies by this spread from
+    # frame to frame (queueing behind other IDs, timestamp jitter); for the encoders that
+    # spread times the wheel rate adds to the quantization (σ² = σ_q² + (θ̇ σ_t)²)
+    encoder_latency_s: float = 4e-4  # s
+    imu_latency_s: float = 4e-4  # s
+    encoder_time_sigma_s: float = 1.2e-4  # s
+    # a sensor gated for this long without a break means the filter is wrong, not the
+    # sensor: the covariance of the states it sees is inflated until it is accepted again
+    recover_after_s: float = 0.03  # s
+    # shoves: while the accelerometer's NIS (smoothed over push_alarm_s) is above
+    # push_alarm_nis, the push force's process noise is push_alarm_gain times its own
+    push_alarm_nis: float = 12.0  # (3 dof: 3 is its mean)
+    push_alarm_s: float = 0.01  # s, smoothing
+    push_alarm_gain: float = 400.0
     gate_probability: float = 0.99999
     max_late_s: float = 0.005  # older samples are dropped
     min_predict_s: float = 2e-4  # closer samples are applied without a predict
@@ -225,6 +241,71 @@ class StandingInit:
         return C
 
 
+@dataclass
+class FlyingInit:
+    """Initialization in motion (a log or a daemon that starts while the robot balances or
+    drives): the newest ``window_s`` of IMU samples and of both wheels' angles relative to
+    the body. ``motion()`` says whether the robot moves; ``KrangEkf.initialize_flying``
+    starts the filter from what these sensors say now. Times s, rates rad/s, specific force
+    m/s² in sensor axes, wheel angles rad."""
+
+    window_s: float = 0.02
+    _imu: deque[tuple[float, tuple[float, float, float], tuple[float, float, float]]] = field(
+        default_factory=deque)
+    _wheels: tuple[deque[tuple[float, float]], deque[tuple[float, float]]] = field(
+        default_factory=lambda: (deque(), deque()))
+
+    def add_imu(self, t: float, gyro: tuple[float, float, float],
+                accel: tuple[float, float, float]) -> None:
+        self._imu.append((t, gyro, accel))
+        _trim(self._imu, t, self.window_s)
+
+    def add_wheel(self, side: int, t: float, angle: float) -> None:
+        """``side`` 0 left, 1 right."""
+        w = self._wheels[side]
+        w.append((t, angle))
+        _trim(w, t, self.window_s)
+
+    @property
+    def ready(self) -> bool:
+        """Two IMU samples and two angles of each wheel, each wheel's spanning window_s/2."""
+        return (len(self._imu) >= 2
+                and all(len(w) >= 2 and w[-1][0] - w[0][0] >= 0.5 * self.window_s
+                        for w in self._wheels))
+
+    def last_t(self) -> float:
+        return max(self._imu[-1][0], self._wheels[0][-1][0], self._wheels[1][-1][0])
+
+    def imu_mean(self) -> tuple[Vec, Vec]:
+        """Mean (gyro, accel) of the window."""
+        g = np.mean(np.array([s[1] for s in self._imu]), axis=0)
+        a = np.mean(np.array([s[2] for s in self._imu]), axis=0)
+        return g, a
+
+    def wheel_rates(self) -> Vec:
+        """Least-squares slope of each wheel's angle over the window, rad/s relative to the
+        body (the mean of the window: dated at its centre)."""
+        out = np.zeros(2)
+        for i, w in enumerate(self._wheels):
+            t = np.array([p[0] for p in w])
+            a = np.array([p[1] for p in w])
+            tc = t - t.mean()
+            out[i] = float(tc @ (a - a.mean()) / (tc @ tc))
+        return out
+
+    def angles_at(self, t: float) -> Vec:
+        """Both wheels' angles extrapolated from their newest samples to ``t`` s at the
+        window's rates, rad."""
+        rates = self.wheel_rates()
+        return np.array([w[-1][1] + rates[i] * (t - w[-1][0])
+                         for i, w in enumerate(self._wheels)])
+
+
+def _trim(q: deque[Any], t: float, span: float) -> None:
+    while len(q) > 2 and t - q[1][0] >= span:
+        q.popleft()
+
+
 class UpdateResults(Mapping[str, UpdateResult]):
     """The per-sensor results of one update, name → UpdateResult, built when looked at
     (most callers never do, and the 1 kHz cycle should not pay for them)."""
@@ -256,6 +337,13 @@ class UpdateResults(Mapping[str, UpdateResult]):
 
 _EMPTY = np.empty(0)
 _INIT_IX = [2, 6, 7, 8, 9, 10, 11]  # φ, gyro bias, accel bias: StandingInit.covariance
+# the states whose covariance a lockout recovery inflates, per sensor slot: what the sensor
+# sees, except the pitch for the encoders (the IMU holds φ; a slipping wheel must not move it)
+_ENC_STATES = np.array([0, 1, 3, 4, 15, 16, 17])
+_RECOVER_STATES = (_ENC_STATES, _ENC_STATES, np.array([4, 5, 6, 7, 8]),
+                   np.array([2, 5, 9, 10, 11, 14]), _ENC_STATES, _ENC_STATES)
+_ACCEL_SLOT = SENSORS.index("accel")
+_PUSH = 14
 
 
 class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
@@ -293,7 +381,18 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         self._stats = np.zeros(kern.STATS_SIZE, dtype=np.int64)
         self._last_t = np.full(kern.N_SLOTS, np.nan)
         self._last_out: list[tuple[float, Vec] | None] = [None] * kern.N_SLOTS
-        self.counts = {"predicts": 0, "late_dropped": 0, "late_applied": 0}
+        self.counts = {"predicts": 0, "late_dropped": 0, "late_applied": 0,
+                       "push_alarms": 0}
+        # lockout recovery: start of each slot's current run of gated updates, its last NIS
+        self._gated_since = np.full(kern.N_SLOTS, np.nan)
+        self._last_nis = np.zeros(kern.N_SLOTS)
+        self.recoveries = dict.fromkeys(SENSORS, 0)
+        self._last_recovery_t = -math.inf
+        # shove detection: smoothed accelerometer NIS, and the push noise it switches
+        self._push_q = float(self._tc[kern.Q_RATE + _PUSH])
+        self._accel_nis_avg = 0.0
+        self._accel_t: float | None = None
+        self.push_alarm = False
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -329,6 +428,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         tc[kern.VAR_RATE] = tn.encoder_rate_sigma**2
         tc[kern.VAR_GYRO] = tn.gyro_sigma**2
         tc[kern.VAR_ACC] = tn.accel_sigma**2
+        tc[kern.VAR_ENC_TIME] = tn.encoder_time_sigma_s**2
         q = tc[kern.Q_RATE:kern.Q_RATE + N_STATE]  # process noise per second, slow states
         q[3:6] = np.square(tn.accel_noise_density)
         q[6:9] = tn.gyro_bias_walk**2
@@ -372,6 +472,53 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         covariance."""
         phi, bias = init.result()
         self.initialize(t, phi, bias, cov=init.covariance())
+
+    def initialize_flying(self, t: float, init: FlyingInit, imu: ImuParams,
+                          phi_sigma: float = 1.0 * DEG) -> None:
+        """Start in motion at ``t`` s from what the sensors say now (``init``): ẋ and ψ̇
+        from the wheels' rates, φ̇ from the gyro, φ by Gauss-Newton on the accelerometer's
+        own model (the specific force predicted from the Kane accelerations at the current
+        torque ``self.tau``, so a robot accelerating or turning is not read as tilted),
+        biases unknown (their turn-on spread). The covariance says how little that is:
+        φ ± ``phi_sigma`` rad, the rates from the gyro's turn-on bias and the wheels' rate
+        spread. x and ψ start at 0 and the encoders' zero is this pose, as in ``initialize``.
+        """
+        gyro, accel = init.imu_mean()
+        rl, rr = init.wheel_rates()
+        mc = self._mc
+        # body rates from the gyro, bias 0: S ω_B with ω_B = (φ̇, ψ̇ cos q, ψ̇ sin q)
+        w_b = self.S_imu.T @ gyro
+        phid = float(w_b[0])
+        xd = (0.5 * (rl + rr) - phid) / mc[kern.BR]
+        psid = (rr - rl) / (2.0 * mc[kern.BL])
+        f1 = self.S_imu.T @ accel  # first guess: gravity alone
+        phi = self.robot.phi_from_q_imu(math.atan2(f1[2], f1[1]))
+        self.initialize(t, phi, np.zeros(3))
+        self.x[3], self.x[4], self.x[5] = xd, psid, phid
+        for _ in range(4):  # Gauss-Newton on φ, the other states held
+            self.x[15] = -self.x[2]
+            self._linearize()
+            h, H, _ = self.measurement_model("accel")
+            g = H[:, 2]
+            step = float(g @ (accel - h) / (g @ g))
+            self.x[2] += step
+            if abs(step) < 1e-7:
+                break
+        self.x[15] = -self.x[2]
+        gb = math.radians(imu.gyro_bias_dps)
+        sig = np.array(self.tuning.init_sigma, dtype=float)
+        sig[2] = phi_sigma
+        sig[3] = math.hypot(0.02, gb / mc[kern.BR])  # ẋ: wheels' rate window and φ̇'s bias
+        sig[4] = 0.02
+        sig[5] = 1.5 * gb + math.radians(imu.gyro_noise_dps)  # the gyro's unknown bias
+        sig[6:9] = gb
+        sig[9:12] = imu.accel_bias_g * G0
+        P = np.diag(np.square(sig))
+        P[15, :] = -P[2, :]
+        P[:, 15] = -P[:, 2]
+        P[15, 15] = P[2, 2]
+        self.P = P
+        self._linearize()
 
     @property
     def state(self) -> Vec:
@@ -466,6 +613,11 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
               _as_measurement("encoder_right", encoder_right, 1))
         if not self.predict_to(t):
             return None
+        for slot in range(kern.N_SLOTS):
+            since = self._gated_since[slot]
+            if (zs[slot].size and not math.isnan(since)
+                    and t - since >= self.tuning.recover_after_s):
+                self._recover(t, slot)
         x, P, tau = self._arrays()
         out = np.empty(kern.OUT_SIZE)
         m = kern.measure(self._mc, self._tc, x, P, tau, self._lin, *zs, t, out, self._K,
@@ -474,9 +626,51 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         for slot in range(kern.N_SLOTS):
             if zs[slot].size:
                 self._last_out[slot] = last
+                nis = out[kern.OUT_NIS + slot]
+                self._last_nis[slot] = nis
+                if out[kern.OUT_ACCEPTED + slot]:
+                    self._gated_since[slot] = np.nan
+                elif math.isnan(self._gated_since[slot]):
+                    self._gated_since[slot] = t
+        if zs[_ACCEL_SLOT].size:
+            self._push_detector(t, out[kern.OUT_NIS + _ACCEL_SLOT])
         if m:
             self.K = self._K[:, :m]
         return UpdateResults(t, out)
+
+    def _recover(self, t: float, slot: int) -> None:
+        """Lockout recovery: ``slot`` has been gated for recover_after_s. Scale the
+        covariance of the states it sees (P := D P D, D = √λ on them, so P stays positive
+        definite and keeps its correlations) by λ ≈ its last NIS over its dimension, which
+        makes that innovation about one σ: the sensor is trusted again and pulls the states
+        back instead of being rejected for good."""
+        m = SENSOR_DIMS[slot]
+        nis = self._last_nis[slot]
+        lam = min(1e6, max(4.0, nis / m if math.isfinite(nis) else 1e6))
+        d = np.ones(N_STATE)
+        d[_RECOVER_STATES[slot]] = math.sqrt(lam)
+        self.P = self.P * np.outer(d, d)
+        self.recoveries[SENSORS[slot]] += 1
+        self._last_recovery_t = t
+        self._gated_since[slot] = np.nan
+
+    def _push_detector(self, t: float, nis: float) -> None:
+        """Raise the push force's process noise while the accelerometer disagrees with the
+        model (a shove), and only then: its NIS smoothed over push_alarm_s against
+        push_alarm_nis."""
+        tn = self.tuning
+        dt = tn.push_alarm_s if self._accel_t is None else max(0.0, t - self._accel_t)
+        self._accel_t = t
+        a = min(1.0, dt / tn.push_alarm_s)
+        nis = min(nis, 1e4) if math.isfinite(nis) else 1e4
+        self._accel_nis_avg += a * (nis - self._accel_nis_avg)
+        alarm = self._accel_nis_avg > tn.push_alarm_nis
+        if alarm and not self.push_alarm:
+            self.counts["push_alarms"] += 1
+        if alarm != self.push_alarm:
+            self.push_alarm = alarm
+            gain = tn.push_alarm_gain if alarm else 1.0
+            self._tc[kern.Q_RATE + _PUSH] = self._push_q * gain
 
     def update_encoders(self, t: float, angles: Sequence[float] | Vec) -> UpdateResult | None:
         """Wheel angles relative to the body (θ + φ, from the start-up zero), rad."""
@@ -539,6 +733,8 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         diverging = (not np.all(np.isfinite(self.x)) or not np.all(np.isfinite(self.P))
                      or bool(np.any(np.diag(self.P) < 0.0)) or self.P[2, 2] > (2 * DEG) ** 2)
         return {"stale": stale, "gated_often": often, "diverging": bool(diverging),
+                "recovering": now - self._last_recovery_t < 1.0,
+                "push_alarm": self.push_alarm,
                 "ok": not (stale or often or diverging)}
 
 

@@ -39,30 +39,70 @@ N_SENSOR_ROWS = 12
 N_SLOTS = 6
 
 
-# indices into the kernels' constants vector ``tc`` (built by KrangEkf._kernel_constants)
-TORQUE_ABS, TORQUE_REL, FRICTION, TORQUE_CORR, PUSH_TIME = 0, 1, 2, 3, 4
-PUSH_POINT = 5  # 3 entries, m, x1y1z1
-R_IMU = 8  # 3 entries, m, x1y1z1
-S_IMU = 11  # 9 entries, row-major: rows are the sensor axes in x1y1z1
-VAR_ENC, VAR_RATE, VAR_GYRO, VAR_ACC = 20, 21, 22, 23
-Q_RATE = 24  # 18 entries: process noise per second of each state (diagonal)
-GATES = 42  # 13 entries: χ² gate by measurement dimension 0..12
-TC_SIZE = 55
+class _Layout:
+    """Offsets into one packed float64 vector, declared a field per line in order: adding
+    a field is one line and cannot shift another's slot."""
+
+    def __init__(self) -> None:
+        self.size = 0
+
+    def field(self, n: int = 1) -> int:
+        off = self.size
+        self.size += n
+        return off
+
+
+# the kernels' constants vector ``tc`` (built by KrangEkf._kernel_constants)
+_tc = _Layout()
+TORQUE_ABS = _tc.field()  # N·m
+TORQUE_REL = _tc.field()  # of |τ_cmd|
+FRICTION = _tc.field()  # N·m·s/rad
+TORQUE_CORR = _tc.field()  # s
+PUSH_TIME = _tc.field()  # s
+PUSH_POINT = _tc.field(3)  # m, x1y1z1
+R_IMU = _tc.field(3)  # m, x1y1z1
+S_IMU = _tc.field(9)  # row-major: rows are the sensor axes in x1y1z1
+VAR_ENC = _tc.field()  # rad², encoder angle (quantization)
+VAR_RATE = _tc.field()  # (rad/s)², encoder rate
+VAR_GYRO = _tc.field()  # (rad/s)²
+VAR_ACC = _tc.field()  # (m/s²)²
+Q_RATE = _tc.field(N)  # process noise per second of each state (diagonal)
+GATES = _tc.field(13)  # χ² gate by measurement dimension 0..12
+VAR_ENC_TIME = _tc.field()  # s², timestamp spread of the drives' frames (× wheel rate²)
+TC_SIZE = _tc.size
 
 # the linearization buffer ``lin`` (LIN_SIZE,): J = ∂qdd/∂state (3,18), qdd (3,),
 # dtau = ∂qdd/∂τ (3,2), A⁻¹ (3,3), and the point (x, τ) it was taken at
-LIN_J, LIN_QDD, LIN_DTAU, LIN_AINV, LIN_X, LIN_TAU, LIN_SIZE = 0, 54, 57, 63, 72, 90, 92
+_lin = _Layout()
+LIN_J = _lin.field(3 * N)
+LIN_QDD = _lin.field(3)
+LIN_DTAU = _lin.field(6)
+LIN_AINV = _lin.field(9)
+LIN_X = _lin.field(N)
+LIN_TAU = _lin.field(2)
+LIN_SIZE = _lin.size
 
 # one update's outputs ``out`` (OUT_SIZE,): innovations y at SENSOR_OFFSETS, the innovation
 # covariance (12,12) whose diagonal blocks are each sensor's S, then per sensor slot its
 # NIS, accepted flag (1/0) and present flag (1/0)
-OUT_Y, OUT_S, OUT_NIS, OUT_ACCEPTED, OUT_PRESENT, OUT_SIZE = 0, 12, 156, 162, 168, 174
+_out = _Layout()
+OUT_Y = _out.field(N_SENSOR_ROWS)
+OUT_S = _out.field(N_SENSOR_ROWS * N_SENSOR_ROWS)
+OUT_NIS = _out.field(N_SLOTS)
+OUT_ACCEPTED = _out.field(N_SLOTS)
+OUT_PRESENT = _out.field(N_SLOTS)
+OUT_SIZE = _out.size
 
 # per-sensor statistics ``stats`` (STATS_SIZE,) int64: (updates, gated) per slot, then a ring
 # of the last RING gating outcomes per slot with its position, fill and sum
 RING = 200
-ST_COUNTS, ST_POS, ST_FILL, ST_SUM, ST_RING = 0, 12, 18, 24, 30
-STATS_SIZE = ST_RING + N_SLOTS * RING
+_st = _Layout()
+ST_COUNTS = _st.field(2 * N_SLOTS)
+ST_POS = _st.field(N_SLOTS)
+ST_FILL = _st.field(N_SLOTS)
+ST_SUM = _st.field(N_SLOTS)
+ST_RING = _st.field(N_SLOTS * RING)
+STATS_SIZE = _st.size
 
 
 @njit(cache=True)
@@ -221,7 +261,11 @@ def _wheel_row(mc: Vec, tc: Vec, x: Vec, row: int, base: int, sign: float, h: Ve
     if base == 0:
         H[row, 15] = 1.0
         h[row] += x[15]
-    R[row, row] = tc[VAR_ENC] if base == 0 else tc[VAR_RATE]
+        # a frame stamped σ_t off its sampling instant is off by (wheel rate) σ_t
+        rate = H[row, 0] * x[3] + H[row, 1] * x[4] + x[5]
+        R[row, row] = tc[VAR_ENC] + rate * rate * tc[VAR_ENC_TIME]
+    else:
+        R[row, row] = tc[VAR_RATE]
 
 
 @njit(cache=True)

@@ -16,8 +16,18 @@ reads no clock, so the same frames give bit-identical estimates online and offli
   encoder update at its frame's timestamp, relative to the positions at initialization.
 - ``WheelFeedback`` CURRENT (A): the torque the EKF integrates when no command has been
   sent for ``command_timeout_s`` (``TorqueInput``).
-- ``command(t, tau_l, tau_r)``: each torque command (N·m at the wheels), as sent.
+- ``command(t, tau_l, tau_r)``: each torque command (N·m at the wheels), as sent; or
+  ``CurrentCommandSeen`` (A, from a log's own command frames), converted the same way.
 - Everything else (velocity and statusword feedback, faults, losses) is counted only.
+
+Start: ``start="stand"`` is the above (the robot on its stand, ``start()`` when it leaves);
+``"flying"`` initializes in motion from the first ``FlyingInit`` window (a log or a
+restarted daemon joining a robot that balances or drives: no standstill needed);
+``"auto"`` uses standing data when the first ``init_s`` are still and the wheels do not
+turn, and starts flying as soon as motion is seen. ``start_kind`` says which was used.
+
+Frame timing: each measurement is dated its frame's timestamp minus the tuning's latency
+for that device (``encoder_latency_s``, ``imu_latency_s``).
 """
 
 from __future__ import annotations
@@ -27,12 +37,15 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from estimator.ekf import EkfTuning, KrangEkf, StandingInit
+from estimator.ekf import EkfTuning, FlyingInit, KrangEkf, StandingInit
 from estimator.online import TorqueInput
 from estimator.params import DriveTrain, ImuParams, RobotParams
 from krang_hw.amc_codec import Pdo
 from krang_hw.imu_stream import ImuSample
-from krang_hw.protocol import Event, Side, WheelFeedback
+from krang_hw.protocol import CurrentCommandSeen, Event, Side, WheelFeedback
+
+START_MODES = ("stand", "auto", "flying")
+MOVING_WHEEL_RATE = 0.05  # rad/s relative to the body: above it the wheels turn
 
 __all__ = ["Estimate", "EstimatorFeed"]
 
@@ -55,10 +68,20 @@ class EstimatorFeed:
 
     def __init__(self, robot: RobotParams, imu: ImuParams, drivetrain: DriveTrain,
                  tuning: EkfTuning | None = None, init_s: float = 1.0,
-                 command_timeout_s: float = 0.1, auto_start: bool = False) -> None:
+                 command_timeout_s: float = 0.1, auto_start: bool = False,
+                 start: str = "stand", flying_window_s: float = 0.02) -> None:
+        if start not in START_MODES:
+            raise ValueError(f"start must be one of {START_MODES}, got {start!r}")
         self.auto_start = auto_start
+        self.start_mode = start
+        self.start_kind: str | None = None  # "standing" or "flying" once started
+        self.imu_params = imu
         self.ekf = KrangEkf(robot, imu, tuning)
+        self._lat_enc = self.ekf.tuning.encoder_latency_s
+        self._lat_imu = self.ekf.tuning.imu_latency_s
         self.init = StandingInit(imu, robot, duration_s=init_s)
+        self.flying = FlyingInit(window_s=flying_window_s)
+        self._commanded = [0.0, 0.0]  # A per wheel, from CurrentCommandSeen
         self.torque = TorqueInput(self.ekf, drivetrain.wheel_torque_per_amp(),
                                   command_timeout_s)
         self._position: dict[Side, float | None] = {Side.LEFT: None, Side.RIGHT: None}
@@ -92,9 +115,44 @@ class EstimatorFeed:
         assert left is not None and right is not None
         self.ekf.initialize_standing(self.init.last_t() if t is None else t, self.init)
         self._zero = {Side.LEFT: left, Side.RIGHT: right}
+        self.start_kind = "standing"
         est = self.estimate()
         assert est is not None
         return est
+
+    def start_flying(self) -> Estimate:
+        """Initialize in motion now, from the newest window of the sensors
+        (``KrangEkf.initialize_flying``); the encoders' zero is the wheels' angles
+        extrapolated to that instant."""
+        if self.initialized:
+            raise RuntimeError("EstimatorFeed.start_flying: already started")
+        if not self.flying.ready:
+            raise RuntimeError("EstimatorFeed.start_flying: need two IMU samples and two "
+                               "angles of each wheel first")
+        t = self.flying.last_t()
+        self.ekf.initialize_flying(t, self.flying, self.imu_params)
+        zero = self.flying.angles_at(t)
+        self._zero = {Side.LEFT: float(zero[0]), Side.RIGHT: float(zero[1])}
+        self.start_kind = "flying"
+        est = self.estimate()
+        assert est is not None
+        return est
+
+    def _maybe_start(self, t: float) -> None:
+        """Before initialization, after each sample: start as the start mode says."""
+        mode = self.start_mode
+        if mode == "flying":
+            if self.flying.ready:
+                self.start_flying()
+            return
+        if mode == "auto" and self.flying.ready:
+            moving = (self.init.restarts > 0
+                      or float(np.max(np.abs(self.flying.wheel_rates()))) > MOVING_WHEEL_RATE)
+            if moving:
+                self.start_flying()
+                return
+        if (self.auto_start or mode == "auto") and self.ready:
+            self.start(t)
 
     def command(self, t: float, tau_l: float, tau_r: float) -> None:
         """A torque command (N·m per wheel) sent at ``t`` s."""
@@ -110,20 +168,25 @@ class EstimatorFeed:
             if ev.pdo == Pdo.CURRENT:
                 self.counts["currents"] += 1
                 self._current[0 if ev.side == Side.LEFT else 1] = ev.value
-                if self.initialized:
-                    self.torque.measured(ev.t, self._current)
+                self.torque.measured(ev.t - self._lat_enc, self._current)
                 return False
+        if isinstance(ev, CurrentCommandSeen):
+            self._commanded[0 if ev.side == Side.LEFT else 1] = ev.current
+            k = self.torque.torque_per_amp
+            self.command(ev.t, self._commanded[0] * k, self._commanded[1] * k)
+            return False
         self.counts["other"] += 1
         return False
 
     def _imu(self, ev: ImuSample) -> bool:
+        t = ev.t - self._lat_imu
         if not self.initialized:
-            self.init.add(ev.t, ev.gyro, ev.accel)
+            self.init.add(t, ev.gyro, ev.accel)
+            self.flying.add_imu(t, ev.gyro, ev.accel)
             self.counts["before_init"] += 1
-            if self.auto_start and self.ready:
-                self.start(ev.t)
+            self._maybe_start(t)
             return False
-        if self.ekf.update(ev.t, gyro=ev.gyro, accel=ev.accel) is None:
+        if self.ekf.update(t, gyro=ev.gyro, accel=ev.accel) is None:
             self.counts["late_dropped"] += 1
             return False
         self.counts["imu_updates"] += 1
@@ -131,13 +194,17 @@ class EstimatorFeed:
 
     def _position_update(self, ev: WheelFeedback) -> bool:
         assert ev.value is not None
+        t = ev.t - self._lat_enc
         self._position[ev.side] = ev.value
         if not self.initialized:
+            self.flying.add_wheel(0 if ev.side == Side.LEFT else 1, t, ev.value)
             self.counts["before_init"] += 1
+            if self.start_mode != "stand":
+                self._maybe_start(t)
             return False
         angle = ev.value - self._zero[ev.side]
-        r = (self.ekf.update(ev.t, encoder_left=angle) if ev.side == Side.LEFT
-             else self.ekf.update(ev.t, encoder_right=angle))
+        r = (self.ekf.update(t, encoder_left=angle) if ev.side == Side.LEFT
+             else self.ekf.update(t, encoder_right=angle))
         if r is None:
             self.counts["late_dropped"] += 1
             return False

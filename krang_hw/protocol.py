@@ -17,7 +17,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, field
 
-from krang_hw.amc_codec import Pdo, build_current_command, parse_feedback
+from krang_hw.amc_codec import Pdo, build_current_command, parse_current_command, parse_feedback
 from krang_hw.canopen_codec import NMT_ID, build_sdo_download, sdo_rx_id, sdo_tx_id
 from krang_hw.dmu_codec import ACCEL_ID, RATE_ID, TOGGLE_ID
 from krang_hw.ds402 import DriveState, state_of
@@ -28,6 +28,7 @@ from krang_hw.startup import DriveConstants, DriveStartup, StartupParams, Startu
 from krang_hw.torque import TorqueLimits, TorquePath, TripReason
 
 __all__ = [
+    "CurrentCommandSeen",
     "DriveFault",
     "DriveLost",
     "ImuLost",
@@ -73,7 +74,19 @@ class ImuLost:
     age_s: float
 
 
-Event = WheelFeedback | ImuSample | DriveFault | DriveLost | ImuLost
+@dataclass(frozen=True, slots=True)
+class CurrentCommandSeen:
+    """A current command (RPDO 0x2E2/0x2E9) seen on the bus: in a log, the host's own
+    commands; online, another master's. ``current`` A in robot signs (the mirror undone),
+    at the frame's timestamp ``t`` s."""
+
+    side: Side
+    t: float
+    current: float
+    controlword: int
+
+
+Event = WheelFeedback | ImuSample | DriveFault | DriveLost | ImuLost | CurrentCommandSeen
 
 
 @dataclass(frozen=True)
@@ -125,11 +138,14 @@ class KrangProtocol:
         self._imu_lost_reported = False
         self._own = {NMT_ID, TOGGLE_ID}
         self._routes: dict[int, tuple[_Drive, Pdo | None]] = {}
+        self._commands: dict[int, _Drive] = {}
         self._in_range: set[int] = set()
         for d in self.drives.values():
             self._own.add(sdo_rx_id(d.node))
             for k in Pdo:
                 cob = 0x200 + 7 * d.node + int(k)
+                if k == Pdo.CURRENT_COMMAND:
+                    self._commands[cob] = d
                 if k in (Pdo.POSITION_COMMAND, Pdo.VELOCITY_COMMAND, Pdo.CURRENT_COMMAND):
                     self._own.add(cob)
                 else:
@@ -162,6 +178,17 @@ class KrangProtocol:
     def constants(self, side: Side) -> DriveConstants | None:
         return self.drives[side].startup.constants
 
+    def assume_constants(self, constants: DriveConstants) -> list[Side]:
+        """Join a stream mid-way (a log without its start-up, a restarted listener): decode
+        the drives that have no constants yet with these (k_p, k_s, k_i: from the
+        configuration), as if their start-up had read them. Returns the sides assumed."""
+        assumed = []
+        for d in self.drives.values():
+            if d.scaling is None:
+                self._on_drive_ready(d, constants)
+                assumed.append(d.side)
+        return assumed
+
     def reset_faults(self, now: float) -> list[Frame]:
         """Fault reset on request: every drive in fault (or lost) runs the start-up again
         (its controlword steps include the fault reset); when all are enabled again the
@@ -182,8 +209,8 @@ class KrangProtocol:
             if not self._resetting and self.torque is not None:
                 self.torque.clear()
 
-    def _on_drive_ready(self, d: _Drive) -> None:
-        c = d.startup.constants
+    def _on_drive_ready(self, d: _Drive, constants: DriveConstants | None = None) -> None:
+        c = constants or d.startup.constants
         assert c is not None
         cfg = self.config
         d.scaling = DriveScaling(c.k_p, c.k_s, c.k_i, sign=1 if d.side == Side.LEFT else -1,
@@ -225,6 +252,12 @@ class KrangProtocol:
             self._imu_lost_reported = False
             return ([sample] if sample is not None else []), []
         if cid in self._own:
+            cmd = self._commands.get(cid)
+            if cmd is not None and cmd.scaling is not None:
+                cw, counts = parse_current_command(frame)  # raises before it is counted
+                self.frames["own_tx"] += 1
+                return [CurrentCommandSeen(cmd.side, frame.timestamp,
+                                           cmd.scaling.decode_current_command(counts), cw)], []
             self.frames["own_tx"] += 1
         elif cid in self._in_range:
             self.frames["unknown_in_range"] += 1

@@ -122,6 +122,10 @@ class DriveScaling:
     def decode_current(self, raw: int) -> float:
         return self.sign * self.current_feedback.decode(raw)
 
+    def decode_current_command(self, raw: int) -> float:
+        """A DC2 command as the drive reads it, A in robot signs."""
+        return self.sign * self.current_command.decode(raw)
+
     def encode_current(self, amps: float) -> tuple[int, bool]:
         """DC2 counts for a current in robot signs, saturated at ±k_p/10 A."""
         return self.current_command.encode(self.sign * amps)

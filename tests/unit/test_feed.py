@@ -113,7 +113,8 @@ def test_measured_currents_take_over_without_commands() -> None:
         feed.on_event(ImuSample(t, k, g, (9.81 * f[0], 9.81 * f[1], 9.81 * f[2]), 0, 0))
     assert feed.ready and not feed.initialized  # standing data, but still on the stand
     feed.start()
-    assert feed.initialized and feed.ekf.t == pytest.approx(1.199)
+    # dated the frame time minus the IMU latency
+    assert feed.initialized and feed.ekf.t == pytest.approx(1.199 - feed.ekf.tuning.imu_latency_s)
     t = 1.5  # 0.3 s after the last sample, and no command ever
     feed.on_event(WheelFeedback(Side.LEFT, Pdo.CURRENT, t, 2.0, 0x637))
     feed.on_event(WheelFeedback(Side.RIGHT, Pdo.CURRENT, t, -2.0, 0x637))
