@@ -98,9 +98,9 @@ class EkfTuning:
     # feed dates each measurement frame time - latency) that varies by this spread from
     # frame to frame (queueing behind other IDs, timestamp jitter); for the encoders that
     # spread times the wheel rate adds to the quantization (σ² = σ_q² + (θ̇ σ_t)²)
-    encoder_latency_s: float = 4e-4  # s
+    encoder_latency_s: tuple[float, float] = (4e-4, 4e-4)  # s, left and right drive
     imu_latency_s: float = 4e-4  # s
-    encoder_time_sigma_s: float = 1.2e-4  # s
+    encoder_time_sigma_s: tuple[float, float] = (1.2e-4, 1.2e-4)  # s, left and right
     # a sensor gated for this long without a break means the filter is wrong, not the
     # sensor: the covariance of the states it sees is inflated until it is accepted again
     recover_after_s: float = 0.03  # s
@@ -327,6 +327,20 @@ class UpdateResults(Mapping[str, UpdateResult]):
                             float(out[kern.OUT_NIS + slot]),
                             bool(out[kern.OUT_ACCEPTED + slot]))
 
+    def outcomes(self) -> list[tuple[int, float, bool]]:
+        """(sensor slot, NIS, accepted) of each sensor in this update, without building the
+        per-sensor results (what a replay's statistics need at 1 kHz)."""
+        out = self._out
+        return [(i, float(out[kern.OUT_NIS + i]), bool(out[kern.OUT_ACCEPTED + i]))
+                for i in range(kern.N_SLOTS) if out[kern.OUT_PRESENT + i]]
+
+    def innovation(self, slot: int) -> tuple[Vec, Vec]:
+        """(y, diagonal of S) of sensor ``slot`` in this update."""
+        out = self._out
+        off, m = SENSOR_OFFSETS[slot], SENSOR_DIMS[slot]
+        S = out[kern.OUT_S:kern.OUT_NIS].reshape(N_SENSOR_ROWS, N_SENSOR_ROWS)
+        return out[off:off + m].copy(), np.diag(S)[off:off + m].copy()
+
     def __iter__(self) -> Iterator[str]:
         out = self._out
         return (n for i, n in enumerate(SENSORS) if out[kern.OUT_PRESENT + i])
@@ -428,7 +442,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         tc[kern.VAR_RATE] = tn.encoder_rate_sigma**2
         tc[kern.VAR_GYRO] = tn.gyro_sigma**2
         tc[kern.VAR_ACC] = tn.accel_sigma**2
-        tc[kern.VAR_ENC_TIME] = tn.encoder_time_sigma_s**2
+        tc[kern.VAR_ENC_TIME:kern.VAR_ENC_TIME + 2] = np.square(tn.encoder_time_sigma_s)
         q = tc[kern.Q_RATE:kern.Q_RATE + N_STATE]  # process noise per second, slow states
         q[3:6] = np.square(tn.accel_noise_density)
         q[6:9] = tn.gyro_bias_walk**2

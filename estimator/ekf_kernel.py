@@ -68,7 +68,7 @@ VAR_GYRO = _tc.field()  # (rad/s)²
 VAR_ACC = _tc.field()  # (m/s²)²
 Q_RATE = _tc.field(N)  # process noise per second of each state (diagonal)
 GATES = _tc.field(13)  # χ² gate by measurement dimension 0..12
-VAR_ENC_TIME = _tc.field()  # s², timestamp spread of the drives' frames (× wheel rate²)
+VAR_ENC_TIME = _tc.field(2)  # s², left/right timestamp spread of the drives' frames
 TC_SIZE = _tc.size
 
 # the linearization buffer ``lin`` (LIN_SIZE,): J = ∂qdd/∂state (3,18), qdd (3,),
@@ -263,7 +263,8 @@ def _wheel_row(mc: Vec, tc: Vec, x: Vec, row: int, base: int, sign: float, h: Ve
         h[row] += x[15]
         # a frame stamped σ_t off its sampling instant is off by (wheel rate) σ_t
         rate = H[row, 0] * x[3] + H[row, 1] * x[4] + x[5]
-        R[row, row] = tc[VAR_ENC] + rate * rate * tc[VAR_ENC_TIME]
+        side = 0 if sign < 0.0 else 1
+        R[row, row] = tc[VAR_ENC] + rate * rate * tc[VAR_ENC_TIME + side]
     else:
         R[row, row] = tc[VAR_RATE]
 

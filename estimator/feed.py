@@ -27,7 +27,7 @@ restarted daemon joining a robot that balances or drives: no standstill needed);
 turn, and starts flying as soon as motion is seen. ``start_kind`` says which was used.
 
 Frame timing: each measurement is dated its frame's timestamp minus the tuning's latency
-for that device (``encoder_latency_s``, ``imu_latency_s``).
+for that device (``encoder_latency_s`` per drive, ``imu_latency_s``).
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from estimator.ekf import EkfTuning, FlyingInit, KrangEkf, StandingInit
+from estimator.ekf import EkfTuning, FlyingInit, KrangEkf, StandingInit, UpdateResults
 from estimator.online import TorqueInput
 from estimator.params import DriveTrain, ImuParams, RobotParams
 from krang_hw.amc_codec import Pdo
@@ -77,11 +77,13 @@ class EstimatorFeed:
         self.start_kind: str | None = None  # "standing" or "flying" once started
         self.imu_params = imu
         self.ekf = KrangEkf(robot, imu, tuning)
-        self._lat_enc = self.ekf.tuning.encoder_latency_s
+        lat = self.ekf.tuning.encoder_latency_s
+        self._lat_enc = {Side.LEFT: float(lat[0]), Side.RIGHT: float(lat[1])}
         self._lat_imu = self.ekf.tuning.imu_latency_s
         self.init = StandingInit(imu, robot, duration_s=init_s)
         self.flying = FlyingInit(window_s=flying_window_s)
         self._commanded = [0.0, 0.0]  # A per wheel, from CurrentCommandSeen
+        self.last_update: UpdateResults | None = None  # of the newest on_event that updated
         self.torque = TorqueInput(self.ekf, drivetrain.wheel_torque_per_amp(),
                                   command_timeout_s)
         self._position: dict[Side, float | None] = {Side.LEFT: None, Side.RIGHT: None}
@@ -168,7 +170,7 @@ class EstimatorFeed:
             if ev.pdo == Pdo.CURRENT:
                 self.counts["currents"] += 1
                 self._current[0 if ev.side == Side.LEFT else 1] = ev.value
-                self.torque.measured(ev.t - self._lat_enc, self._current)
+                self.torque.measured(ev.t - self._lat_enc[ev.side], self._current)
                 return False
         if isinstance(ev, CurrentCommandSeen):
             self._commanded[0 if ev.side == Side.LEFT else 1] = ev.current
@@ -186,15 +188,17 @@ class EstimatorFeed:
             self.counts["before_init"] += 1
             self._maybe_start(t)
             return False
-        if self.ekf.update(t, gyro=ev.gyro, accel=ev.accel) is None:
+        r = self.ekf.update(t, gyro=ev.gyro, accel=ev.accel)
+        if r is None:
             self.counts["late_dropped"] += 1
             return False
+        self.last_update = r
         self.counts["imu_updates"] += 1
         return True
 
     def _position_update(self, ev: WheelFeedback) -> bool:
         assert ev.value is not None
-        t = ev.t - self._lat_enc
+        t = ev.t - self._lat_enc[ev.side]
         self._position[ev.side] = ev.value
         if not self.initialized:
             self.flying.add_wheel(0 if ev.side == Side.LEFT else 1, t, ev.value)
@@ -208,6 +212,7 @@ class EstimatorFeed:
         if r is None:
             self.counts["late_dropped"] += 1
             return False
+        self.last_update = r
         self.counts["position_updates"] += 1
         return True
 

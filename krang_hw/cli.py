@@ -124,6 +124,9 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help_text, description=help_text)
         add_args(p)
         p.set_defaults(func=func)
+    from replay.cli import add_parser as add_replay  # light: imports only argparse and io
+
+    add_replay(sub)
     return parser
 
 

@@ -116,15 +116,16 @@ class KrangConfig:
              if k not in ("init_s", "command_timeout_s")}
         return EkfTuning(**t)
 
-    def estimator_feed(self) -> EstimatorFeed:
+    def estimator_feed(self, start: str = "stand") -> EstimatorFeed:
         """The EKF driven by the protocol's events, configured from [robot], [drivetrain],
-        [imu] and [estimator]: what the daemon and replay run."""
+        [imu] and [estimator]: what the daemon and replay run. ``start``: "stand" (the
+        robot on its stand), "auto" or "flying" (``EstimatorFeed``)."""
         from estimator.feed import EstimatorFeed
 
         e = self.tables["estimator"]
         return EstimatorFeed(self.robot(), self.imu(), self.drivetrain(), self.ekf_tuning(),
                              init_s=float(e["init_s"]),
-                             command_timeout_s=float(e["command_timeout_s"]))
+                             command_timeout_s=float(e["command_timeout_s"]), start=start)
 
     def protocol_config(self) -> ProtocolConfig:
         """The driver's configuration from [drives], [imu_bus], [limits], [drivetrain]."""

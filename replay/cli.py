@@ -1,0 +1,202 @@
+"""``krang replay``: re-estimate a log offline, on its frames' own timestamps."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import IO, TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from replay.engine import Row
+    from replay.logs import LogStats
+
+__all__ = ["add_parser", "run"]
+
+HELP = """\
+Re-estimate a log: its frames go through the same protocol decoder and EKF feed as on the
+robot, on the frames' own timestamps, so a replay of a daemon's log reproduces its
+estimates. LOG is a candump -l/-L log, .asc, .blf, .trc, .csv (python-can) or a daemon
+MCAP, plain or .gz. A log may start mid-stream: the drives' constants (k_p, k_i, switching
+frequency) then come from the configuration, and the filter starts in motion.
+
+Outputs: --csv one row per IMU update (t s from the log's first frame, x m, psi rad, phi
+rad, xdot m/s, psidot rad/s, phidot rad/s, their sigmas, ok); --out an MCAP of /state,
+/health and /innovations for Foxglove; --report DIR plots and index.html. A summary of the
+sensors (rates, NIS, gated fraction) is printed at the end.
+"""
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("replay", help="re-estimate a CAN log offline (CSV, MCAP, report)",
+                       description=HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("log", help="the log file")
+    p.add_argument("--config", help="TOML configuration (default: the reference robot)")
+    p.add_argument("--csv", help="write the estimates to this CSV file")
+    p.add_argument("--out", help="write /state, /health, /innovations to this MCAP file")
+    p.add_argument("--report", help="write plots and index.html into this directory")
+    p.add_argument("--from", dest="t_from", type=float, metavar="S",
+                   help="start estimating S seconds after the log's first frame")
+    p.add_argument("--to", dest="t_to", type=float, metavar="S",
+                   help="stop S seconds after the log's first frame")
+    p.add_argument("--start", choices=("flying", "auto", "stand"), default="flying",
+                   help="how the filter starts: in motion at once (default), standing data "
+                        "if the log starts still, or only from still standing data")
+    p.add_argument("--timing", choices=("identify", "config"), default=None,
+                   help="the drives' frame latency and timestamp spread: identified from "
+                        "the first --identify-s of the log (default for CAN logs), or as "
+                        "configured (default for daemon MCAP logs: reproduces the daemon)")
+    p.add_argument("--identify-s", type=float, default=20.0, metavar="S",
+                   help="seconds of log the timing is identified on (default 20)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def _fmt(v: float) -> str:
+    return repr(float(v))  # shortest exact form: two replays give identical files
+
+
+def _csv_line(row: Row) -> str:
+    vals = [_fmt(row.t), *(_fmt(v) for v in row.state), *(_fmt(v) for v in row.sigma),
+            "1" if row.ok else "0"]
+    return ",".join(vals) + "\n"
+
+
+def run(args: argparse.Namespace) -> int:
+    from krang_hw.config import KrangConfig
+    from replay.engine import CSV_COLUMNS, Replay
+    from replay.logs import LogError, LogStats, read_log
+
+    try:
+        cfg = KrangConfig.load(args.config) if args.config else KrangConfig.default()
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        print(f"krang replay: bad configuration {args.config}: {e}", file=sys.stderr)
+        return 2
+    stats = LogStats()
+    try:
+        frames = read_log(args.log, stats)
+    except LogError as e:
+        print(f"krang replay: {e}", file=sys.stderr)
+        return 2
+    timing = args.timing or ("config" if stats.format.startswith("mcap") else "identify")
+    if timing == "identify":
+        from replay.timing import identify_timing, with_timing
+
+        try:
+            fit = identify_timing(read_log(args.log), cfg, args.identify_s)
+        except LogError as e:
+            print(f"krang replay: {e}", file=sys.stderr)
+            return 2
+        cfg = with_timing(cfg, fit)
+        print(f"timing identified on the first {args.identify_s:g} s: drive latency "
+              f"{fit.latency_s[0] * 1e3:.3f}/{fit.latency_s[1] * 1e3:.3f} ms, spread "
+              f"{fit.sigma_s[0] * 1e6:.0f}/{fit.sigma_s[1] * 1e6:.0f} µs (left/right; "
+              f"{fit.samples[0]}/{fit.samples[1]} updates while the wheels turn)",
+              file=sys.stderr)
+    rep = Replay(cfg, start=args.start)
+    t_wall = time.perf_counter()
+    csv_fh: IO[str] | None = None
+    mcap = None
+    try:
+        if args.csv:
+            csv_fh = Path(args.csv).open("w", newline="")  # noqa: SIM115 (closed below)
+            csv_fh.write(",".join(CSV_COLUMNS) + "\n")
+        if args.out:
+            from replay.mcap_out import ReplayMcap
+
+            mcap = ReplayMcap(args.out, {"log": str(args.log), "config": cfg.to_toml()})
+    except OSError as e:
+        print(f"krang replay: cannot write output: {e}", file=sys.stderr)
+        return 2
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(unit=" s of log", file=sys.stderr, dynamic_ncols=True,
+                   bar_format="{desc} {n:.1f}{unit} [{elapsed}, {rate_fmt}]")
+        bar.set_description(Path(args.log).name)
+    shown = [0.0]
+
+    def progress(t: float) -> None:
+        if bar is not None and t - shown[0] >= 0.5:
+            bar.update(t - shown[0])
+            shown[0] = t
+
+    def on_row(row: Row) -> None:
+        if csv_fh is not None:
+            csv_fh.write(_csv_line(row))
+        if mcap is not None and rep.t0 is not None:
+            t_abs = rep.t0 + row.t
+            mcap.state(row, rep.t0)
+            r = rep.feed.last_update
+            if r is not None:
+                from estimator.ekf_kernel import SENSORS
+
+                for slot, nis, acc in r.outcomes():
+                    y, s = r.innovation(slot)
+                    mcap.innovation(t_abs, SENSORS[slot], y.tolist(), s.tolist(), nis, acc)
+            if mcap.health_due(t_abs):
+                mcap.health(t_abs, {"t": t_abs, "sensors": rep.summary()["sensors"],
+                                    "flags": rep.feed.ekf.health(rep.feed.ekf.t or 0.0)})
+
+    try:
+        rep.run(frames, args.t_from, args.t_to, on_row, progress)
+    except KeyboardInterrupt:
+        print("\nkrang replay: interrupted; writing what was replayed", file=sys.stderr)
+    finally:
+        if bar is not None:
+            bar.close()
+        if csv_fh is not None:
+            csv_fh.close()
+        if mcap is not None:
+            mcap.close()
+    wall = time.perf_counter() - t_wall
+    for w in stats.warnings:
+        print(f"krang replay: warning: {w}", file=sys.stderr)
+    if rep.t0 is None:
+        print(f"krang replay: {args.log}: no CAN frames in it ({stats.bad_lines} lines that "
+              "are not frames)", file=sys.stderr)
+        return 2
+    s = rep.summary()
+    _print_summary(s, stats, wall)
+    if rep.rows == 0:
+        print("krang replay: no estimate: the log needs the DMU's frames (0x040/0x050) and "
+              "both drives' position TPDOs (0x2E3, 0x2EA)", file=sys.stderr)
+        return 1
+    if args.report:
+        from replay.report import write_report
+
+        index = write_report(rep, Path(args.report), Path(args.log).name)
+        print(f"report: {index}", file=sys.stderr)
+    return 0
+
+
+def _print_summary(s: dict[str, object], stats: LogStats, wall: float) -> None:
+    err = sys.stderr
+    dur = float(s["duration_s"])  # type: ignore[arg-type]
+    print(f"{stats.path}: {stats.format}, {stats.frames} frames over {dur:.2f} s", file=err)
+    if stats.bad_lines or stats.error_frames:
+        ex = "; ".join(stats.bad_examples)
+        print(f"  skipped: {stats.bad_lines} lines that are not frames, "
+              f"{stats.error_frames} error/remote frames{' (' + ex + ')' if ex else ''}",
+              file=err)
+    if s["assumed_constants"]:
+        print(f"  no start-up in the log: drive constants from the configuration "
+              f"{s['constants']}", file=err)
+    print(f"  filter start: {s['start_kind']} at {s['started_at_s'] or 0.0:.3f} s; "
+          f"{s['rows']} estimates; bus load {s['bus_load_percent']:.1f}% "
+          "(worst-case stuffing)", file=err)
+    for name, d in s["sensors"].items():  # type: ignore[union-attr]
+        lo, hi = d["nis_band_95"]
+        print(f"  {name:13s} {d['updates']:7d} updates, gated {d['gated']:5d} "
+              f"({100 * d['gated_fraction']:5.2f}%), mean NIS {d['mean_nis']:6.2f} "
+              f"(consistent: {lo:.2f}-{hi:.2f}, dof {d['dof']}), recoveries {d['recoveries']}",
+              file=err)
+    ids = s["ids"]
+    show = [k for k in ("0x040", "0x050", "0x2E3", "0x2EA", "0x2E2", "0x2E9") if k in ids]  # type: ignore[operator]
+    rates = ", ".join(f"{k} {ids[k]['rate_hz']:.0f} Hz σΔt {ids[k]['jitter_s'] * 1e6:.0f} µs"  # type: ignore[index]
+                      for k in show)
+    print(f"  rates: {rates}", file=err)
+    print(f"replayed {dur:.1f} s in {wall:.1f} s ({dur / max(wall, 1e-9):.1f}x real time)",
+          file=err)

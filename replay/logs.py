@@ -1,0 +1,225 @@
+"""Reading CAN logs as a stream of frames, whatever wrote them.
+
+- candump ``-l``/``-L`` text (``(1700000000.123456) can0 2E3#27004A000000``, optionally
+  ending in `` R``/`` T``): parsed here, line by line, so a garbage line is skipped and
+  counted instead of ending the file;
+- ``.asc``, ``.blf``, ``.trc``, ``.csv``: python-can's readers;
+- each of them gzip-compressed (``.gz``); a truncated gzip stream ends the frames with a
+  warning, never a traceback;
+- the daemon's MCAP logs (channels ``/can/rx`` and ``/can/tx``, JSON ``{"t", "id", "data"}``):
+  read chunk by chunk, so a file whose writer was killed replays up to its last complete
+  chunk.
+
+Memory stays flat: everything is a generator over the file. ``LogStats`` counts what was
+read and skipped, and says what went wrong once.
+"""
+
+from __future__ import annotations
+
+import gzip
+import io
+import json
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO
+
+from krang_hw.frames import Frame
+
+__all__ = ["LogError", "LogFrame", "LogStats", "detect_format", "read_log"]
+
+PYTHON_CAN_FORMATS = (".asc", ".blf", ".trc", ".csv")
+MCAP_MAGIC = b"\x89MCAP"
+
+
+class LogError(Exception):
+    """The log cannot be read at all (missing, unknown format): one line for the user."""
+
+
+@dataclass(frozen=True, slots=True)
+class LogFrame:
+    """One frame of a log: the frame (timestamp s, as recorded) and its direction when the
+    log says it (True: sent by the host; None: unknown, as in candump -l)."""
+
+    frame: Frame
+    tx: bool | None = None
+
+
+@dataclass
+class LogStats:
+    path: str = ""
+    format: str = ""
+    frames: int = 0
+    bad_lines: int = 0
+    error_frames: int = 0  # CAN error frames and remote frames: not data
+    warnings: list[str] = field(default_factory=list)
+    bad_examples: list[str] = field(default_factory=list)
+
+    def warn(self, msg: str) -> None:
+        self.warnings.append(msg)
+
+
+def detect_format(path: Path) -> tuple[str, bool]:
+    """(format, gzipped): format one of candump, mcap, .asc, .blf, .trc, .csv."""
+    if not path.exists():
+        raise LogError(f"{path}: no such file")
+    if path.is_dir():
+        raise LogError(f"{path}: is a directory, not a log")
+    with path.open("rb") as f:
+        head = f.read(8)
+    gz = head[:2] == b"\x1f\x8b"
+    suffixes = [s.lower() for s in path.suffixes]
+    if suffixes and suffixes[-1] == ".gz":
+        suffixes = suffixes[:-1]
+    if head.startswith(MCAP_MAGIC) or (suffixes and suffixes[-1] == ".mcap"):
+        return "mcap", gz
+    ext = suffixes[-1] if suffixes else ""
+    if ext in PYTHON_CAN_FORMATS:
+        return ext, gz
+    if ext in (".log", ".candump", ".txt", ""):
+        return "candump", gz
+    raise LogError(f"{path}: unknown log format '{ext}' (known: candump .log, .asc, .blf, "
+                   ".trc, .csv, .mcap, each optionally .gz)")
+
+
+def read_log(path: str | Path, stats: LogStats | None = None) -> Iterator[LogFrame]:
+    """The frames of the log at ``path`` in file order. Raises LogError before the first
+    frame when the file cannot be read; problems after that are counted in ``stats`` and
+    end or skip quietly (the caller reports ``stats.warnings``)."""
+    p = Path(path)
+    st = stats if stats is not None else LogStats()
+    fmt, gz = detect_format(p)
+    st.path, st.format = str(p), fmt + (" (gzip)" if gz else "")
+    if fmt == "mcap":
+        return _read_mcap(p, gz, st)
+    if fmt == "candump":
+        return _read_candump(p, gz, st)
+    return _read_python_can(p, fmt, gz, st)
+
+
+def _open_text(p: Path, gz: bool) -> IO[str]:
+    if gz:
+        return io.TextIOWrapper(gzip.open(p, "rb"), encoding="ascii", errors="replace")
+    return p.open("r", encoding="ascii", errors="replace")
+
+
+def _read_candump(p: Path, gz: bool, st: LogStats) -> Iterator[LogFrame]:
+    with _open_text(p, gz) as f:
+        try:
+            for n, line in enumerate(f, start=1):
+                lf = _parse_candump_line(line)
+                if lf is None:
+                    if line.strip():
+                        st.bad_lines += 1
+                        if len(st.bad_examples) < 3:
+                            st.bad_examples.append(f"line {n}: {line.strip()[:60]!r}")
+                    continue
+                if lf is _ERROR_FRAME:
+                    st.error_frames += 1
+                    continue
+                st.frames += 1
+                yield lf
+        except (EOFError, zlib.error, gzip.BadGzipFile, OSError) as e:
+            st.warn(f"{p.name}: the gzip stream ends early ({type(e).__name__}): "
+                    f"replayed the {st.frames} frames before the cut")
+
+
+_ERROR_FRAME = LogFrame(Frame(0, b"", 0.0))
+
+
+def _parse_candump_line(line: str) -> LogFrame | None:
+    """One candump -l/-L line, or None when it is not one. CAN FD and extended IDs are
+    read too (they are foreign to Krang and counted as such downstream)."""
+    parts = line.split()
+    if len(parts) not in (3, 4) or not (parts[0].startswith("(") and parts[0].endswith(")")):
+        return None
+    tx: bool | None = None
+    if len(parts) == 4:
+        if parts[3] not in ("R", "T", "r", "t"):
+            return None
+        tx = parts[3] in ("T", "t")
+    try:
+        t = float(parts[0][1:-1])
+        cid, sep, data = parts[2].partition("#")
+        if not sep or not cid:
+            return None
+        can_id = int(cid, 16)
+        if len(cid) > 3 and can_id & 0x20000000:  # error frame flag (CAN_ERR_FLAG)
+            return _ERROR_FRAME
+        if data.startswith("#"):  # CAN FD: flags digit, then data
+            data = data[2:]
+        if data[:1] in ("R", "r"):
+            return _ERROR_FRAME  # remote request: no data
+        payload = bytes.fromhex(data)
+    except ValueError:
+        return None
+    if len(payload) > 64 or t != t:
+        return None
+    return LogFrame(Frame(can_id, payload, t), tx)
+
+
+def _read_python_can(p: Path, fmt: str, gz: bool, st: LogStats) -> Iterator[LogFrame]:
+    import can
+
+    readers = {".asc": can.ASCReader, ".blf": can.BLFReader, ".trc": can.TRCReader,
+               ".csv": can.CSVReader}
+    binary = fmt == ".blf"
+    try:
+        if gz:
+            fh: IO[str] | IO[bytes] = (gzip.open(p, "rb") if binary  # noqa: SIM115
+                                       else _open_text(p, True))  # the reader closes it
+            reader = readers[fmt](fh)
+        else:
+            reader = readers[fmt](str(p))
+    except Exception as e:  # python-can raises assorted types on a bad header
+        raise LogError(f"{p}: not a readable {fmt} log ({type(e).__name__}: {e})") from e
+    with reader:
+        it = iter(reader)
+        while True:
+            try:
+                m = next(it)
+            except StopIteration:
+                break
+            except Exception as e:  # a bad record ends what python-can can read
+                st.warn(f"{p.name}: reading stopped after {st.frames} frames "
+                        f"({type(e).__name__}: {e})")
+                break
+            if m.is_error_frame or m.is_remote_frame:
+                st.error_frames += 1
+                continue
+            st.frames += 1
+            yield LogFrame(Frame(m.arbitration_id, bytes(m.data), float(m.timestamp)),
+                           None if m.is_rx is None else not m.is_rx)
+
+
+def _read_mcap(p: Path, gz: bool, st: LogStats) -> Iterator[LogFrame]:
+    """Record by record (mcap's StreamReader): no summary needed, so a file cut short by a
+    killed writer gives every frame of its complete chunks."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+
+    topics: dict[int, str] = {}
+    with gzip.open(p, "rb") if gz else p.open("rb") as raw:
+        try:
+            for rec in StreamReader(raw, validate_crcs=True).records:
+                if isinstance(rec, Channel):
+                    topics[rec.id] = rec.topic
+                    continue
+                if not isinstance(rec, Message):
+                    continue
+                topic = topics.get(rec.channel_id)
+                if topic not in ("/can/rx", "/can/tx"):
+                    continue
+                try:
+                    d = json.loads(rec.data)
+                    frame = Frame(int(d["id"]), bytes.fromhex(d["data"]), float(d["t"]))
+                except (ValueError, KeyError, TypeError):
+                    st.bad_lines += 1
+                    continue
+                st.frames += 1
+                yield LogFrame(frame, topic == "/can/tx")
+        except (McapError, EOFError, OSError, ValueError, zlib.error, KeyError) as e:
+            st.warn(f"{p.name}: the MCAP file ends early ({type(e).__name__}): replayed "
+                    f"{st.frames} frames, up to its last complete chunk")
