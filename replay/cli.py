@@ -6,7 +6,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
-from typing import IO, TYPE_CHECKING
+from typing import IO, TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from replay.engine import Row
@@ -129,17 +129,18 @@ def run(args: argparse.Namespace) -> int:
         if mcap is not None and rep.t0 is not None:
             t_abs = rep.t0 + row.t
             mcap.state(row, rep.t0)
-            r = rep.feed.last_update
-            if r is not None:
-                from estimator.ekf_kernel import SENSORS
-
-                for slot, nis, acc in r.outcomes():
-                    y, s = r.innovation(slot)
-                    mcap.innovation(t_abs, SENSORS[slot], y.tolist(), s.tolist(), nis, acc)
             if mcap.health_due(t_abs):
                 mcap.health(t_abs, {"t": t_abs, "sensors": rep.summary()["sensors"],
                                     "flags": rep.feed.ekf.health(rep.feed.ekf.t or 0.0)})
 
+    if mcap is not None:
+        out = mcap
+
+        def on_update(sensor: str, t_abs: float, y: Any, s: Any, nis: float,
+                      accepted: bool) -> None:
+            out.innovation(t_abs, sensor, y.tolist(), s.tolist(), nis, accepted)
+
+        rep.on_update = on_update
     try:
         rep.run(frames, args.t_from, args.t_to, on_row, progress)
     except KeyboardInterrupt:

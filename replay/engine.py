@@ -158,6 +158,8 @@ class Replay:
         self.bins_bits: dict[int, int] = {}
         self.started_at: float | None = None
         self.directions = {"tx": 0, "rx": 0, "unknown": 0}
+        # called for every sensor update: (sensor, t s absolute, y, S diagonal, NIS, accepted)
+        self.on_update: Callable[[str, float, Vec, Vec, float, bool], None] | None = None
 
     def frame(self, lf: LogFrame) -> Row | None:
         """One frame of the log; returns the new estimate when the frame completed an IMU
@@ -189,6 +191,8 @@ class Replay:
                     y, s = r.innovation(slot)
                     z = float(np.max(np.abs(y) / np.sqrt(np.maximum(s, 1e-300))))
                     self.sensors[SENSORS[slot]].add(t_rel, nis, accepted, z)
+                    if self.on_update is not None:
+                        self.on_update(SENSORS[slot], f.timestamp, y, s, nis, accepted)
             if isinstance(ev, ImuSample):
                 row = self._row()
         return row

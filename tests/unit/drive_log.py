@@ -1,0 +1,92 @@
+"""Recording a candump log of the virtual Krang driving in closed loop, with the truth beside
+it: what `krang replay` is tested on. Frames are stamped as on a real bus: each trails its
+sampling instant by a per-device latency and a random spread (and the host's own commands
+are in the log, stamped when sent)."""
+
+from __future__ import annotations
+
+import gzip
+import math
+from pathlib import Path
+
+import can
+import numpy as np
+
+from estimator.control import LqrController, Reference
+from estimator.model import WipModel
+from estimator.params import DriveTrain, RobotParams
+from estimator.plant import Push
+from estimator.scenarios import Profile
+from krang_hw.frames import Frame
+from krang_hw.protocol import KrangProtocol, ProtocolConfig
+from krang_hw.virtual.krang import VirtualKrang
+
+ROBOT, DRIVE = RobotParams.reference(), DriveTrain.reference()
+T0 = 1_700_000_000.0  # the log's clock: epoch seconds, as candump writes them
+DRIVE_LATENCY = {0x20: 3.0e-4, 0x21: 5.0e-4}  # s, per drive node
+IMU_LATENCY = 4.0e-4
+SPREAD = 5e-5  # s, uniform ± this
+
+
+def record(seconds: float, profile: Profile, pushes: tuple[Push, ...] = (), seed: int = 1
+           ) -> tuple[list[str], np.ndarray]:
+    """(candump -l lines, truth rows (t, x, ψ, φ, ẋ, ψ̇, φ̇) at every plant step)."""
+    rng = np.random.default_rng(seed)
+    bus = can.Bus(interface="virtual", channel=f"drive-log-{seed}", receive_own_messages=False)
+    vk = VirtualKrang(bus, seed=seed, pushes=pushes)
+    proto = KrangProtocol(ProtocolConfig())
+    ctrl = LqrController(WipModel(ROBOT), DRIVE)
+
+    def deliver(frames: list[Frame]) -> None:
+        for f in frames:
+            vk._handle(f)
+
+    deliver(proto.start(vk.t))
+    while not proto.drives_ready:  # start-up (not logged: the log starts mid-stream)
+        for f in vk.step():
+            deliver(proto.receive(Frame(f.can_id, f.data, vk.t), vk.t)[1])
+        deliver(proto.poll(vk.t)[1])
+    lines: list[str] = []
+    truth: list[tuple[float, ...]] = []
+    t_start = vk.t
+    x_ref = psi_ref = 0.0
+    while vk.t - t_start < seconds:
+        rx = vk.step()
+        now = vk.t
+        t_log = T0 + (now - t_start)
+        truth.append((t_log, *vk.plant.reduced_state()))
+        for f in rx:
+            node = 0x20 if 0x2E3 <= f.can_id <= 0x2E6 else 0x21
+            lat = IMU_LATENCY if f.can_id in (0x40, 0x50) else DRIVE_LATENCY[node]
+            stamp = t_log + lat + rng.uniform(-SPREAD, SPREAD)
+            lines.append((stamp, f"({stamp:.6f}) can0 {f.can_id:03X}#{f.data.hex().upper()}"))
+            deliver(proto.receive(Frame(f.can_id, f.data, now), now)[1])
+        deliver(proto.poll(now)[1])
+        v, r, a, j, s = profile(now - t_start)
+        x_ref += v * vk.plant.dt
+        psi_ref += r * vk.plant.dt
+        tau = ctrl.torques(vk.plant.reduced_state(),
+                           Reference(v, r, a, j, s, x_ref, psi_ref))
+        for f in proto.command_torque(float(tau[0]), float(tau[1]), now):
+            stamp = t_log + 1e-4
+            lines.append((stamp, f"({stamp:.6f}) can0 {f.can_id:03X}#{f.data.hex().upper()}"))
+            vk._handle(f)
+    bus.shutdown()
+    lines.sort(key=lambda p: p[0])  # as received: in timestamp order
+    return [ln for _, ln in lines], np.array(truth)
+
+
+def write_log(path: Path, lines: list[str]) -> Path:
+    opener = gzip.open if path.suffix == ".gz" else open
+    with opener(path, "wt") as f:  # type: ignore[operator]
+        f.write("\n".join(lines) + "\n")
+    return path
+
+
+def truth_at(truth: np.ndarray, t_abs: np.ndarray) -> np.ndarray:
+    """Truth (N, 6) interpolated at the absolute times t_abs."""
+    return np.column_stack([np.interp(t_abs, truth[:, 0], truth[:, 1 + i]) for i in range(6)])
+
+
+DRIVE_AND_TURN = Profile(accel=((0.2, 1.5, 1.0),), yaw_rate=((1.0, 10.0, 0.8),))
+DEG = math.pi / 180.0
