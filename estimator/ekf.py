@@ -109,6 +109,7 @@ class EkfTuning:
     push_alarm_nis: float = 12.0  # (3 dof: 3 is its mean)
     push_alarm_s: float = 0.01  # s, smoothing
     push_alarm_gain: float = 400.0
+    push_alarm_torque_gain: float = 20.0  # on torque_abs_sigma, during the alarm
     gate_probability: float = 0.99999
     max_late_s: float = 0.005  # older samples are dropped
     min_predict_s: float = 2e-4  # closer samples are applied without a predict
@@ -357,6 +358,7 @@ _ENC_STATES = np.array([0, 1, 3, 4, 15, 16, 17])
 _RECOVER_STATES = (_ENC_STATES, _ENC_STATES, np.array([4, 5, 6, 7, 8]),
                    np.array([2, 5, 9, 10, 11, 14]), _ENC_STATES, _ENC_STATES)
 _ACCEL_SLOT = SENSORS.index("accel")
+_GYRO_SLOT = SENSORS.index("gyro")
 _PUSH = 14
 
 
@@ -646,8 +648,10 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
                     self._gated_since[slot] = np.nan
                 elif math.isnan(self._gated_since[slot]):
                     self._gated_since[slot] = t
-        if zs[_ACCEL_SLOT].size:
-            self._push_detector(t, out[kern.OUT_NIS + _ACCEL_SLOT])
+        if zs[_ACCEL_SLOT].size or zs[_GYRO_SLOT].size:
+            nis = max(out[kern.OUT_NIS + _ACCEL_SLOT] if zs[_ACCEL_SLOT].size else 0.0,
+                      out[kern.OUT_NIS + _GYRO_SLOT] if zs[_GYRO_SLOT].size else 0.0)
+            self._push_detector(t, float(nis))
         if m:
             self.K = self._K[:, :m]
         return UpdateResults(t, out)
@@ -669,9 +673,11 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         self._gated_since[slot] = np.nan
 
     def _push_detector(self, t: float, nis: float) -> None:
-        """Raise the push force's process noise while the accelerometer disagrees with the
-        model (a shove), and only then: its NIS smoothed over push_alarm_s against
-        push_alarm_nis."""
+        """Raise the push force's process noise, and the spread of the wheel-torque
+        disturbances (a shove from the side turns the robot: a yaw moment the push state,
+        along x0, cannot carry), while the IMU disagrees with the model, and only then: the
+        larger of the accelerometer's and the gyro's NIS, smoothed over push_alarm_s,
+        against push_alarm_nis."""
         tn = self.tuning
         dt = tn.push_alarm_s if self._accel_t is None else max(0.0, t - self._accel_t)
         self._accel_t = t
@@ -685,6 +691,8 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
             self.push_alarm = alarm
             gain = tn.push_alarm_gain if alarm else 1.0
             self._tc[kern.Q_RATE + _PUSH] = self._push_q * gain
+            self._tc[kern.TORQUE_ABS] = tn.torque_abs_sigma * (
+                tn.push_alarm_torque_gain if alarm else 1.0)
 
     def update_encoders(self, t: float, angles: Sequence[float] | Vec) -> UpdateResult | None:
         """Wheel angles relative to the body (θ + φ, from the start-up zero), rad."""

@@ -28,12 +28,12 @@ IMU_LATENCY = 4.0e-4
 SPREAD = 5e-5  # s, uniform ± this
 
 
-def record(seconds: float, profile: Profile, pushes: tuple[Push, ...] = (), seed: int = 1
-           ) -> tuple[list[str], np.ndarray]:
+def record(seconds: float, profile: Profile, pushes: tuple[Push, ...] = (), seed: int = 1,
+           imu_rate_hz: float = 1000.0) -> tuple[list[str], np.ndarray]:
     """(candump -l lines, truth rows (t, x, ψ, φ, ẋ, ψ̇, φ̇) at every plant step)."""
     rng = np.random.default_rng(seed)
     bus = can.Bus(interface="virtual", channel=f"drive-log-{seed}", receive_own_messages=False)
-    vk = VirtualKrang(bus, seed=seed, pushes=pushes)
+    vk = VirtualKrang(bus, seed=seed, pushes=pushes, imu_rate_hz=imu_rate_hz)
     proto = KrangProtocol(ProtocolConfig())
     ctrl = LqrController(WipModel(ROBOT), DRIVE)
 

@@ -162,3 +162,37 @@ def test_csv_other_python_can_format(cut_log: Path, tmp_path: Path) -> None:
     rc, out = _replay(asc, tmp_path, "asc")
     assert rc == 0
     assert len(out.read_text().splitlines()) > 900
+
+
+def test_no_lockout_after_the_filter_is_knocked_off(cut_log: Path,
+                                                    drive: tuple[list[str], np.ndarray]
+                                                    ) -> None:
+    """A filter that is wrong and sure of it (ẋ off by 0.3 m/s, 300σ) must not reject its
+    encoders for good: after recover_after_s of gating the states they see are inflated,
+    the encoders are accepted again and ẋ comes back."""
+    from replay.engine import Replay
+    from replay.logs import read_log
+
+    rep = Replay()
+    frames = iter(read_log(cut_log))
+    for lf in frames:
+        rep.frame(lf)
+        if rep.t_last >= 0.5:
+            break
+    ekf = rep.feed.ekf
+    ekf.x[3] += 0.3
+    t_knock = rep.t_last
+    gated_before = rep.sensors["encoder_left"].gated
+    errs = []
+    for lf in frames:
+        row = rep.frame(lf)
+        if row is not None and row.t > t_knock + 0.5:
+            t_abs = rep.t0 + row.t
+            errs.append(row.state[3] - truth_at(drive[1], np.array([t_abs]))[0, 3])
+        if rep.t_last > t_knock + 0.8:
+            break
+    gated = rep.sensors["encoder_left"].gated - gated_before
+    assert ekf.recoveries["encoder_left"] + ekf.recoveries["encoder_right"] >= 1
+    assert gated <= 40  # at 1 kHz: gated for at most recover_after_s (30 ms) in a row, once
+    assert np.abs(errs).max() < 0.02  # ẋ within 2 cm/s 0.5 s after
+    assert ekf.health(ekf.t)["recovering"]
