@@ -49,6 +49,11 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                         "configured (default for daemon MCAP logs: reproduces the daemon)")
     p.add_argument("--identify-s", type=float, default=20.0, metavar="S",
                    help="seconds of log the timing is identified on (default 20)")
+    p.add_argument("--compare", metavar="OTHER",
+                   help="RMSE per state against another estimate stream (a CSV with t and "
+                        "state columns, e.g. another replay or a motion-capture reference, "
+                        "or an MCAP's /state); the plot goes to the report directory (or "
+                        "compare.png beside --csv)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -123,7 +128,11 @@ def run(args: argparse.Namespace) -> int:
             bar.update(t - shown[0])
             shown[0] = t
 
+    kept: list[tuple[float, ...]] = []
+
     def on_row(row: Row) -> None:
+        if args.compare:
+            kept.append((row.t, *row.state))
         if csv_fh is not None:
             csv_fh.write(_csv_line(row))
         if mcap is not None and rep.t0 is not None:
@@ -170,6 +179,41 @@ def run(args: argparse.Namespace) -> int:
 
         index = write_report(rep, Path(args.report), Path(args.log).name)
         print(f"report: {index}", file=sys.stderr)
+    if args.compare:
+        return _compare(args, kept)
+    return 0
+
+
+def _compare(args: argparse.Namespace, kept: list[tuple[float, ...]]) -> int:
+    import numpy as np
+
+    from replay.compare import STATES, compare, load_stream
+    from replay.logs import LogError
+
+    try:
+        other = load_stream(args.compare)
+    except LogError as e:
+        print(f"krang replay --compare: {e}", file=sys.stderr)
+        return 2
+    arr = np.array(kept)
+    mine = {"t": arr[:, 0], **{k: arr[:, 1 + i] for i, k in enumerate(STATES)}}
+    if args.report:
+        png: Path | None = Path(args.report) / "compare.png"
+    elif args.csv:
+        png = Path(args.csv).with_name("compare.png")
+    else:
+        png = None
+    rmse = compare(mine, other, png, ("replay", Path(args.compare).name))
+    if not rmse:
+        print(f"krang replay --compare: {args.compare} shares no time span or no state "
+              "column with this replay (t is s from the log's first frame)", file=sys.stderr)
+        return 1
+    units = {"x": "m", "psi": "rad", "phi": "rad", "xdot": "m/s", "psidot": "rad/s",
+             "phidot": "rad/s"}
+    print("RMSE vs " + Path(args.compare).name + ": "
+          + ", ".join(f"{k} {v:.4g} {units[k]}" for k, v in rmse.items()), file=sys.stderr)
+    if png is not None:
+        print(f"comparison plot: {png}", file=sys.stderr)
     return 0
 
 

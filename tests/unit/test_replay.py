@@ -196,3 +196,28 @@ def test_no_lockout_after_the_filter_is_knocked_off(cut_log: Path,
     assert gated <= 40  # at 1 kHz: gated for at most recover_after_s (30 ms) in a row, once
     assert np.abs(errs).max() < 0.02  # ẋ within 2 cm/s 0.5 s after
     assert ekf.health(ekf.t)["recovering"]
+
+
+def test_compare_against_a_reference_csv(cut_log: Path, drive: tuple[list[str], np.ndarray],
+                                         tmp_path: Path,
+                                         capsys: pytest.CaptureFixture[str]) -> None:
+    """--compare with a motion-capture-like reference: the simulator's truth as a CSV."""
+    with gzip.open(cut_log, "rt") as f:
+        t0 = _stamp(f.readline())
+    truth = drive[1]
+    ref = tmp_path / "truth.csv"
+    sel = truth[:, 0] >= t0
+    np.savetxt(ref, np.column_stack([truth[sel, 0] - t0, truth[sel, 1:]]), delimiter=",",
+               header="t,x,psi,phi,xdot,psidot,phidot", comments="")
+    rc, out = _replay(cut_log, tmp_path, "c", "--compare", str(ref))
+    err = capsys.readouterr().err
+    assert rc == 0
+    line = next(ln for ln in err.splitlines() if ln.startswith("RMSE vs truth.csv"))
+    rmse = {k: float(v) for k, v in
+            (p.split()[:2] for p in line.split(": ", 1)[1].split(", "))}
+    assert rmse["phi"] < math.radians(0.05) and rmse["xdot"] < 0.005
+    assert (tmp_path / "compare.png").stat().st_size > 1000
+    # against itself: zero
+    rc = main(["replay", str(cut_log), "-q", "--compare", str(out)])
+    line = next(ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("RMSE"))
+    assert all(float(p.split()[1]) == 0.0 for p in line.split(": ", 1)[1].split(", "))
