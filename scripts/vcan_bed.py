@@ -44,6 +44,7 @@ BACKENDS = ("native", "uml", "vm")
 TIME_SCALE = {"native": 1.0, "uml": 2.0, "vm-kvm": 1.0, "vm-tcg": 10.0}
 PROBE_TIMEOUT_S = {"uml": 60.0, "vm-kvm": 20.0}
 DEFAULT_TIMEOUT_S = 50 * 60.0  # the guest is ended after this, well inside CI's 90 minutes
+PROBE_VERSION = "2"  # part of the cache key: a changed probe is paid again
 # Modules the VM's initramfs loads to reach its root filesystem (dependencies resolved from
 # modules.dep); the CAN modules are loaded later from the host tree by modprobe.
 VM_BOOT_MODULES = ("virtio_pci", "9pnet_virtio", "9p")
@@ -100,7 +101,7 @@ class Host:
 
     def machine_key(self) -> str:
         """Machine id, host kernel and CPU flags: a verdict holds while all three hold."""
-        parts = [os.uname().release]
+        parts = [PROBE_VERSION, os.uname().release]
         for p in ("/etc/machine-id", "/var/lib/dbus/machine-id"):
             try:
                 parts.append(Path(p).read_text().strip())
