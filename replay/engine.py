@@ -61,20 +61,19 @@ class SensorStats:
     gated: int = 0
     nis_sum: float = 0.0
     nis_finite: int = 0
-    bins: dict[int, list[float]] = field(default_factory=dict)  # bin → [n, gated, nis, |y|/σ]
+    bins: dict[int, list[float]] = field(default_factory=dict)  # bin → [n, gated, NIS sum]
 
-    def add(self, t: float, nis: float, accepted: bool, z: float) -> None:
+    def add(self, t: float, nis: float, accepted: bool) -> None:
         self.updates += 1
         if not accepted:
             self.gated += 1
         if math.isfinite(nis):
             self.nis_sum += nis
             self.nis_finite += 1
-        b = self.bins.setdefault(int(t // BIN_S), [0.0, 0.0, 0.0, 0.0])
+        b = self.bins.setdefault(int(t // BIN_S), [0.0, 0.0, 0.0])
         b[0] += 1
         b[1] += 0.0 if accepted else 1.0
         b[2] += nis if math.isfinite(nis) else 0.0
-        b[3] = max(b[3], z)
 
     @property
     def mean_nis(self) -> float:
@@ -188,10 +187,9 @@ class Replay:
             r = feed.last_update
             if r is not None:
                 for slot, nis, accepted in r.outcomes():
-                    y, s = r.innovation(slot)
-                    z = float(np.max(np.abs(y) / np.sqrt(np.maximum(s, 1e-300))))
-                    self.sensors[SENSORS[slot]].add(t_rel, nis, accepted, z)
+                    self.sensors[SENSORS[slot]].add(t_rel, nis, accepted)
                     if self.on_update is not None:
+                        y, s = r.innovation(slot)
                         self.on_update(SENSORS[slot], f.timestamp, y, s, nis, accepted)
             if isinstance(ev, ImuSample):
                 row = self._row()
