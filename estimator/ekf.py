@@ -104,8 +104,9 @@ class EkfTuning:
     # a sensor gated for this long without a break means the filter is wrong, not the
     # sensor: the covariance of the states it sees is inflated until it is accepted again
     recover_after_s: float = 0.03  # s
-    # shoves: while the accelerometer's NIS (smoothed over push_alarm_s) is above
-    # push_alarm_nis, the push force's process noise is push_alarm_gain times its own
+    # shoves: while the IMU's NIS (the larger of accelerometer and gyro, smoothed over
+    # push_alarm_s) is above push_alarm_nis, the push force's process noise is
+    # push_alarm_gain times its own and the torque disturbance's spread push_alarm_torque_gain
     push_alarm_nis: float = 12.0  # (3 dof: 3 is its mean)
     push_alarm_s: float = 0.01  # s, smoothing
     push_alarm_gain: float = 400.0
@@ -246,8 +247,8 @@ class StandingInit:
 class FlyingInit:
     """Initialization in motion (a log or a daemon that starts while the robot balances or
     drives): the newest ``window_s`` of IMU samples and of both wheels' angles relative to
-    the body. ``motion()`` says whether the robot moves; ``KrangEkf.initialize_flying``
-    starts the filter from what these sensors say now. Times s, rates rad/s, specific force
+    the body; ``KrangEkf.initialize_flying`` starts the filter from what these sensors say
+    now. Times s, rates rad/s, specific force
     m/s² in sensor axes, wheel angles rad."""
 
     window_s: float = 0.02
@@ -300,6 +301,14 @@ class FlyingInit:
         rates = self.wheel_rates()
         return np.array([w[-1][1] + rates[i] * (t - w[-1][0])
                          for i, w in enumerate(self._wheels)])
+
+
+def _tie_encoder_zero(P: Vec) -> Vec:
+    """c = -φ at the start: the encoders' zero's row and column are φ's, negated."""
+    P[15, :] = -P[2, :]
+    P[:, 15] = -P[:, 2]
+    P[15, 15] = P[2, 2]
+    return P
 
 
 def _trim(q: deque[Any], t: float, span: float) -> None:
@@ -404,10 +413,10 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         self._last_nis = np.zeros(kern.N_SLOTS)
         self.recoveries = dict.fromkeys(SENSORS, 0)
         self._last_recovery_t = -math.inf
-        # shove detection: smoothed accelerometer NIS, and the push noise it switches
+        # shove detection: smoothed IMU NIS, and the push noise it switches
         self._push_q = float(self._tc[kern.Q_RATE + _PUSH])
-        self._accel_nis_avg = 0.0
-        self._accel_t: float | None = None
+        self._imu_nis_avg = 0.0
+        self._imu_t: float | None = None
         self.push_alarm = False
         self._warm_up()
 
@@ -475,11 +484,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         P = np.diag(np.square(self.tuning.init_sigma))
         if cov is not None:
             P[np.ix_(_INIT_IX, _INIT_IX)] = cov
-        # c = -φ at the start: its row and column are φ's, negated
-        P[15, :] = -P[2, :]
-        P[:, 15] = -P[:, 2]
-        P[15, 15] = P[2, 2]
-        self.P = P
+        self.P = _tie_encoder_zero(P)
         self.F = self._F = np.eye(N_STATE)
         self._linearize()
 
@@ -529,11 +534,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         sig[5] = 1.5 * gb + math.radians(imu.gyro_noise_dps)  # the gyro's unknown bias
         sig[6:9] = gb
         sig[9:12] = imu.accel_bias_g * G0
-        P = np.diag(np.square(sig))
-        P[15, :] = -P[2, :]
-        P[:, 15] = -P[:, 2]
-        P[15, 15] = P[2, 2]
-        self.P = P
+        self.P = _tie_encoder_zero(np.diag(np.square(sig)))
         self._linearize()
 
     @property
@@ -679,12 +680,12 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         larger of the accelerometer's and the gyro's NIS, smoothed over push_alarm_s,
         against push_alarm_nis."""
         tn = self.tuning
-        dt = tn.push_alarm_s if self._accel_t is None else max(0.0, t - self._accel_t)
-        self._accel_t = t
+        dt = tn.push_alarm_s if self._imu_t is None else max(0.0, t - self._imu_t)
+        self._imu_t = t
         a = min(1.0, dt / tn.push_alarm_s)
         nis = min(nis, 1e4) if math.isfinite(nis) else 1e4
-        self._accel_nis_avg += a * (nis - self._accel_nis_avg)
-        alarm = self._accel_nis_avg > tn.push_alarm_nis
+        self._imu_nis_avg += a * (nis - self._imu_nis_avg)
+        alarm = self._imu_nis_avg > tn.push_alarm_nis
         if alarm and not self.push_alarm:
             self.counts["push_alarms"] += 1
         if alarm != self.push_alarm:

@@ -262,8 +262,8 @@ def _wheel_row(mc: Vec, tc: Vec, x: Vec, row: int, base: int, sign: float, h: Ve
         H[row, 15] = 1.0
         h[row] += x[15]
         # a frame stamped σ_t off its sampling instant is off by (wheel rate) σ_t
-        rate = H[row, 0] * x[3] + H[row, 1] * x[4] + x[5]
         side = 0 if sign < 0.0 else 1
+        rate = wheel_rates(mc, x[3], x[4], x[5])[side]
         R[row, row] = tc[VAR_ENC] + rate * rate * tc[VAR_ENC_TIME + side]
     else:
         R[row, row] = tc[VAR_RATE]

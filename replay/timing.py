@@ -21,7 +21,7 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 
-from estimator.ekf_kernel import BL, BR, SENSORS
+from estimator.ekf_kernel import SENSORS
 from krang_hw.config import KrangConfig
 from replay.engine import Replay
 from replay.logs import LogFrame
@@ -62,7 +62,7 @@ def identify_timing(frames: Iterable[LogFrame], config: KrangConfig,
     drive's latency and spread from the encoder innovations (module docstring)."""
     rep = Replay(config)
     sums = [_Sums(), _Sums()]
-    mc = rep.feed.ekf._mc
+    model = rep.feed.ekf.model
     for lf in frames:
         if rep.t0 is not None and lf.frame.timestamp - rep.t0 > seconds:
             break
@@ -76,7 +76,7 @@ def identify_timing(frames: Iterable[LogFrame], config: KrangConfig,
             side = _SLOTS.get(slot)
             if side is None or not accepted:
                 continue
-            w = mc[BR] * x[3] + (mc[BL] if side else -mc[BL]) * x[4] + x[5]
+            w = model.wheel_rates(x[3], x[4], x[5])[side]
             if abs(w) < MIN_RATE:
                 continue
             y = float(r.innovation(slot)[0][0])
