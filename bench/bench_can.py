@@ -21,11 +21,11 @@ import can
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from krang_hw.amc_codec import Pdo, build_feedback
+from krang_hw.app.virtual_krang import VirtualKrang
 from krang_hw.dmu_codec import build_half
 from krang_hw.driver import KrangDriver
 from krang_hw.frames import Frame
 from krang_hw.protocol import KrangProtocol
-from krang_hw.virtual.krang import VirtualKrang
 
 N = 100_000
 

@@ -39,7 +39,7 @@ from estimator.baselines import (
 )
 from estimator.online import EkfStateSource
 from estimator.params import DriveTrain, ImuParams, RobotParams
-from estimator.scenarios import SCENARIOS, run_closed_loop
+from krang_hw.sim.scenarios import SCENARIOS, run_closed_loop
 
 ESTIMATORS = ["EKF", "EKF 5% mismatch", "original 2-state KF", "complementary", "madgwick",
               "mahony"]

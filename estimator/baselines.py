@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 from estimator.ekf import StandingInit
 from estimator.imu_kinematics import sensor_matrix
 from estimator.params import ImuParams, RobotParams
-from estimator.sensors import EncoderReading, ImuReading
+from estimator.readings import EncoderReading, ImuReading
 
 __all__ = ["AhrsFilter", "BaselineStateSource", "ComplementaryFilter", "OriginalKrangKf",
            "PitchFilter", "accel_pitch", "gyro_pitch_rate"]

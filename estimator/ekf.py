@@ -61,7 +61,7 @@ from estimator.ekf_kernel import N_SENSOR_ROWS, SENSOR_DIMS, SENSOR_OFFSETS, SEN
 from estimator.imu_kinematics import sensor_matrix
 from estimator.model import WipModel
 from estimator.params import ImuParams, RobotParams
-from estimator.sensors import G0
+from estimator.readings import G0
 
 __all__ = ["N_STATE", "SENSORS", "EkfTuning", "FlyingInit", "KrangEkf", "StandingInit",
            "UpdateResult", "UpdateResults"]

@@ -9,7 +9,7 @@ from numpy.typing import NDArray
 
 from estimator.ekf import EkfTuning, KrangEkf, StandingInit
 from estimator.params import DriveTrain, ImuParams, RobotParams
-from estimator.sensors import EncoderReading, ImuReading
+from estimator.readings import EncoderReading, ImuReading
 
 __all__ = ["EkfStateSource", "TorqueInput"]
 

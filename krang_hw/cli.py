@@ -21,7 +21,7 @@ default (`krang config` prints it).
 
 
 def _cmd_config(args: argparse.Namespace) -> int:
-    from krang_hw.config import KrangConfig
+    from krang_hw.app.config import KrangConfig
 
     cfg = KrangConfig.load(args.file) if args.file else KrangConfig.default()
     sys.stdout.write(cfg.to_toml())
@@ -29,7 +29,7 @@ def _cmd_config(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from estimator.demo import run_demo
+    from krang_hw.sim.demo import run_demo
 
     return run_demo(out_dir=args.out, duration_s=args.duration, show_progress=not args.quiet,
                     use_ekf=not args.truth)
@@ -40,7 +40,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
     import can
 
-    from krang_hw.virtual.krang import VirtualKrang
+    from krang_hw.app.virtual_krang import VirtualKrang
 
     try:
         bus = can.Bus(interface=args.interface, channel=args.channel,

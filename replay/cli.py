@@ -69,7 +69,7 @@ def _csv_line(row: Row) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from krang_hw.config import KrangConfig
+    from krang_hw.app.config import KrangConfig
     from replay.engine import CSV_COLUMNS, Replay
     from replay.logs import LogError, LogStats, read_log
 

@@ -22,9 +22,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimator.ekf_kernel import SENSOR_DIMS, SENSORS
-from estimator.feed import EstimatorFeed
+from krang_hw.app.config import KrangConfig
+from krang_hw.app.feed import EstimatorFeed
 from krang_hw.bus_timing import frame_bits_worst, load_percent
-from krang_hw.config import KrangConfig
 from krang_hw.imu_stream import ImuSample
 from krang_hw.protocol import KrangProtocol
 from krang_hw.startup import DriveConstants

@@ -22,7 +22,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 
 from estimator.ekf_kernel import SENSORS
-from krang_hw.config import KrangConfig
+from krang_hw.app.config import KrangConfig
 from replay.engine import Replay
 from replay.logs import LogFrame
 

@@ -1,5 +1,5 @@
 """Simulated AMC drive and DMU speaking Krang's real protocol, as pure objects (frames and
-timestamps in, frames out). ``krang_hw.virtual.krang`` wires them to a python-can bus and
+timestamps in, frames out). ``krang_hw.app.virtual_krang`` wires them to a python-can bus and
 the plant simulator.
 
 Fault injection: ``fault()`` (the drive's fault bit), ``silent`` (answers nothing, sends

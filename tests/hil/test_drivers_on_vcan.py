@@ -18,13 +18,13 @@ import can
 import pytest
 
 from krang_hw.amc_codec import parse_current_command
+from krang_hw.app.virtual_krang import VirtualKrang
 from krang_hw.driver import KrangDriver
 from krang_hw.frames import Frame, StartupError
 from krang_hw.imu_stream import ImuStreamParams
 from krang_hw.protocol import ProtocolConfig, Side
 from krang_hw.startup import StartupParams
 from krang_hw.torque import TorqueLimits, TripReason
-from krang_hw.virtual.krang import VirtualKrang
 
 pytestmark = pytest.mark.hil
 
@@ -237,8 +237,8 @@ def test_ekf_from_live_frames(vcan_channel: str, hil_scale: float) -> None:
     import dataclasses
     import math
 
-    from estimator.feed import EstimatorFeed
     from estimator.params import DriveTrain, ImuParams, RobotParams
+    from krang_hw.app.feed import EstimatorFeed
 
     s = hil_scale
     vk = VirtualKrang(bus(vcan_channel), imu_rate_hz=100.0, owns_bus=True, seed=4,

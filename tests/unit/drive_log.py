@@ -12,14 +12,14 @@ from pathlib import Path
 import can
 import numpy as np
 
-from estimator.control import LqrController, Reference
 from estimator.model import WipModel
 from estimator.params import DriveTrain, RobotParams
-from estimator.plant import Push
-from estimator.scenarios import Profile
+from krang_hw.app.virtual_krang import VirtualKrang
 from krang_hw.frames import Frame
 from krang_hw.protocol import KrangProtocol, ProtocolConfig
-from krang_hw.virtual.krang import VirtualKrang
+from krang_hw.sim.control import LqrController, Reference
+from krang_hw.sim.plant import Push
+from krang_hw.sim.scenarios import Profile
 
 ROBOT, DRIVE = RobotParams.reference(), DriveTrain.reference()
 T0 = 1_700_000_000.0  # the log's clock: epoch seconds, as candump writes them

@@ -5,8 +5,8 @@ from pathlib import Path
 import pytest
 
 from estimator.params import RobotParams
+from krang_hw.app.config import KrangConfig
 from krang_hw.cli import main
-from krang_hw.config import KrangConfig
 
 
 def test_default_is_reference_robot() -> None:

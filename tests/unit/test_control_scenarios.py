@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from estimator.control import LqrController, Reference
 from estimator.model import RobotParams, WipModel
 from estimator.params import DriveTrain
-from estimator.scenarios import SCENARIOS, Profile, run_closed_loop
+from krang_hw.sim.control import LqrController, Reference
+from krang_hw.sim.scenarios import SCENARIOS, Profile, run_closed_loop
 
 REF = RobotParams.reference()
 

@@ -11,11 +11,11 @@ import time
 import can
 import pytest
 
+from krang_hw.app.virtual_krang import VirtualKrang
 from krang_hw.driver import KrangDriver
 from krang_hw.imu_stream import ImuStreamParams
 from krang_hw.protocol import ProtocolConfig
 from krang_hw.torque import TorqueLimits
-from krang_hw.virtual.krang import VirtualKrang
 
 
 def _pair():

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from estimator.model import RobotParams, WipModel
 from estimator.params import DriveTrain
-from estimator.plant import IX, Plant
+from krang_hw.sim.plant import IX, Plant
 
 REF = RobotParams.reference()
 

@@ -12,8 +12,8 @@ from estimator.baselines import AhrsFilter, ComplementaryFilter, OriginalKrangKf
 from estimator.ekf import N_STATE, KrangEkf, StandingInit
 from estimator.online import EkfStateSource
 from estimator.params import DriveTrain, ImuParams, RobotParams
-from estimator.scenarios import SCENARIOS, run_closed_loop
-from estimator.sensors import ImuModel
+from krang_hw.sim.scenarios import SCENARIOS, run_closed_loop
+from krang_hw.sim.sensors import ImuModel
 
 ROBOT, IMU, DRIVE = RobotParams.reference(), ImuParams.reference(), DriveTrain.reference()
 
@@ -77,7 +77,7 @@ def test_process_jacobian_matches_finite_differences() -> None:
 def test_standing_initialization() -> None:
     rng = np.random.default_rng(3)
     plant_phi = math.radians(2.0)
-    from estimator.plant import Plant
+    from krang_hw.sim.plant import Plant
 
     plant = Plant(ROBOT, DRIVE)
     plant.set_pitch(plant_phi)

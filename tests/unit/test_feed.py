@@ -1,4 +1,4 @@
-"""The EKF driven by the protocol's events (estimator.feed): the reference robot balances in
+"""The EKF driven by the protocol's events (krang_hw.app.feed): the reference robot balances in
 closed loop over the real frame protocol, every byte between the LQR + EKF and the virtual
 Krang (drives and DMU) going through KrangProtocol, on a simulated clock."""
 
@@ -10,13 +10,13 @@ import can
 import numpy as np
 import pytest
 
-from estimator.control import LqrController, Reference
-from estimator.feed import EstimatorFeed
 from estimator.model import WipModel
 from estimator.params import DriveTrain, ImuParams, RobotParams
+from krang_hw.app.feed import EstimatorFeed
+from krang_hw.app.virtual_krang import VirtualKrang
 from krang_hw.frames import Frame
 from krang_hw.protocol import KrangProtocol, ProtocolConfig
-from krang_hw.virtual.krang import VirtualKrang
+from krang_hw.sim.control import LqrController, Reference
 
 ROBOT, IMU, DRIVE = RobotParams.reference(), ImuParams.reference(), DriveTrain.reference()
 

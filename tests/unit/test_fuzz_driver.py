@@ -13,13 +13,13 @@ import time
 import can
 
 from krang_hw.amc_codec import parse_current_command
+from krang_hw.app.virtual_krang import VirtualKrang
 from krang_hw.driver import KrangDriver
 from krang_hw.frames import Frame
 from krang_hw.protocol import ProtocolConfig
 from krang_hw.scaling import DriveScaling
 from krang_hw.startup import StartupParams
 from krang_hw.torque import TorqueLimits
-from krang_hw.virtual.krang import VirtualKrang
 
 OUR_IDS = [0x000, 0x090, 0x040, 0x050, *range(0x2E0, 0x2EE), 0x5A0, 0x5A1, 0x620, 0x621]
 

@@ -9,11 +9,11 @@ from pathlib import Path
 import pytest
 
 PURE = ["frames", "scaling", "canopen_codec", "amc_codec", "dmu_codec", "ds402", "startup",
-        "imu_stream", "torque", "protocol", "virtual/devices"]
+        "imu_stream", "torque", "protocol", "virtual/devices", "app/feed"]
 FORBIDDEN = {"socket", "can", "zenoh", "asyncio", "threading", "time", "select", "selectors"}
 ROOT = Path(__file__).resolve().parents[2] / "krang_hw"
 # the estimator's run-time path too: online and in replay it must read no clock and no bus
-ESTIMATOR = ["ekf", "ekf_kernel", "kane_kernel", "imu_kinematics", "model", "feed", "online"]
+ESTIMATOR = ["ekf", "ekf_kernel", "kane_kernel", "imu_kinematics", "model", "online", "readings"]
 
 
 @pytest.mark.parametrize("name", PURE + [f"../estimator/{n}" for n in ESTIMATOR])

@@ -12,8 +12,9 @@ from sympy.physics import mechanics as me
 
 from estimator.imu_kinematics import body_rate, point_acceleration, specific_force
 from estimator.params import DriveTrain, ImuParams, RobotParams
-from estimator.plant import IX, Plant
-from estimator.sensors import G0, EncoderModel, ImuModel
+from estimator.readings import G0
+from krang_hw.sim.plant import IX, Plant
+from krang_hw.sim.sensors import EncoderModel, ImuModel
 
 REF = RobotParams.reference()
 IMU = ImuParams.reference()

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from estimator.scenarios import SCENARIOS, run_closed_loop
+from krang_hw.sim.scenarios import SCENARIOS, run_closed_loop
 
 __all__ = ["run_demo"]
 

@@ -26,7 +26,7 @@ from krang_hw.torque import TorqueLimits
 
 if TYPE_CHECKING:
     from estimator.ekf import EkfTuning
-    from estimator.feed import EstimatorFeed
+    from krang_hw.app.feed import EstimatorFeed
 
 __all__ = ["KrangConfig"]
 
@@ -120,7 +120,7 @@ class KrangConfig:
         """The EKF driven by the protocol's events, configured from [robot], [drivetrain],
         [imu] and [estimator]: what the daemon and replay run. ``start``: "stand" (the
         robot on its stand), "auto" or "flying" (``EstimatorFeed``)."""
-        from estimator.feed import EstimatorFeed
+        from krang_hw.app.feed import EstimatorFeed
 
         e = self.tables["estimator"]
         return EstimatorFeed(self.robot(), self.imu(), self.drivetrain(), self.ekf_tuning(),

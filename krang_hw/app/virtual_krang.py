@@ -19,10 +19,10 @@ import can
 import numpy as np
 
 from estimator.params import DriveTrain, ImuParams, RobotParams
-from estimator.plant import IX, Plant, Push
-from estimator.sensors import ImuModel
 from krang_hw.driver import from_message, to_message
 from krang_hw.frames import Frame
+from krang_hw.sim.plant import IX, Plant, Push
+from krang_hw.sim.sensors import ImuModel
 from krang_hw.virtual.devices import VirtualDmu, VirtualDrive
 
 __all__ = ["VirtualKrang"]

@@ -15,11 +15,12 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from estimator.control import LqrController, Reference
 from estimator.model import WipModel
 from estimator.params import DriveTrain, ImuParams, RobotParams, TorqueDisturbance
-from estimator.plant import Plant, Push
-from estimator.sensors import EncoderModel, EncoderReading, ImuModel, ImuReading
+from estimator.readings import EncoderReading, ImuReading
+from krang_hw.sim.control import LqrController, Reference
+from krang_hw.sim.plant import Plant, Push
+from krang_hw.sim.sensors import EncoderModel, ImuModel
 
 __all__ = ["SCENARIOS", "Scenario", "SimLog", "StateSource", "run_closed_loop"]
 

@@ -16,22 +16,13 @@ from numpy.typing import NDArray
 
 from estimator.imu_kinematics import body_rate, sensor_matrix, specific_force
 from estimator.params import DriveTrain, ImuParams, RobotParams
-from estimator.plant import IX, Plant
+from estimator.readings import G0, EncoderReading, ImuReading
+from krang_hw.sim.plant import IX, Plant
 
 __all__ = ["G0", "EncoderModel", "EncoderReading", "ImuModel", "ImuReading"]
 
 Vec = NDArray[np.float64]
-G0 = 9.80665  # m/s² per g: the DMU's unit (standard gravity, not the model's g)
 DEG = math.pi / 180.0
-
-
-@dataclass(frozen=True)
-class EncoderReading:
-    """Wheel angles and rates relative to the body (θ + φ, from the start-up zero)."""
-
-    t: float  # s
-    angle: tuple[float, float]  # rad at the wheel, (left, right)
-    rate: tuple[float, float]  # rad/s at the wheel
 
 
 @dataclass
@@ -55,15 +46,6 @@ class EncoderModel:
         xd, psid, phid = (float(v) for v in plant.state[IX.XD:])
         rate = plant.model.wheel_rates(xd, psid, phid)
         return EncoderReading(plant.t, (ang[0], ang[1]), rate)
-
-
-@dataclass(frozen=True)
-class ImuReading:
-    """One DMU sample in sensor axes: rates rad/s, specific force m/s²."""
-
-    t: float
-    gyro: tuple[float, float, float]
-    accel: tuple[float, float, float]
 
 
 @dataclass
