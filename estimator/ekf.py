@@ -68,6 +68,7 @@ __all__ = ["N_STATE", "SENSORS", "EkfTuning", "FlyingInit", "KrangEkf", "Standin
 
 Vec = NDArray[np.float64]
 N_STATE = 18
+MAX_PENDING_TORQUES = 256  # torque commands held ahead of the filter's time
 DEG = math.pi / 180.0
 
 
@@ -109,15 +110,16 @@ class EkfTuning:
     # push_alarm_gain times its own and the torque disturbance's spread push_alarm_torque_gain
     push_alarm_nis: float = 12.0  # (3 dof: 3 is its mean)
     push_alarm_s: float = 0.01  # s, smoothing
-    push_alarm_gain: float = 400.0
+    push_alarm_gain: float = 400.0  # × the push force's process noise during the alarm
     push_alarm_torque_gain: float = 20.0  # on torque_abs_sigma, during the alarm
-    gate_probability: float = 0.99999
+    gate_probability: float = 0.99999  # χ² gate: updates with a NIS beyond it are gated
     max_late_s: float = 0.005  # older samples are dropped
     min_predict_s: float = 2e-4  # closer samples are applied without a predict
     max_step_s: float = 2e-3  # longer gaps are integrated in steps of this
     stale_s: float = 0.05  # a sensor silent for longer is reported stale
     # initial spreads; φ and the biases are replaced by StandingInit.covariance when given
-    init_sigma: tuple[float, ...] = (1e-4, 1e-4, 3e-3, 0.02, 0.02, 0.02,
+    init_sigma: tuple[float, ...] = (1e-4,  # SI, per state (docs/estimator.md)
+                                      1e-4, 3e-3, 0.02, 0.02, 0.02,
                                      0.02 * DEG, 0.02 * DEG, 0.02 * DEG,
                                      0.004 * G0, 0.004 * G0, 0.004 * G0, 0.1, 0.5, 5.0, 0.0,
                                      0.05, 0.05)
@@ -366,6 +368,11 @@ _INIT_IX = [2, 6, 7, 8, 9, 10, 11]  # φ, gyro bias, accel bias: StandingInit.co
 _ENC_STATES = np.array([0, 1, 3, 4, 15, 16, 17])
 _RECOVER_STATES = (_ENC_STATES, _ENC_STATES, np.array([4, 5, 6, 7, 8]),
                    np.array([2, 5, 9, 10, 11, 14]), _ENC_STATES, _ENC_STATES)
+# the largest spread a recovery may inflate each state to (SI units, the state order
+# above): repeated recoveries must not grow P without bound (a sensor that disagrees for
+# seconds would otherwise overflow it to inf and NaN)
+_RECOVER_MAX_SIGMA = np.array([100.0, 2 * math.pi, 0.5, 5.0, 5.0, 5.0, 0.2, 0.2, 0.2,
+                               2.0, 2.0, 2.0, 1.0, 2.0, 1000.0, 1.0, 50.0, 50.0])
 _ACCEL_SLOT = SENSORS.index("accel")
 _GYRO_SLOT = SENSORS.index("gyro")
 _PUSH = 14
@@ -396,6 +403,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         self.P = np.diag(np.square(tn.init_sigma))
         self.t: float | None = None
         self.tau = np.zeros(2)
+        self._torque_pending: deque[tuple[float, Vec]] = deque()
         # constants and work buffers of the compiled kernels (estimator.ekf_kernel)
         self._mc = self.model.consts
         self._tc = self._kernel_constants(tn)
@@ -474,6 +482,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         accel bias), as ``StandingInit.covariance`` gives it; without it the tuning's
         ``init_sigma`` is used."""
         self.t = t
+        self._torque_pending.clear()
         self.x = np.zeros(N_STATE)
         self.x[2] = phi
         self.x[12] = 1.0  # efficiency: the model's
@@ -584,18 +593,45 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         if dt < 0:
             self.counts["late_applied"] += 1
             return True
-        if dt < tn.min_predict_s:
-            return True
-        n = max(1, math.ceil(dt / tn.max_step_s - 1e-9))
-        self._predict_step(dt / n, n)
-        self.t = t
+        pending = self._torque_pending
+        while pending and pending[0][0] <= t:
+            t_cmd, tau = pending.popleft()
+            self._advance(t_cmd)
+            self.tau = tau
+        self._advance(t)
         return True
 
+    def _advance(self, t: float) -> None:
+        dt = t - self.t
+        if dt < self.tuning.min_predict_s:
+            return
+        n = max(1, math.ceil(dt / self.tuning.max_step_s - 1e-9))
+        self._predict_step(dt / n, n)
+        self.t = t
+
+    @property
+    def tau_latest(self) -> Vec:
+        """The newest torque given (N·m per wheel), whether acting or still held ahead."""
+        return self._torque_pending[-1][1] if self._torque_pending else self.tau
+
     def set_torque(self, t: float, tau: tuple[float, float] | Vec) -> None:
-        """Wheel torques (N·m) applied from time ``t`` on (zero-order hold)."""
-        if self.t is not None and t > self.t:
-            self.predict_to(t)
-        self.tau = np.array((float(tau[0]), float(tau[1])))
+        """Wheel torques (N·m) applied from time ``t`` on (zero-order hold). A command
+        newer than the filter is held until the filter's time reaches it: measurements
+        taken before it (still on their way, as on a bus where the host's own command is
+        stamped when sent and the drives' older feedback is read after it) are then
+        predicted with the torque that was acting when they were taken."""
+        tau_v = np.array((float(tau[0]), float(tau[1])))
+        if self.t is None or t <= self.t:
+            self.tau = tau_v
+            return
+        pending = self._torque_pending
+        if pending and t < pending[-1][0]:  # out of order: apply at the newest time
+            t = pending[-1][0]
+        pending.append((t, tau_v))
+        if len(pending) > MAX_PENDING_TORQUES:  # no measurements for a while
+            t_cmd, tau_old = pending.popleft()
+            self._advance(t_cmd)
+            self.tau = tau_old
 
     # --- measurement models ---
     def measurement_model(self, sensor: str) -> tuple[Vec, Vec, Vec]:
@@ -666,8 +702,13 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         m = SENSOR_DIMS[slot]
         nis = self._last_nis[slot]
         lam = min(1e6, max(4.0, nis / m if math.isfinite(nis) else 1e6))
+        ix = _RECOVER_STATES[slot]
+        var = np.diag(self.P)[ix]
+        cap = _RECOVER_MAX_SIGMA[ix] ** 2
+        # λ, but no state beyond its cap (and never shrunk: d ≥ 1)
+        scale = np.maximum(1.0, np.minimum(lam, cap / np.maximum(var, 1e-300)))
         d = np.ones(N_STATE)
-        d[_RECOVER_STATES[slot]] = math.sqrt(lam)
+        d[ix] = np.sqrt(scale)
         self.P = self.P * np.outer(d, d)
         self.recoveries[SENSORS[slot]] += 1
         self._last_recovery_t = t

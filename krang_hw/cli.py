@@ -24,15 +24,59 @@ def _cmd_config(args: argparse.Namespace) -> int:
     from krang_hw.app.config import KrangConfig
 
     cfg = KrangConfig.load(args.file) if args.file else KrangConfig.default()
-    sys.stdout.write(cfg.to_toml())
+    sys.stdout.write(cfg.to_toml(docs=not args.bare))
     return 0
 
 
-def _cmd_demo(args: argparse.Namespace) -> int:
-    from krang_hw.sim.demo import run_demo
+def _cmd_run(args: argparse.Namespace) -> int:
+    from krang_hw.app.config import KrangConfig
+    from krang_hw.app.daemon import DaemonOptions, run_daemon
+    from krang_hw.frames import BusError
 
-    return run_demo(out_dir=args.out, duration_s=args.duration, show_progress=not args.quiet,
-                    use_ekf=not args.truth)
+    cfg = KrangConfig.load(args.config) if args.config else KrangConfig.default()
+    if args.channel:
+        cfg.tables["bus"]["channel"] = args.channel
+    if args.no_log:
+        cfg.tables["log"]["enabled"] = False
+    opts = DaemonOptions(sim=args.sim, duration_s=args.duration, log_dir=args.log_dir,
+                         zenoh=not args.no_zenoh, status_line=not args.quiet,
+                         sim_kwargs={"pushes": tuple(args.sim_push)} if args.sim_push else {})
+    try:
+        return run_daemon(cfg, opts)
+    except BusError as exc:
+        print(f"krang run: {exc}", file=sys.stderr)
+        return 1
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    if args.scenarios:
+        from krang_hw.sim.demo import run_demo
+
+        return run_demo(out_dir=args.out, duration_s=args.duration,
+                        show_progress=not args.quiet, use_ekf=not args.truth)
+    from krang_hw.app.demo import run_pipeline_demo
+
+    return run_pipeline_demo(out_dir=args.out, duration_s=args.duration or 24.0,
+                             quiet=args.quiet)
+
+
+def _cmd_control(args: argparse.Namespace) -> int:
+    from krang_hw.app.config import KrangConfig
+    from krang_hw.app.controller import run_controller
+
+    cfg = KrangConfig.load(args.config) if args.config else KrangConfig.default()
+    return run_controller(cfg, args.course, args.duration)
+
+
+def _parse_push(text: str) -> object:
+    from krang_hw.sim.plant import Push
+
+    try:
+        t, dur, fx, *rest = (float(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--sim-push wants T:DURATION:FX[:FY] (s, s, N), "
+                                         f"got {text!r}") from None
+    return Push(t, dur, (fx, rest[0] if rest else 0.0, 0.0))
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
@@ -88,21 +132,59 @@ def build_parser() -> argparse.ArgumentParser:
     def add_config(p: argparse.ArgumentParser) -> None:
         p.add_argument("file", nargs="?", help="TOML file to check and print merged with "
                        "the defaults (default: print the defaults)")
+        p.add_argument("--bare", action="store_true",
+                       help="without the comment that gives each key's unit and meaning")
+
+    def add_run(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--config", help="TOML configuration (default: the reference robot "
+                       "on can0; `krang config` prints every key)")
+        p.add_argument("--sim", action="store_true", help="the virtual Krang in this process "
+                       "on python-can's virtual bus: no CAN hardware needed")
+        p.add_argument("--channel", help="override [bus] channel (e.g. vcan0 with `krang "
+                       "sim --channel vcan0` in another shell)")
+        p.add_argument("--duration", type=float, default=None,
+                       help="stop after this many seconds (default: until Ctrl-C/SIGTERM)")
+        p.add_argument("--log-dir", default=None, help="override [log] dir for the MCAP logs")
+        p.add_argument("--no-log", action="store_true", help="no MCAP log")
+        p.add_argument("--no-zenoh", action="store_true", help="no zenoh session (log only)")
+        p.add_argument("-q", "--quiet", action="store_true", help="no live status line")
+        p.add_argument("--sim-push", type=_parse_push, action="append", metavar="T:DUR:FX[:FY]",
+                       help="--sim: shove the robot at T s of plant time for DUR s with FX "
+                       "(forward) and FY (sideways) N at 0.9 m up the body; repeatable")
+
+    def add_control(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--config", help="TOML configuration ([zenoh] says how to reach the "
+                       "daemon; [robot] and [drivetrain] give the LQR its model)")
+        p.add_argument("--course", default="demo", help="set-point course: demo (about 20 s: "
+                       "drive, curve, stop, spin) or stand")
+        p.add_argument("--duration", type=float, default=None,
+                       help="stop after this many seconds (default: until Ctrl-C)")
 
     def add_demo(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--out", default="demo-out", help="directory for the plot and CSV "
-                       "(default: demo-out)")
+        p.add_argument("--out", default="demo-out", help="directory for the log, plot and "
+                       "CSV (default: demo-out)")
+        p.add_argument("--scenarios", action="store_true", help="the in-process scenario "
+                       "library (closed loop, no bus) instead of the real pipeline")
         p.add_argument("--duration", type=float, default=None,
-                       help="seconds of each scenario (default: each scenario's own)")
+                       help="seconds of the course (default 24), or of each scenario with "
+                       "--scenarios (default: each scenario's own)")
         p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
         p.add_argument("--truth", action="store_true",
                        help="feed the controller the true state instead of the EKF's")
 
-    commands.append(("config", "print the configuration (reference robot by default), or "
-                     "check a TOML file", add_config, _cmd_config))
-    commands.append(("demo", "closed-loop simulation of the reference robot: the scenario "
-                     "library, the reference LQR fed by the EKF, with a summary and plots",
-                     add_demo, _cmd_demo))
+    commands.append(("run", "the on-robot daemon: drives and DMU up, EKF on every frame, "
+                     "state/sensors/health on zenoh, torque commands from zenoh through the "
+                     "torque path, everything to MCAP; Ctrl-C stops with zero current",
+                     add_run, _cmd_run))
+    commands.append(("config", "print the configuration (reference robot by default) with "
+                     "each key's unit and meaning, or check a TOML file", add_config,
+                     _cmd_config))
+    commands.append(("demo", "the real pipeline: krang run --sim and the reference LQR as a "
+                     "zenoh client drive a 20-s course; summary, MCAP log and plot "
+                     "(--scenarios: the in-process scenario library)", add_demo, _cmd_demo))
+    commands.append(("control", "the reference LQR as a zenoh client of krang run: state in, "
+                     "torque commands out (what a user's controller does)", add_control,
+                     _cmd_control))
     def add_sim(p: argparse.ArgumentParser) -> None:
         p.add_argument("--channel", default="vcan0", help="CAN channel (default: vcan0)")
         p.add_argument("--interface", default="socketcan",

@@ -4,6 +4,9 @@ One I/O thread owns reading the bus and the protocol's timers (start-up retries,
 toggle, liveness, the torque watchdog); ``command`` may be called from any thread. Every
 frame in and out can be tapped (``on_frame``) for logging; events go to ``on_event``.
 
+A bus that stops working (interface down, unplugged) is reported (``bus_down``, counted)
+and retried, and the loop resumes when it works again.
+
 Safety: ``close`` always sends zero current and the Shutdown controlword, and is called on
 normal exit (context manager, atexit), on SIGINT/SIGTERM (``install_signal_handlers``) and
 when the I/O thread dies of an exception. A failing ``send`` is counted, never raised into
@@ -23,14 +26,15 @@ from types import FrameType
 
 import can
 
-from krang_hw.frames import BusError, Frame, StartupError
+from krang_hw.frames import Frame, StartupError
 from krang_hw.imu_stream import ImuSample
 from krang_hw.protocol import Event, KrangProtocol, ProtocolConfig, Side
 
 __all__ = ["KrangDriver", "WheelState"]
 
 POLL_INTERVAL_S = 0.002  # protocol timers run at least every 2 ms (the watchdog is 50 ms)
-MAX_CONSECUTIVE_BUS_ERRORS = 50
+BUS_DOWN_AFTER_ERRORS = 5  # consecutive receive errors: the interface is down
+BUS_DOWN_RETRY_S = 0.01  # while down, try again this often (the protocol timers still run)
 
 
 @dataclass(frozen=True)
@@ -71,7 +75,9 @@ class KrangDriver:
         self.clock = clock
         self.owns_bus = owns_bus
         self.io = {"rx": 0, "tx": 0, "tx_errors": 0, "rx_errors": 0, "not_modelled": 0,
-                   "callback_errors": 0}
+                   "callback_errors": 0, "bus_down": 0, "bus_recoveries": 0}
+        self.bus_down = False  # the interface stopped working (ip link set down, unplugged)
+        self.bus_error: str | None = None  # the last receive error, while down
         self.last_imu: ImuSample | None = None
         self.error: BaseException | None = None
         self._lock = threading.RLock()
@@ -215,12 +221,20 @@ class KrangDriver:
                 try:
                     msg = self.bus.recv(timeout=POLL_INTERVAL_S)
                     errors = 0
+                    if self.bus_down:  # the interface works again: resume, no restart
+                        self.bus_down = False
+                        self.bus_error = None
+                        self.io["bus_recoveries"] += 1
                 except (can.CanError, OSError) as exc:
+                    # down (ENETDOWN) or broken: report it and keep trying; the protocol's
+                    # timers below still run, so lost drives trip the torque path as usual
                     self.io["rx_errors"] += 1
                     errors += 1
-                    if errors >= MAX_CONSECUTIVE_BUS_ERRORS:
-                        raise BusError(f"{errors} consecutive receive errors: {exc}") from exc
-                    time.sleep(POLL_INTERVAL_S)
+                    if errors >= BUS_DOWN_AFTER_ERRORS and not self.bus_down:
+                        self.bus_down = True
+                        self.io["bus_down"] += 1
+                    self.bus_error = f"{type(exc).__name__}: {exc}"
+                    time.sleep(BUS_DOWN_RETRY_S if self.bus_down else POLL_INTERVAL_S)
                     msg = None
                 now = self.clock()
                 if msg is not None:

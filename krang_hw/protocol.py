@@ -182,12 +182,16 @@ class KrangProtocol:
         """Join a stream mid-way (a log without its start-up, a restarted listener): decode
         the drives that have no constants yet with these (k_p, k_s, k_i: from the
         configuration), as if their start-up had read them. Returns the sides assumed."""
-        assumed = []
-        for d in self.drives.values():
-            if d.scaling is None:
-                self._on_drive_ready(d, constants)
-                assumed.append(d.side)
-        return assumed
+        return [side for side in self.drives if self.assume_constants_for(side, constants)]
+
+    def assume_constants_for(self, side: Side, constants: DriveConstants) -> bool:
+        """As ``assume_constants``, for one drive (each drive read its own at start-up).
+        False when that drive already has constants."""
+        d = self.drives[side]
+        if d.scaling is not None:
+            return False
+        self._on_drive_ready(d, constants)
+        return True
 
     def reset_faults(self, now: float) -> list[Frame]:
         """Fault reset on request: every drive in fault (or lost) runs the start-up again

@@ -42,6 +42,11 @@ CONTROLWORD, STATUSWORD, MODES_OF_OPERATION = 0x6040, 0x6041, 0x6060
 CURRENT_MODE = 4
 TIMER1_CYCLE, TIMER1_MASK = 0x2120, 0x2121
 TIMER1_ALL_TPDOS = 0x0F  # bit 0 TPDO 1, bit 1 TPDO 3, bit 2 TPDO 4, bit 3 TPDO 5
+# The default: position (TPDO 3) and current (TPDO 5) each cycle. All four TPDOs of both
+# drives at 1 kHz plus the DMU and the commands exceed a 1 Mbit/s bus (bus_timing.py); the
+# statusword rides in bytes 0-1 of every TPDO, and the EKF uses encoder angles, not rates.
+TIMER1_POSITION_CURRENT = 0x0A
+TIMER1_BITS = ((0, "statusword"), (1, "position"), (2, "velocity"), (3, "current"))
 TRANSMISSION_ASYNC = 0xFE
 COB_NO_RTR = 1 << 30
 K_P = (0x20D8, 0x0C)
@@ -69,8 +74,10 @@ class Step:
     nmt: NmtCommand | None = None
 
 
-def startup_steps(node_id: int, tpdo_period_ms: int = 1) -> list[Step]:
-    """The whole sequence for ``node_id``, in order."""
+def startup_steps(node_id: int, tpdo_period_ms: int = 1,
+                  tpdo_mask: int = TIMER1_POSITION_CURRENT) -> list[Step]:
+    """The whole sequence for ``node_id``, in order. ``tpdo_mask``: the TPDOs Timer 1 sends
+    every ``tpdo_period_ms`` (bit 0 statusword, 1 position, 2 velocity, 3 current)."""
     steps = [Step("nmt", "enter pre-operational", nmt=NmtCommand.ENTER_PRE_OPERATIONAL),
              Step("upload", "k_p (peak current)", *K_P, size=2),
              Step("upload", "switching frequency", *SWITCHING_FREQUENCY, size=4),
@@ -86,7 +93,7 @@ def startup_steps(node_id: int, tpdo_period_ms: int = 1) -> list[Step]:
         steps.append(Step("download", f"TPDO {pdo.name} transmission type", comm, 2,
                           TRANSMISSION_ASYNC, 1))
     steps += [Step("download", "Timer 1 cycle time", TIMER1_CYCLE, 0, tpdo_period_ms, 4),
-              Step("download", "Timer 1 TPDO mask", TIMER1_MASK, 0, TIMER1_ALL_TPDOS, 4)]
+              Step("download", "Timer 1 TPDO mask", TIMER1_MASK, 0, tpdo_mask, 4)]
     for _ in range(3):
         steps += [Step("download", "controlword Shutdown", CONTROLWORD, 0, 0x06, 2),
                   Step("download", "controlword Fault reset", CONTROLWORD, 0, 0x80, 2)]
@@ -107,6 +114,14 @@ class StartupParams:
     attempts: int = 100  # whole-sequence attempts (the original: 100)
     retry_interval_s: float = 0.1  # between attempts (the original: 100 ms)
     tpdo_period_ms: int = 1
+    tpdo_mask: int = TIMER1_POSITION_CURRENT  # Timer 1: which TPDOs each cycle
+
+    def __post_init__(self) -> None:
+        if not 0 < self.tpdo_mask <= TIMER1_ALL_TPDOS:
+            raise ValueError(f"tpdo_mask must be 1..0x0F (bit 0 statusword, 1 position, "
+                             f"2 velocity, 3 current), got {self.tpdo_mask:#x}")
+        if self.tpdo_period_ms < 1:
+            raise ValueError(f"tpdo_period_ms must be >= 1, got {self.tpdo_period_ms}")
 
 
 @dataclass(frozen=True)
@@ -136,7 +151,8 @@ class DriveStartup:
     params: StartupParams = field(default_factory=StartupParams)
 
     def __post_init__(self) -> None:
-        self.steps = startup_steps(self.node_id, self.params.tpdo_period_ms)
+        self.steps = startup_steps(self.node_id, self.params.tpdo_period_ms,
+                                    self.params.tpdo_mask)
         self.state = StartupState.IDLE
         self.attempt = 0
         self.error: str | None = None

@@ -40,9 +40,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                    help="start estimating S seconds after the log's first frame")
     p.add_argument("--to", dest="t_to", type=float, metavar="S",
                    help="stop S seconds after the log's first frame")
-    p.add_argument("--start", choices=("flying", "auto", "stand"), default="flying",
+    p.add_argument("--start", choices=("flying", "auto", "stand"), default=None,
                    help="how the filter starts: in motion at once (default), standing data "
-                        "if the log starts still, or only from still standing data")
+                        "if the log starts still, or only from still standing data (default "
+                        "for a daemon's MCAP log: as the daemon did)")
     p.add_argument("--timing", choices=("identify", "config"), default=None,
                    help="the drives' frame latency and timestamp spread: identified from "
                         "the first --identify-s of the log (default for CAN logs), or as "
@@ -71,7 +72,7 @@ def _csv_line(row: Row) -> str:
 def run(args: argparse.Namespace) -> int:
     from krang_hw.app.config import KrangConfig
     from replay.engine import CSV_COLUMNS, Replay
-    from replay.logs import LogError, LogStats, read_log
+    from replay.logs import LogError, LogStats, daemon_log_info, read_log
 
     try:
         cfg = KrangConfig.load(args.config) if args.config else KrangConfig.default()
@@ -84,6 +85,28 @@ def run(args: argparse.Namespace) -> int:
     except LogError as e:
         print(f"krang replay: {e}", file=sys.stderr)
         return 2
+    info = daemon_log_info(args.log)
+    replay_kw: dict[str, object] = {}
+    start = args.start or "flying"
+    if info is not None:
+        # a daemon's log: its configuration, drive constants, start and frame order, so the
+        # replay reproduces its /state bit for bit
+        if not args.config and info.config_toml:
+            cfg = KrangConfig.loads(info.config_toml, f"{args.log} (its configuration)")
+        from krang_hw.protocol import Side
+        from krang_hw.startup import DriveConstants
+
+        if info.constants:
+            replay_kw["constants"] = {
+                Side(side): DriveConstants(int(c["k_p"]), float(c["k_s"]), int(c["k_i"]))
+                for side, c in info.constants.items()}
+        replay_kw["begin_seq"] = info.begin_seq
+        replay_kw["start_after_seq"] = info.start_after_seq
+        start = args.start or info.start_mode or "flying"
+        print(f"daemon log: its configuration and drive constants, estimator from frame "
+              f"{info.begin_seq}, start '{start}'"
+              + (f" (left the stand after frame {info.start_after_seq})"
+                 if info.start_after_seq is not None else ""), file=sys.stderr)
     timing = args.timing or ("config" if stats.format.startswith("mcap") else "identify")
     if timing == "identify":
         from replay.timing import identify_timing, with_timing
@@ -99,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
               f"{fit.sigma_s[0] * 1e6:.0f}/{fit.sigma_s[1] * 1e6:.0f} µs (left/right; "
               f"{fit.samples[0]}/{fit.samples[1]} updates while the wheels turn)",
               file=sys.stderr)
-    rep = Replay(cfg, start=args.start)
+    rep = Replay(cfg, start=start, **replay_kw)  # type: ignore[arg-type]
     t_wall = time.perf_counter()
     csv_fh: IO[str] | None = None
     mcap = None

@@ -23,10 +23,10 @@ from numpy.typing import NDArray
 
 from estimator.ekf_kernel import SENSOR_DIMS, SENSORS
 from krang_hw.app.config import KrangConfig
+from krang_hw.app.estimation import FrameEstimator
 from krang_hw.app.feed import EstimatorFeed
 from krang_hw.bus_timing import frame_bits_worst, load_percent
-from krang_hw.imu_stream import ImuSample
-from krang_hw.protocol import KrangProtocol
+from krang_hw.protocol import Side
 from krang_hw.startup import DriveConstants
 from replay.logs import LogFrame
 
@@ -49,6 +49,7 @@ class Row:
     sigma: Vec
     ok: bool
     torque_source: str
+    t_frame: float = math.nan  # s, the frame clock (absolute, as logged)
 
 
 @dataclass
@@ -137,16 +138,26 @@ class Replay:
     default: a log has no stand to wait for; "auto"; "stand" needs a standstill)."""
 
     def __init__(self, config: KrangConfig | None = None, start: str = "flying",
-                 decimate: int = 10) -> None:
+                 decimate: int = 10,
+                 constants: DriveConstants | dict[Side, DriveConstants] | None = None,
+                 begin_seq: int | None = None, start_after_seq: int | None = None) -> None:
+        """``constants``: the drives' (default: the configuration's, said in
+        ``assumed_constants``); ``begin_seq``/``start_after_seq``: a daemon log's frame
+        sequence numbers where its estimator began and where it left the stand."""
         cfg = config or KrangConfig.default()
         self.config = cfg
-        self.proto = KrangProtocol(cfg.protocol_config())
         dt = cfg.drivetrain()
-        self.constants = DriveConstants(dt.k_p, dt.switching_frequency_hz, dt.k_i)
-        self.assumed_constants = self.proto.assume_constants(self.constants)
-        self.feed: EstimatorFeed = cfg.estimator_feed(start=start)
-        if start == "stand":
+        self.assumed_constants = [] if constants is not None else [Side.LEFT, Side.RIGHT]
+        if constants is None:
+            constants = DriveConstants(dt.k_p, dt.switching_frequency_hz, dt.k_i)
+        self.est = FrameEstimator(cfg, start=start, constants=constants)
+        self.constants = self.est.constants[Side.LEFT]
+        self.proto = self.est.proto
+        self.feed: EstimatorFeed = self.est.feed
+        if start == "stand" and start_after_seq is None:
             self.feed.auto_start = True  # no one to call start(): as soon as it is ready
+        self.begin_seq = begin_seq
+        self.start_after_seq = start_after_seq
         self.sensors = {n: SensorStats(n, SENSOR_DIMS[i]) for i, n in enumerate(SENSORS)}
         self.ids: dict[int, IdStats] = {}
         self.t0: float | None = None
@@ -175,24 +186,20 @@ class Replay:
         st.add(t_rel, len(f.data))
         b = int(t_rel // BIN_S)
         self.bins_bits[b] = self.bins_bits.get(b, 0) + frame_bits_worst(min(len(f.data), 8))
-        events, _ = self.proto.receive(f, f.timestamp)
-        row = None
-        feed = self.feed
-        for ev in events:
-            was = feed.initialized
-            if not feed.on_event(ev):
-                if not was and feed.initialized:
-                    self.started_at = t_rel
-                continue
-            r = feed.last_update
-            if r is not None:
-                for slot, nis, accepted in r.outcomes():
-                    self.sensors[SENSORS[slot]].add(t_rel, nis, accepted)
-                    if self.on_update is not None:
-                        y, s = r.innovation(slot)
-                        self.on_update(SENSORS[slot], f.timestamp, y, s, nis, accepted)
-            if isinstance(ev, ImuSample):
-                row = self._row()
+        if self.begin_seq is not None and (lf.seq is None or lf.seq < self.begin_seq):
+            return None
+        step = self.est.frame(f)
+        if step.started:
+            self.started_at = t_rel
+        for r in step.updates:
+            for slot, nis, accepted in r.outcomes():
+                self.sensors[SENSORS[slot]].add(t_rel, nis, accepted)
+                if self.on_update is not None:
+                    y, s = r.innovation(slot)
+                    self.on_update(SENSORS[slot], f.timestamp, y, s, nis, accepted)
+        row = self._row() if step.imu_update else None
+        if lf.seq is not None and lf.seq == self.start_after_seq and self.est.start():
+            self.started_at = t_rel
         return row
 
     def _row(self) -> Row:
@@ -200,7 +207,7 @@ class Replay:
         assert est is not None and self.t0 is not None
         ekf = self.feed.ekf
         ok = bool(ekf.health(ekf.t if ekf.t is not None else 0.0)["ok"])
-        row = Row(est.t - self.t0, est.state, est.sigma, ok, est.torque_source)
+        row = Row(est.t - self.t0, est.state, est.sigma, ok, est.torque_source, est.t)
         if self.rows % self.decimate == 0:
             self.series.append(row)
         self.rows += 1

@@ -27,7 +27,8 @@ from typing import IO
 
 from krang_hw.frames import Frame
 
-__all__ = ["LogError", "LogFrame", "LogStats", "detect_format", "read_log"]
+__all__ = ["DaemonLogInfo", "LogError", "LogFrame", "LogStats", "daemon_log_info", "detect_format",
+           "read_log"]
 
 PYTHON_CAN_FORMATS = (".asc", ".blf", ".trc", ".csv")
 MCAP_MAGIC = b"\x89MCAP"
@@ -44,6 +45,7 @@ class LogFrame:
 
     frame: Frame
     tx: bool | None = None
+    seq: int | None = None  # a daemon log's frame order (MCAP ``seq``)
 
 
 @dataclass
@@ -215,11 +217,64 @@ def _read_mcap(p: Path, gz: bool, st: LogStats) -> Iterator[LogFrame]:
                 try:
                     d = json.loads(rec.data)
                     frame = Frame(int(d["id"]), bytes.fromhex(d["data"]), float(d["t"]))
+                    seq = d.get("seq")
+                    seq = int(seq) if seq is not None else None
                 except (ValueError, KeyError, TypeError):
                     st.bad_lines += 1
                     continue
                 st.frames += 1
-                yield LogFrame(frame, topic == "/can/tx")
+                yield LogFrame(frame, topic == "/can/tx", seq)
         except (McapError, EOFError, OSError, ValueError, zlib.error, KeyError) as e:
             st.warn(f"{p.name}: the MCAP file ends early ({type(e).__name__}): replayed "
                     f"{st.frames} frames, up to its last complete chunk")
+
+
+@dataclass
+class DaemonLogInfo:
+    """What a daemon's MCAP log says about its estimator, for a replay that reproduces it:
+    the configuration it ran (TOML), the drives' constants it read at start-up, the frame
+    ``seq`` its estimator began at, its start mode and where it left the stand."""
+
+    config_toml: str | None = None
+    constants: dict[str, dict[str, float]] = field(default_factory=dict)
+    begin_seq: int | None = None
+    start_mode: str | None = None
+    start_after_seq: int | None = None
+
+
+def daemon_log_info(path: str | Path) -> DaemonLogInfo | None:
+    """The metadata and ``/cmd/start`` record of a daemon MCAP log; None for other logs."""
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message, Metadata
+    from mcap.stream_reader import StreamReader
+
+    p = Path(path)
+    try:
+        fmt, gz = detect_format(p)
+    except LogError:
+        return None
+    if fmt != "mcap":
+        return None
+    info = DaemonLogInfo()
+    found = False
+    topics: dict[int, str] = {}
+    with gzip.open(p, "rb") if gz else p.open("rb") as raw:
+        try:
+            for rec in StreamReader(raw, validate_crcs=False).records:
+                if isinstance(rec, Metadata):
+                    if rec.name == "config":
+                        info.config_toml = rec.metadata.get("toml")
+                    elif rec.name == "estimator":
+                        found = True
+                        md = rec.metadata
+                        info.begin_seq = int(md["begin_seq"])
+                        info.start_mode = md.get("start")
+                        info.constants = json.loads(md.get("constants", "{}"))
+                elif isinstance(rec, Channel):
+                    topics[rec.id] = rec.topic
+                elif isinstance(rec, Message) and topics.get(rec.channel_id) == "/cmd/start" \
+                        and info.start_after_seq is None:
+                    info.start_after_seq = int(json.loads(rec.data)["after_seq"])
+        except (McapError, EOFError, OSError, ValueError, zlib.error, KeyError):
+            pass
+    return info if found else None

@@ -2,9 +2,11 @@
 (../shared/docs/reference-robot.md via estimator/reference_robot.toml) and the protocol
 facts of docs/krang-hardware.md; a user file overrides any subset of keys.
 
-Sections: [bus], [drives], [imu_bus], [limits], [robot] (mechanics), [drivetrain], [imu],
-[estimator] (the EKF's noise model and behaviour, ``estimator.ekf.EkfTuning``, plus the
-standing-initialization time and the command timeout of its torque input).
+Sections: [bus], [drives], [imu_bus], [limits], [commands] (what the daemon accepts on
+``krang/cmd/torque``), [daemon], [zenoh], [log] (MCAP), [robot] (mechanics), [drivetrain],
+[imu], [estimator] (the EKF's noise model and behaviour, ``estimator.ekf.EkfTuning``, plus the
+standing-initialization time and the command timeout of its torque input). ``krang config``
+prints every key with its unit and meaning (``key_docs``).
 """
 
 from __future__ import annotations
@@ -18,10 +20,11 @@ from typing import TYPE_CHECKING, Any
 import can
 
 from estimator.params import DriveTrain, ImuParams, RobotParams, load_reference_toml
+from krang_hw.bus_timing import BusBudget, krang_budget
 from krang_hw.frames import BusError
 from krang_hw.imu_stream import ImuStreamParams
 from krang_hw.protocol import ProtocolConfig
-from krang_hw.startup import StartupParams
+from krang_hw.startup import TIMER1_POSITION_CURRENT, StartupParams
 from krang_hw.torque import TorqueLimits
 
 if TYPE_CHECKING:
@@ -33,11 +36,74 @@ __all__ = ["KrangConfig"]
 _PROTOCOL_DEFAULTS: dict[str, dict[str, Any]] = {
     "bus": {"interface": "socketcan", "channel": "can0", "bitrate": 1_000_000},
     "drives": {"left_node_id": 0x20, "right_node_id": 0x21, "tpdo_period_ms": 1,
+               "tpdo_mask": TIMER1_POSITION_CURRENT,
                "startup_retries": 100, "startup_retry_interval_s": 0.1,
                "sdo_timeout_s": 0.1},
     "imu_bus": {"listen_before_toggle_s": 0.2, "stall_s": 0.02},
     "limits": {"max_wheel_torque_nm": 60.0, "max_current_a": 49.0,
                "watchdog_s": 0.05, "zero_on_imu_loss": True, "drive_timeout_s": 0.02},
+    "commands": {"reject_above_nm": 120.0, "max_age_s": 0.05, "rate_hz": 1000.0},
+    "daemon": {"start": "stand", "start_on_first_torque": False, "health_hz": 10.0,
+               "sensors_every": 10, "startup_timeout_s": 30.0},
+    "zenoh": {"prefix": "krang", "config_file": "", "mode": "peer", "connect": [],
+              "listen": [], "multicast_scouting": True},
+    "log": {"enabled": True, "dir": "logs", "flush_s": 1.0, "rotate_mb": 1024.0,
+            "rotate_s": 3600.0, "queue": 50000},
+}
+
+_START_MODES = ("stand", "auto", "flying")
+_ZENOH_MODES = ("peer", "client", "router")
+
+# unit and meaning of every protocol, daemon and I/O key; [robot], [drivetrain], [imu] take
+# theirs from the reference TOML's comments, [estimator] from EkfTuning's (key_docs)
+_DOCS: dict[str, dict[str, str]] = {
+    "bus": {"interface": "python-can interface (socketcan on the robot, virtual in tests)",
+            "channel": "CAN channel (can0 on the robot, vcan0 for the virtual Krang)",
+            "bitrate": "bit/s of the bus (1 Mbit/s on Krang)"},
+    "drives": {"left_node_id": "CANopen node id of the left wheel drive",
+               "right_node_id": "CANopen node id of the right (mirrored) wheel drive",
+               "tpdo_period_ms": "ms, Timer 1 cycle of the feedback TPDOs",
+               "tpdo_mask": "Timer 1 TPDO mask: bit 0 statusword, 1 position, 2 velocity, "
+                            "3 current (10 = position + current: fits a 1 Mbit/s bus)",
+               "startup_retries": "whole start-up attempts before giving up",
+               "startup_retry_interval_s": "s between start-up attempts",
+               "sdo_timeout_s": "s, per SDO request"},
+    "imu_bus": {"listen_before_toggle_s": "s to listen for a running DMU stream before "
+                                          "toggling it on",
+                "stall_s": "s without a DMU sample: the stream is lost"},
+    "limits": {"max_wheel_torque_nm": "N·m per wheel, commands are clamped to it",
+               "max_current_a": "A per motor, clamp (also at most the drive's k_p/10)",
+               "watchdog_s": "s without a fresh torque command: both motors zeroed",
+               "zero_on_imu_loss": "zero the motors when the IMU stream is lost",
+               "drive_timeout_s": "s without feedback from a drive: it is lost, motors "
+                                  "zeroed"},
+    "commands": {"reject_above_nm": "N·m, a krang/cmd/torque beyond it is rejected as "
+                                    "implausible (between the limit and it: clamped)",
+                 "max_age_s": "s, a command whose 't' (host wall clock) is older is stale",
+                 "rate_hz": "Hz, the controller's command rate (for the bus budget)"},
+    "daemon": {"start": "EKF start: stand (on the stand, started by krang/cmd/start), auto, "
+                        "or flying (joins a moving robot)",
+               "start_on_first_torque": "the first accepted torque command also starts the "
+                                        "EKF (stand mode)",
+               "health_hz": "Hz of krang/health and /health",
+               "sensors_every": "publish every n-th wheel and IMU sample on zenoh "
+                                "(1 = all; the MCAP log always has all)",
+               "startup_timeout_s": "s to wait for both drives and the DMU at start"},
+    "zenoh": {"prefix": "key-expression prefix of every topic (krang/state, ...)",
+              "config_file": "a zenoh JSON5 config file; when set it replaces mode, "
+                             "connect, listen and scouting below",
+              "mode": "zenoh mode: peer, client or router",
+              "connect": "endpoints to connect to, e.g. [\"tcp/192.168.1.10:7447\"]",
+              "listen": "endpoints to listen on, e.g. [\"tcp/0.0.0.0:7447\"]",
+              "multicast_scouting": "find peers by UDP multicast"},
+    "log": {"enabled": "write the MCAP log",
+            "dir": "directory of the MCAP logs (created)",
+            "flush_s": "s, the log is flushed at least this often: a SIGKILL loses at "
+                       "most this much",
+            "rotate_mb": "MB, start a new file beyond this size",
+            "rotate_s": "s, start a new file after this long",
+            "queue": "records between the CAN path and the writer; beyond it they are "
+                     "dropped and counted"},
 }
 
 
@@ -65,8 +131,13 @@ class KrangConfig:
     def load(cls, path: str | Path) -> KrangConfig:
         """Defaults overridden by the TOML file at ``path``; unknown keys are errors."""
         path = Path(path)
+        return cls.loads(path.read_text(), str(path))
+
+    @classmethod
+    def loads(cls, text: str, path: str = "configuration") -> KrangConfig:
+        """Defaults overridden by the TOML ``text``; ``path`` names it in errors."""
         try:
-            user = tomllib.loads(path.read_text())
+            user = tomllib.loads(text)
         except tomllib.TOMLDecodeError as exc:
             raise ValueError(f"{path}: not valid TOML: {exc}") from exc
         base = cls.default().tables
@@ -85,15 +156,42 @@ class KrangConfig:
                         and not isinstance(value, (int, float)):
                     raise ValueError(f"{path}: [{section}] {key} must be a number, "
                                      f"got {value!r}")
-                if isinstance(default, list) and (
+                if isinstance(default, list) and not default and (
+                        not isinstance(value, list)
+                        or not all(isinstance(v, str) for v in value)):
+                    raise ValueError(f"{path}: [{section}] {key} must be a list of strings, "
+                                     f"got {value!r}")
+                if isinstance(default, list) and default and (
                         not isinstance(value, list) or len(value) != len(default)
                         or not all(isinstance(v, (int, float)) for v in value)):
                     raise ValueError(f"{path}: [{section}] {key} must be a list of "
                                      f"{len(default)} numbers, got {value!r}")
+                if isinstance(default, (bool, str)) and type(value) is not type(default):
+                    raise ValueError(f"{path}: [{section}] {key} must be a "
+                                     f"{type(default).__name__}, got {value!r}")
                 base[section][key] = value
         cfg = cls(base)
-        cfg.robot()  # validates the mechanics
+        cfg.validate(str(path))
         return cfg
+
+    def validate(self, where: str = "configuration") -> None:
+        """Checks across keys; raises ValueError saying which key and what is allowed."""
+        self.robot()
+        d = self.tables["daemon"]
+        if d["start"] not in _START_MODES:
+            raise ValueError(f"{where}: [daemon] start must be one of {_START_MODES}, "
+                             f"got {d['start']!r}")
+        if self.tables["zenoh"]["mode"] not in _ZENOH_MODES:
+            raise ValueError(f"{where}: [zenoh] mode must be one of {_ZENOH_MODES}, "
+                             f"got {self.tables['zenoh']['mode']!r}")
+        self.protocol_config()  # the limits' and start-up parameters' own checks
+
+    def bus_budget(self) -> BusBudget:
+        """The configured periodic traffic and its worst-case load (``bus_timing``)."""
+        dr, b = self.tables["drives"], self.tables["bus"]
+        return krang_budget(int(dr["tpdo_mask"]), int(dr["tpdo_period_ms"]),
+                            float(self.tables["imu"]["rate_hz"]),
+                            float(self.tables["commands"]["rate_hz"]), float(b["bitrate"]))
 
     def robot(self) -> RobotParams:
         return RobotParams.from_mapping(self.tables["robot"])
@@ -136,7 +234,8 @@ class KrangConfig:
             startup=StartupParams(sdo_timeout_s=float(d["sdo_timeout_s"]),
                                   attempts=int(d["startup_retries"]),
                                   retry_interval_s=float(d["startup_retry_interval_s"]),
-                                  tpdo_period_ms=int(d["tpdo_period_ms"])),
+                                  tpdo_period_ms=int(d["tpdo_period_ms"]),
+                                  tpdo_mask=int(d["tpdo_mask"])),
             imu=ImuStreamParams(listen_s=float(i["listen_before_toggle_s"]),
                                 stall_s=float(i["stall_s"])),
             limits=TorqueLimits(max_wheel_torque_nm=float(lim["max_wheel_torque_nm"]),
@@ -160,13 +259,67 @@ class KrangConfig:
                 f"sudo ip link set {b['channel']} type can bitrate {b['bitrate']} && sudo ip "
                 f"link set {b['channel']} up") from exc
 
-    def to_toml(self) -> str:
-        """The configuration as TOML that ``load`` reads back to the same values."""
+    def to_toml(self, docs: bool = True) -> str:
+        """The configuration as TOML that ``load`` reads back to the same values; with
+        ``docs`` each key is followed by its unit and meaning as a comment."""
         lines = ["# krang-hw configuration (defaults: the reference robot)"]
+        notes = key_docs() if docs else {}
         for section, values in self.tables.items():
             lines.append(f"\n[{section}]")
-            lines.extend(f"{k} = {_toml_value(v)}" for k, v in values.items())
+            for k, v in values.items():
+                line = f"{k} = {_toml_value(v)}"
+                note = notes.get(section, {}).get(k)
+                lines.append(f"{line:<40} # {note}" if note else line)
         return "\n".join(lines) + "\n"
+
+    def metadata(self) -> dict[str, str]:
+        """The full configuration as flat strings (an MCAP metadata record)."""
+        return {f"{sec}.{k}": _toml_value(v) for sec, vals in self.tables.items()
+                for k, v in vals.items()}
+
+
+def key_docs() -> dict[str, dict[str, str]]:
+    """Unit and meaning of every key: written here for the protocol and I/O keys, taken from
+    the trailing comments of the reference robot's TOML and of ``EkfTuning``'s fields."""
+    import inspect
+    import io
+    import tokenize
+    from importlib import resources
+
+    docs = {sec: dict(v) for sec, v in _DOCS.items()}
+    toml_sections = {"mechanics": "robot", "drivetrain": "drivetrain", "imu": "imu"}
+    section = None
+    text = resources.files("estimator").joinpath("reference_robot.toml").read_text()
+    last: dict[str, str] = {}
+    for line in text.splitlines():
+        stripped = line.strip()
+        if stripped.startswith("["):
+            section = toml_sections.get(stripped.strip("[]"))
+            continue
+        if section and "=" in line and not stripped.startswith("#"):
+            key = line.split("=", 1)[0].strip()
+            note = line.split("#", 1)[1].strip() if "#" in line else last.get(section, "")
+            docs.setdefault(section, {})[key] = note
+            last[section] = note
+    from estimator.ekf import EkfTuning
+
+    src = inspect.getsource(EkfTuning)
+    est: dict[str, str] = {"init_s": "s of still IMU samples for the standing "
+                                     "initialization",
+                           "command_timeout_s": "s, without a fresh command the EKF "
+                                                "integrates the measured currents"}
+    pending = ""
+    for tok in tokenize.generate_tokens(io.StringIO(src).readline):
+        if tok.type == tokenize.COMMENT:
+            pending = tok.string.lstrip("# ")
+            line = tok.line.strip()
+            if ":" in line and not line.startswith("#"):
+                key = line.split(":", 1)[0].strip()
+                est[key] = pending
+    for f in EkfTuning.__dataclass_fields__:
+        est.setdefault(f, "see docs/estimator.md")
+    docs["estimator"] = est
+    return docs
 
 
 def _toml_value(v: Any) -> str:

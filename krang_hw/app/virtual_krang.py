@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import can
 import numpy as np
@@ -42,6 +42,9 @@ class VirtualKrang:
         robot = robot or RobotParams.reference()
         drivetrain = drivetrain or DriveTrain.reference()
         self.plant = Plant(robot, drivetrain, dt=dt, pushes=pushes)
+        # load the compiled plant step now: a first step when the robot leaves its stand
+        # would stall the frame stream for a moment (drives and DMU "lost")
+        Plant(robot, drivetrain, dt=dt).step((0.0, 0.0))
         self.plant.set_pitch(initial_pitch)
         self.imu_model = ImuModel(imu or ImuParams.reference(), robot,
                                   np.random.default_rng(seed))
@@ -61,11 +64,18 @@ class VirtualKrang:
         self._next_imu = 0.0
         self._enc0 = self.plant.wheel_angles_rel_body()
         self.on_stand = False  # True: held still at its pose (the plant is not integrated)
+        # after each step: (plant time s, true (x, ψ, φ, ẋ, ψ̇, φ̇)), e.g. to export the truth
+        self.on_step: Callable[[float, np.ndarray], None] | None = None
 
     @property
     def t(self) -> float:
         """Simulated time, s."""
         return self.plant.t
+
+    def truth(self) -> tuple[float, np.ndarray]:
+        """(plant time s, the true (x, ψ, φ, ẋ, ψ̇, φ̇)) now, consistent with each other."""
+        with self._lock:
+            return self.plant.t, np.array(self.plant.reduced_state(), dtype=float)
 
     def _handle(self, frame: Frame) -> None:
         with self._lock:
@@ -95,6 +105,8 @@ class VirtualKrang:
                 r = self.imu_model.read(self.plant)
                 out += self.dmu.tick(r.gyro, r.accel)
             self.counters["steps"] += 1
+            if self.on_step is not None:
+                self.on_step(t, np.array(self.plant.reduced_state(), dtype=float))
             return out
 
     def _rx_loop(self) -> None:
@@ -102,6 +114,7 @@ class VirtualKrang:
             try:
                 msg = self.bus.recv(timeout=0.01)
             except (can.CanError, OSError):
+                time.sleep(0.01)  # a bus that is down: do not spin
                 continue
             if msg is None:
                 continue

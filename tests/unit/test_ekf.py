@@ -192,14 +192,14 @@ def test_torque_input_falls_back_to_measured_currents() -> None:
     k = DRIVE.wheel_torque_per_amp()
     src = TorqueInput(ekf, k, command_timeout_s=0.1)
     assert src.measured(0.001, (2.0, 2.0))  # no command yet: measured
-    np.testing.assert_allclose(ekf.tau, [2.0 * k, 2.0 * k])
+    np.testing.assert_allclose(ekf.tau_latest, [2.0 * k, 2.0 * k])
     src.commanded(0.002, (5.0, -5.0))
     assert not src.measured(0.050, (1.0, 1.0))  # command fresh: ignored
-    np.testing.assert_array_equal(ekf.tau, [5.0, -5.0])
+    np.testing.assert_array_equal(ekf.tau_latest, [5.0, -5.0])
     assert src.source == "commanded"
     assert src.measured(0.103, (1.0, -1.0))  # 101 ms since the command
-    np.testing.assert_allclose(ekf.tau, [k, -k])
-    assert src.source == "measured" and ekf.t == pytest.approx(0.103)
+    np.testing.assert_allclose(ekf.tau_latest, [k, -k])
+    assert src.source == "measured" and ekf.t == 0.0  # held until a measurement comes
     src.commanded(0.104, (0.0, 0.0))
     assert src.source == "commanded"
     assert src.counts == {"commanded": 2, "measured": 2, "measured_ignored": 1}
@@ -296,3 +296,24 @@ def test_standing_initialization_with_jittery_timestamps() -> None:
         init.add(t, (0.0, 0.0, 0.0), (6.9, 6.9, 0.1))
         n += 1
     assert init.ready and 95 <= n <= 106 and init.span_s() >= 1.0
+
+
+def test_a_command_ahead_of_the_filter_waits_for_its_time() -> None:
+    """A command stamped after the filter's time (sent while older feedback is still on its
+    way) acts from its own time: a measurement taken before it is predicted with the old
+    torque, and the same result comes out as when the two arrive in time order."""
+    def run(order: str) -> np.ndarray:
+        ekf = KrangEkf(ROBOT, IMU)
+        ekf.initialize(0.0, 0.0, np.zeros(3))
+        ekf.update(0.001, encoder_left=0.0)
+        if order == "command first":
+            ekf.set_torque(0.003, (20.0, 20.0))
+            ekf.update(0.002, encoder_left=1e-5)
+        else:
+            ekf.update(0.002, encoder_left=1e-5)
+            ekf.set_torque(0.003, (20.0, 20.0))
+        np.testing.assert_array_equal(ekf.tau_latest, [20.0, 20.0])
+        ekf.update(0.004, encoder_right=0.0)
+        return np.concatenate([ekf.x, ekf.P.ravel()])
+
+    np.testing.assert_array_equal(run("command first"), run("in time order"))

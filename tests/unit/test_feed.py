@@ -119,7 +119,7 @@ def test_measured_currents_take_over_without_commands() -> None:
     feed.on_event(WheelFeedback(Side.LEFT, Pdo.CURRENT, t, 2.0, 0x637))
     feed.on_event(WheelFeedback(Side.RIGHT, Pdo.CURRENT, t, -2.0, 0x637))
     k = DRIVE.wheel_torque_per_amp()
-    np.testing.assert_allclose(feed.ekf.tau, [2.0 * k, -2.0 * k])
+    np.testing.assert_allclose(feed.ekf.tau_latest, [2.0 * k, -2.0 * k])
     assert feed.estimate().torque_source == "measured"
 
 

@@ -62,7 +62,24 @@ def test_startup_sequence_matches_the_facts() -> None:
     assert names[-1] == "statusword"
     cob = {(s.index, s.subindex): s.value for s in startup_steps(0x20)}
     assert cob[(0x1404, 1)] == 0x2E2 and cob[(0x1800, 1)] & 0x7FF == 0x2E6
-    assert cob[(0x2121, 0)] == 0x0F and cob[(0x2120, 0)] == 1
+    # default Timer-1 mask: position + current (the original's 0x0F overloads the bus)
+    assert cob[(0x2121, 0)] == 0x0A and cob[(0x2120, 0)] == 1
+    orig = {(s.index, s.subindex): s.value for s in startup_steps(0x20, tpdo_mask=0x0F)}
+    assert orig[(0x2121, 0)] == 0x0F
+
+
+def test_bus_budget_of_the_tpdo_masks() -> None:
+    """docs/krang-hardware.md's frame length with worst-case stuffing: all four TPDOs of both
+    drives, the DMU pair and two commands each ms need 1,260 bit times per ms (126%); the
+    default mask (position + current) 880 (88%)."""
+    from krang_hw.bus_timing import frame_bits_worst, krang_budget
+
+    assert [frame_bits_worst(n) for n in (2, 4, 6, 8)] == [75, 95, 115, 135]
+    full = krang_budget(0x0F, 1, 1000.0, 1000.0)
+    assert full.bits_per_s == 1_260_000 and full.verdict == "refuse"
+    default = krang_budget(0x0A, 1, 1000.0, 1000.0)
+    assert default.bits_per_s == 880_000 and default.verdict == "ok"
+    assert krang_budget(0x0A, 1, 1000.0, 1000.0, bitrate=950_000).verdict == "warn"
 
 
 def test_startup_against_virtual_drives() -> None:

@@ -1,0 +1,581 @@
+"""``krang run``: the program the robot runs. CAN → EKF → zenoh, torque commands from zenoh
+through the torque path, everything to MCAP.
+
+Threads: the driver's I/O thread reads the bus and runs the protocol's timers; every frame
+it receives, and every frame anyone sends, goes through ``Pipeline.frame`` under one lock,
+which gives each frame its place (``seq``) in one order: the MCAP log records that order
+and the estimator runs in it, so a replay of the log reproduces the published estimates bit
+for bit. zenoh's threads deliver commands; the MCAP writer has its own thread behind a
+bounded queue; the main thread publishes health and waits for a signal.
+
+Stop (SIGINT, SIGTERM, ``--duration``, or a fatal error), each step bounded in time: zero
+current and the Shutdown controlword → the MCAP log finished → the zenoh session closed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import can
+import numpy as np
+
+from krang_hw.amc_codec import Pdo
+from krang_hw.app import messages
+from krang_hw.app.commands import CommandGate, Rejection
+from krang_hw.app.config import KrangConfig
+from krang_hw.app.estimation import FrameEstimator
+from krang_hw.app.health import BusMonitor, CpuMonitor, Latency
+from krang_hw.app.mcap_log import McapLog
+from krang_hw.driver import KrangDriver
+from krang_hw.frames import Frame, StartupError
+from krang_hw.imu_stream import ImuSample
+from krang_hw.protocol import Side, WheelFeedback
+
+__all__ = ["Daemon", "DaemonOptions", "run_daemon"]
+
+SWITCH_INTERVAL_S = 2e-4
+_PDO_QUANTITY = {Pdo.POSITION: "position", Pdo.VELOCITY: "velocity", Pdo.CURRENT: "current",
+                 Pdo.STATUSWORD: "statusword"}
+
+
+@dataclass
+class DaemonOptions:
+    sim: bool = False  # the virtual Krang in this process, on python-can's virtual bus
+    duration_s: float | None = None  # wall seconds, None: until a signal
+    log_dir: str | None = None  # overrides [log] dir
+    zenoh: bool = True
+    status_line: bool = False  # a live line on stderr (rate, φ, health)
+    sim_release_on_start: bool = True  # --sim: the plant leaves its stand with the EKF
+    on_state: Callable[[dict[str, Any]], None] | None = None  # in-process subscribers
+    sim_kwargs: dict[str, Any] = field(default_factory=dict)
+
+
+class Pipeline:
+    """Frames in one order → MCAP, bus statistics, estimator → zenoh. Thread-safe."""
+
+    def __init__(self, config: KrangConfig, log: McapLog | None,
+                 publish: Callable[..., None] | None,
+                 sensors_every: int = 1) -> None:
+        self.config = config
+        self.log = log
+        self.publish = publish
+        self.sensors_every = max(1, sensors_every)
+        self.lock = threading.Lock()
+        self.seq = 0
+        self.est: FrameEstimator | None = None
+        self.begin_seq: int | None = None
+        self.bus = BusMonitor(float(config.tables["bus"]["bitrate"]))
+        self.latency = Latency()
+        self.start_requested = False
+        self.start_info: dict[str, Any] | None = None
+        self.on_state: Callable[[dict[str, Any]], None] | None = None
+        self.on_start: Callable[[], None] | None = None
+        self.truth: Callable[[], tuple[float, Any]] | None = None  # --sim: (t_sim, state)
+        self.counts = {"states": 0, "wheel_msgs": 0, "imu_msgs": 0, "frames": 0,
+                       "estimator_errors": 0}
+        self._n_wheel = self._n_imu = 0
+        self.last_state: dict[str, Any] | None = None
+
+    def begin(self, constants: dict[Side, Any], start: str) -> None:
+        """The drives are up: estimate from the next frame on. Built outside the lock: the
+        frames keep flowing meanwhile."""
+        est = FrameEstimator(self.config, start=start, constants=constants)
+        with self.lock:
+            self.est = est
+            self.begin_seq = self.seq
+            if self.log is not None:
+                self.log.add_metadata("estimator", {
+                    "begin_seq": str(self.seq), "start": start,
+                    "constants": json.dumps({s.value: {"k_p": c.k_p, "k_s": c.k_s,
+                                                       "k_i": c.k_i}
+                                             for s, c in constants.items()})})
+
+    def frame(self, f: Frame, direction: str) -> None:
+        """From the driver (any thread): one frame received ("rx") or sent ("tx")."""
+        with self.lock:
+            seq = self.seq
+            self.seq += 1
+            self.counts["frames"] += 1
+            self.bus.frame(f.can_id, len(f.data))
+            if self.log is not None:
+                self.log.write(f"can/{direction}", int(f.timestamp * 1e9),
+                               messages.encode_can_frame(f.timestamp, f.can_id, f.data, seq))
+            est = self.est
+            if est is None:
+                return
+            try:
+                self._estimate(est, f, seq)
+            except Exception:  # never let the estimator take the CAN path down
+                self.counts["estimator_errors"] += 1
+
+    def _estimate(self, est: FrameEstimator, f: Frame, seq: int) -> None:
+        step = est.frame(f)
+        for ev in step.events:
+            if isinstance(ev, WheelFeedback):
+                self._n_wheel += 1
+                data = messages.encode_wheel(ev.t, ev.side.value, _PDO_QUANTITY[ev.pdo],
+                                             ev.value, ev.statusword)
+                self._sensor("sensors/wheels", ev.t, data, self._n_wheel)
+                self.counts["wheel_msgs"] += 1
+            elif isinstance(ev, ImuSample):
+                self._n_imu += 1
+                data = messages.encode_imu(ev.t, ev.seq, ev.gyro, ev.accel)
+                self._sensor("sensors/imu", ev.t, data, self._n_imu)
+                self.counts["imu_msgs"] += 1
+        if step.imu_update:
+            self._state(est, f.timestamp)
+        if self.start_requested and not est.feed.initialized and est.feed.ready:
+            e = est.start()
+            if e is not None:
+                self.start_requested = False
+                self.start_info = {"stamp_ns": time.time_ns(), "t": e.t, "after_seq": seq,
+                                   "kind": "standing"}
+                if self.log is not None:
+                    self.log.write("cmd/start", int(f.timestamp * 1e9), self.start_info)
+                if self.on_start is not None:
+                    self.on_start()
+
+    def _sensor(self, topic: str, t: float, data: bytes, n: int) -> None:
+        if self.log is not None:
+            self.log.write(topic, int(t * 1e9), data)
+        if self.publish is not None and n % self.sensors_every == 0:
+            self.publish(topic, data)
+
+    def _state(self, est: FrameEstimator, frame_t: float) -> None:
+        e = est.estimate()
+        if e is None:
+            return
+        msg = messages.state(e.t, e.state, e.sigma, e.torque_source, est.ok(), time.time_ns())
+        data = messages.encode_state(msg)
+        if self.publish is not None:
+            self.publish("state", data, frame_t)  # latency measured when it is out
+        else:
+            self.latency.add(time.time() - frame_t)
+        if self.log is not None:
+            self.log.write("state", int(e.t * 1e9), data)
+        self.counts["states"] += 1
+        self.last_state = msg
+        if self.truth is not None:
+            t_sim, s = self.truth()
+            tr = {"t": time.time(), "t_sim": t_sim,
+                  **dict(zip(messages.STATE_FIELDS, s.tolist(), strict=True))}
+            data = messages.encode(tr)
+            if self.log is not None:
+                self.log.write("sim/truth", time.time_ns(), data)
+        if self.on_state is not None:
+            self.on_state(msg)
+
+
+def _versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for pkg in ("krang-hw", "python-can", "numpy", "numba", "filterpy", "mcap",
+                "eclipse-zenoh", "scipy"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "not installed"
+    out["python"] = sys.version.split()[0]
+    return out
+
+
+def _git_revision() -> dict[str, str]:
+    root = Path(__file__).resolve().parents[2]
+    try:
+        rev = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
+                             text=True, timeout=2).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain"],
+                               capture_output=True, text=True, timeout=2).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        rev, dirty = "", ""
+    return {"revision": rev or "unknown (not a git checkout)", "dirty": str(bool(dirty))}
+
+
+class Daemon:
+    def __init__(self, config: KrangConfig, options: DaemonOptions | None = None) -> None:
+        self.config = config
+        self.opt = options or DaemonOptions()
+        self.stop_requested = threading.Event()
+        self.exit_reason = ""
+        self.gate = CommandGate(reject_above_nm=float(config.tables["commands"]
+                                                      ["reject_above_nm"]),
+                                max_age_s=float(config.tables["commands"]["max_age_s"]))
+        self.rejections: list[str] = []  # the last few, for health
+        self.driver: KrangDriver | None = None
+        self.sim: Any = None
+        self.log: McapLog | None = None
+        self.link: Any = None
+        self.pipe: Pipeline | None = None
+        self.started_at = time.monotonic()
+        self.health_count = 0
+        self.last_health: dict[str, Any] | None = None
+        self.shutdown_times: dict[str, float] = {}
+        self._prev_handlers: dict[int, Any] = {}
+        self.gc_stats = {"collections": 0, "max_ms": 0.0}
+        self._switch_interval: float | None = None
+        self.cpu = CpuMonitor()
+        self._sim_bus: Any = None
+        self._sim_cfg: Path | None = None
+        self._truth: list[Any] | None = None
+
+    # --- set-up ---
+    def _check_budget(self) -> str:
+        b = self.config.bus_budget()
+        if b.verdict == "refuse":
+            raise ValueError(f"{b.describe()}: more than the bus carries. Send fewer TPDOs "
+                             "([drives] tpdo_mask = 10: position and current), a longer "
+                             "[drives] tpdo_period_ms, or a lower [imu] rate_hz / "
+                             "[commands] rate_hz")
+        if b.verdict == "warn":
+            print(f"krang run: warning: {b.describe()}: above 90%, frames will queue behind "
+                  "each other and trail their samples", file=sys.stderr)
+        return b.describe()
+
+    def _open_bus(self) -> can.BusABC:
+        if not self.opt.sim:
+            return self.config.open_bus()
+        return self._start_sim()
+
+    def _start_sim(self) -> can.BusABC:
+        """The virtual Krang in a child process on a socket-pair bus (``pair_bus``): in this
+        process it would share the GIL with the CAN path, and together they need more than
+        a core."""
+        import socket
+        import tempfile
+
+        from krang_hw.app.sim_child import TRUTH
+        from krang_hw.pair_bus import PairBus
+
+        ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        cfg_file = tempfile.NamedTemporaryFile("w", suffix=".toml", prefix="krang-sim-",
+                                               delete=False)
+        with cfg_file:
+            cfg_file.write(self.config.to_toml(docs=False))
+        self._sim_cfg = Path(cfg_file.name)
+        pushes = [[p.t_start, p.duration, *p.force_0]
+                  for p in self.opt.sim_kwargs.get("pushes", ())]
+        cmd = [sys.executable, "-m", "krang_hw.app.sim_child", "--fd", str(theirs.fileno()),
+               "--config", cfg_file.name, "--pushes", json.dumps(pushes)]
+        if self.config.tables["daemon"]["start"] == "stand":
+            cmd.append("--on-stand")
+        self.sim = subprocess.Popen(cmd, pass_fds=[theirs.fileno()])
+        theirs.close()
+        truth = self._truth = [0.0, np.zeros(6)]
+
+        def on_record(rec: bytes) -> None:
+            if rec[:1] == b"T" and len(rec) == TRUTH.size:
+                _, _wall, t_sim, *s = TRUTH.unpack(rec)
+                truth[0], truth[1] = t_sim, np.array(s)
+
+        bus = PairBus(ours, "krang-sim", on_record=on_record)
+        self._sim_bus = bus
+        if self.pipe is not None:
+            self.pipe.truth = lambda: (truth[0], truth[1])
+        return bus
+
+    def _open_log(self, budget: str) -> McapLog | None:
+        lt = self.config.tables["log"]
+        if not lt["enabled"]:
+            return None
+        meta = {"config": {"toml": self.config.to_toml(docs=False)},
+                "versions": _versions(), "git": _git_revision(),
+                "run": {"sim": str(self.opt.sim), "host": os.uname().nodename,
+                        "pid": str(os.getpid()), "bus_budget": budget,
+                        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")}}
+        return McapLog(self.opt.log_dir or lt["dir"], meta, flush_s=float(lt["flush_s"]),
+                       rotate_bytes=float(lt["rotate_mb"]) * 1e6,
+                       rotate_s=float(lt["rotate_s"]), queue_size=int(lt["queue"])).start()
+
+    # --- commands (zenoh threads) ---
+    def on_command(self, name: str, payload: bytes) -> None:
+        try:
+            self._on_command(name, payload)
+        except Exception as exc:  # a command must never kill zenoh's thread or the daemon
+            self._reject(f"internal error: {type(exc).__name__}: {exc}")
+
+    def _reject(self, reason: str) -> None:
+        self.rejections = ([*self.rejections, reason])[-5:]
+
+    def _on_command(self, name: str, payload: bytes) -> None:
+        now_ns = time.time_ns()
+        if name == "cmd/torque":
+            r = self.gate.check(payload, now_ns / 1e9)
+            if isinstance(r, Rejection):
+                self._reject(r.reason)
+                rec = {"stamp_ns": now_ns, "seq": r.seq, "tau_l": r.tau[0], "tau_r": r.tau[1],
+                       "accepted": False, "reason": f"{r.kind}: {r.reason}"}
+                if self.log is not None:
+                    self.log.write("cmd/torque", now_ns, rec)
+                if r.kind == "non_finite" and self.driver is not None:
+                    # a controller that produces NaN is broken: the torque path zeroes the
+                    # motors at once (its NaN policy); the NaN itself never reaches the bus
+                    self.driver.command(math.nan, math.nan)
+                return
+            if self.log is not None:
+                self.log.write("cmd/torque", now_ns, {
+                    "stamp_ns": now_ns, "seq": r.seq, "tau_l": r.tau_l, "tau_r": r.tau_r,
+                    "accepted": True, "reason": ""})
+            if self.driver is not None:
+                self.driver.command(r.tau_l, r.tau_r)
+            if self.config.tables["daemon"]["start_on_first_torque"] and self.pipe is not None:
+                self.pipe.start_requested = True
+        elif name == "cmd/reset":
+            if self.log is not None:
+                self.log.write("cmd/reset", now_ns, {"stamp_ns": now_ns})
+            if self.driver is not None:
+                self.driver.reset_faults()
+        elif name == "cmd/start" and self.pipe is not None:
+            self.pipe.start_requested = True
+
+    # --- health (main thread) ---
+    def health(self) -> dict[str, Any]:
+        assert self.pipe is not None
+        pipe, drv = self.pipe, self.driver
+        now = time.monotonic()
+        bus = pipe.bus.snapshot(now)
+        h: dict[str, Any] = {"t": time.time(), "uptime_s": now - self.started_at,
+                             "bus": bus, "bus_budget_percent": self.config.bus_budget().percent}
+        ok = True
+        if drv is not None:
+            c = drv.counters()
+            proto = drv.proto
+            drives = {}
+            for side in Side:
+                w = drv.wheel(side)
+                drives[side.value] = {"state": w.state, "statusword": w.statusword,
+                                      "age_s": w.age_s, "lost": proto.drives[side].lost}
+                ok &= w.state == "operation enabled" and not proto.drives[side].lost
+            tp = proto.torque
+            h.update({"drives": drives, "protocol": c,
+                      "imu": proto.imu.state.value,
+                      "link": {"down": drv.bus_down, "error": drv.bus_error},
+                      "torque": {"tripped": tp.tripped.name if tp and tp.tripped else None,
+                                 "latched": bool(tp and tp.latched)}})
+            ok &= proto.imu.state.value == "streaming" and not drv.bus_down
+        est = pipe.est
+        if est is not None:
+            ekf = est.feed.ekf
+            eh = ekf.health(ekf.t) if ekf.t is not None else {}
+            if ekf.t is not None:
+                # a stalled IMU: silent sensors are stale by the host's clock, not the EKF's
+                silent = time.time() - ekf.t
+                if silent > ekf.tuning.stale_s:
+                    eh["stale"] = sorted(set(eh.get("stale", [])) | {"gyro", "accel"})
+                    eh["ok"] = False
+            h["estimator"] = {"initialized": est.feed.initialized, "ready": est.feed.ready,
+                              "start_kind": est.feed.start_kind, "flags": eh,
+                              "sensors": ekf.sensor_counts, "recoveries": dict(ekf.recoveries),
+                              "feed": dict(est.feed.counts),
+                              "late_dropped": ekf.counts["late_dropped"]}
+            if est.feed.initialized:
+                ok &= bool(eh.get("ok", False))
+        h["commands"] = {**self.gate.counts, "last_rejections": list(self.rejections)}
+        h["pipeline"] = dict(pipe.counts)
+        h["gc"] = dict(self.gc_stats)
+        h["cpu"] = self.cpu.snapshot()
+        h["latency_s"] = pipe.latency.percentiles()
+        if self.log is not None:
+            st = self.log.status()
+            h["log"] = st
+            ok &= st["error"] is None
+        if self.link is not None:
+            h["zenoh"] = dict(self.link.counts)
+        if self.sim is not None:
+            h["sim"] = {"t": self._truth[0] if self._truth else None,
+                        "running": self.sim.poll() is None}
+        h["ok"] = bool(ok)
+        self.health_count += 1
+        self.last_health = h
+        data = messages.encode(h)
+        if self.link is not None:
+            self.link.put("health", data)
+        if self.log is not None:
+            self.log.write("health", time.time_ns(), data)
+        return h
+
+    # --- run ---
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        if self.stop_requested.is_set():  # a second signal: stop the motors now
+            if self.driver is not None:
+                self.driver.close()
+            raise SystemExit(128 + signum)
+        self.exit_reason = signal.Signals(signum).name
+        self.stop_requested.set()
+
+    def install_signal_handlers(self) -> None:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            self._prev_handlers[sig] = signal.signal(sig, self._on_signal)
+
+    def open(self) -> None:
+        """Bus, log, zenoh, drives and DMU; raises ValueError / StartupError / BusError."""
+        cfg = self.config
+        budget = self._check_budget()
+        self.log = self._open_log(budget)
+        zt = cfg.tables["zenoh"]
+        publish = None
+        if self.opt.zenoh:
+            from krang_hw.app.zenoh_link import ZenohLink
+
+            self.link = ZenohLink(zt, self.on_command)
+            publish = self.link.put
+        self.pipe = Pipeline(cfg, self.log, publish,
+                             sensors_every=int(cfg.tables["daemon"]["sensors_every"]))
+        self.pipe.on_state = self.opt.on_state
+        if self.link is not None:
+            pipe = self.pipe
+            self.link.on_put = lambda name, frame_t: pipe.latency.add(time.time() - frame_t)
+        if self.opt.sim and self.opt.sim_release_on_start:
+            self.pipe.on_start = self._release_sim
+        # the EKF's compiled kernels loaded now, before any frame flows (a first load takes
+        # hundreds of ms, long enough to stall the CAN path and trip the drives' liveness)
+        FrameEstimator(cfg, start=str(cfg.tables["daemon"]["start"]))
+        self._gc_setup()
+        bus = self._open_bus()
+        self.driver = KrangDriver(bus, cfg.protocol_config(), on_frame=self.pipe.frame,
+                                  owns_bus=True)
+        self.driver.start(timeout_s=float(cfg.tables["daemon"]["startup_timeout_s"]))
+        constants = {}
+        for side in Side:
+            c = self.driver.proto.constants(side)
+            assert c is not None
+            constants[side] = c
+        self.pipe.begin(constants, str(cfg.tables["daemon"]["start"]))
+
+    def _release_sim(self) -> None:
+        if self._sim_bus is not None:
+            with contextlib.suppress(Exception):
+                self._sim_bus.send_record(b"R")
+
+    def run(self) -> int:
+        """Open, publish health until stopped, close. Returns the process exit status."""
+        status = 0
+        try:
+            self.open()
+            status = self._loop()
+        except StartupError as exc:
+            print(f"krang run: start-up failed: {exc}", file=sys.stderr)
+            status = 1
+        finally:
+            self.close()
+        return status
+
+    def _gc_setup(self) -> None:
+        """No full garbage collection while running: a generation-2 pass over the daemon's
+        objects holds the GIL for 10-40 ms (measured), long enough to stall the CAN path
+        past the drives' 20 ms liveness deadline. What exists after start-up is frozen
+        (never scanned again); automatic collection is off and the main thread collects
+        the young generations at the health rate (well under 1 ms each)."""
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        # the GIL changes hands every 0.2 ms instead of 5 ms: a thread that holds it (the
+        # MCAP writer, the simulator) delays the CAN thread by at most that much
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
+
+    def _collect_young(self) -> None:
+        t = time.perf_counter()
+        gc.collect(1)
+        self.gc_stats["collections"] += 1
+        self.gc_stats["max_ms"] = max(self.gc_stats["max_ms"], (time.perf_counter() - t) * 1e3)
+
+    def _loop(self) -> int:
+        assert self.driver is not None and self.pipe is not None
+        period = 1.0 / float(self.config.tables["daemon"]["health_hz"])
+        t_end = None if self.opt.duration_s is None else time.monotonic() + self.opt.duration_s
+        next_health = time.monotonic()
+        while not self.stop_requested.is_set():
+            if self.driver.error is not None:
+                print(f"krang run: the CAN I/O thread failed: {self.driver.error}",
+                      file=sys.stderr)
+                return 1
+            now = time.monotonic()
+            if t_end is not None and now >= t_end:
+                self.exit_reason = "duration"
+                break
+            if now >= next_health:
+                self._collect_young()
+                h = self.health()
+                if self.opt.status_line:
+                    _status_line(h, self.pipe.last_state)
+                next_health += period
+                if next_health < now:
+                    next_health = now + period
+            self.stop_requested.wait(max(0.0, min(next_health, t_end or next_health)
+                                         - time.monotonic()))
+        if self.opt.status_line:
+            print(file=sys.stderr)
+        return 0
+
+    def close(self) -> None:
+        """Zero current + Shutdown → log finished → zenoh closed; each bounded in time."""
+        t0 = time.monotonic()
+        if self.driver is not None:
+            self.driver.close()  # zero current, Shutdown controlword, I/O thread joined (1 s)
+        self.shutdown_times["motors_s"] = time.monotonic() - t0
+        if self.sim is not None:
+            try:
+                self.sim.wait(timeout=2.0)  # it ends when its end of the socket pair closes
+            except subprocess.TimeoutExpired:
+                self.sim.kill()
+            if self._sim_cfg is not None:
+                self._sim_cfg.unlink(missing_ok=True)
+        if self.pipe is not None and self.log is not None:
+            with contextlib.suppress(Exception):  # the final counters into the log
+                self.health()
+        t1 = time.monotonic()
+        if self.log is not None:
+            self.log.close(timeout_s=3.0)
+        self.shutdown_times["log_s"] = time.monotonic() - t1
+        t2 = time.monotonic()
+        if self.link is not None:
+            self.link.close()
+        self.shutdown_times["zenoh_s"] = time.monotonic() - t2
+        for sig, prev in self._prev_handlers.items():
+            signal.signal(sig, prev)
+        self._prev_handlers.clear()
+        gc.enable()
+        if self._switch_interval is not None:
+            sys.setswitchinterval(self._switch_interval)
+
+
+def _status_line(h: dict[str, Any], state: dict[str, Any] | None) -> None:
+    rate = sum(v for k, v in h["bus"].get("rates_hz", {}).items())
+    phi = "   -   " if state is None else f"{math.degrees(state['phi']):+7.3f}"
+    est = h.get("estimator", {})
+    phase = ("running" if est.get("initialized") else
+             "standing data ready" if est.get("ready") else "collecting standing data")
+    lat = h["latency_s"].get("p99")
+    lat_s = "-" if lat is None else f"{lat * 1e3:.2f} ms"
+    sys.stderr.write(f"\r{h['uptime_s']:6.1f} s  {rate:6.0f} frames/s  load "
+                     f"{h['bus'].get('load_percent', 0.0):5.1f}%  φ {phi}°  {phase:24s} "
+                     f"p99 {lat_s}  {'OK ' if h['ok'] else 'NOT OK'}   ")
+    sys.stderr.flush()
+
+
+def run_daemon(config: KrangConfig, options: DaemonOptions) -> int:
+    d = Daemon(config, options)
+    d.install_signal_handlers()
+    status = d.run()
+    if d.log is not None:
+        files = ", ".join(str(f) for f in d.log.files) or "none"
+        st = d.log.status()
+        print(f"krang run: stopped ({d.exit_reason or 'error'}); MCAP: {files} "
+              f"({st['written']} records, {st['dropped_full'] + st['dropped_error']} dropped)",
+              file=sys.stderr)
+    return status

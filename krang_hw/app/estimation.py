@@ -1,0 +1,83 @@
+"""Frames in, estimates out: the one path from CAN frames to the EKF, shared by the daemon
+and replay, so that the same frames in the same order give bit-identical estimates.
+
+A listening ``KrangProtocol`` (it starts nothing and sends nothing; the drives' constants
+are given, read at start-up by the daemon's driver or taken from the configuration) decodes
+every frame, received and sent alike: the host's own current commands become
+``CurrentCommandSeen`` events, the EKF's torque input. ``EstimatorFeed`` turns the events into
+EKF updates on the frames' own timestamps. Nothing here reads a clock.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from estimator.ekf import UpdateResults
+from krang_hw.app.config import KrangConfig
+from krang_hw.app.feed import Estimate, EstimatorFeed
+from krang_hw.frames import Frame
+from krang_hw.imu_stream import ImuSample
+from krang_hw.protocol import Event, KrangProtocol, Side
+from krang_hw.startup import DriveConstants
+
+__all__ = ["FrameEstimator", "Step"]
+
+
+@dataclass(frozen=True, slots=True)
+class Step:
+    """What one frame did: its decoded events, the EKF updates it caused (one per updating
+    event), and whether one was an IMU update (a new estimate to publish)."""
+
+    events: list[Event]
+    updates: list[UpdateResults]
+    imu_update: bool
+    started: bool  # the EKF initialized on this frame
+
+
+class FrameEstimator:
+    """``constants``: per drive, or one for both (a log without its start-up)."""
+
+    def __init__(self, config: KrangConfig, start: str = "stand",
+                 constants: DriveConstants | dict[Side, DriveConstants] | None = None) -> None:
+        self.config = config
+        self.proto = KrangProtocol(config.protocol_config())
+        if constants is None:
+            dt = config.drivetrain()
+            constants = DriveConstants(dt.k_p, dt.switching_frequency_hz, dt.k_i)
+        if isinstance(constants, DriveConstants):
+            constants = {Side.LEFT: constants, Side.RIGHT: constants}
+        self.constants = constants
+        for side, c in constants.items():
+            self.proto.assume_constants_for(side, c)
+        self.feed: EstimatorFeed = config.estimator_feed(start=start)
+        self.frames = 0
+
+    def frame(self, f: Frame) -> Step:
+        self.frames += 1
+        events, _ = self.proto.receive(f, f.timestamp)
+        feed = self.feed
+        updates: list[UpdateResults] = []
+        imu_update = started = False
+        for ev in events:
+            was = feed.initialized
+            if feed.on_event(ev):
+                if feed.last_update is not None:
+                    updates.append(feed.last_update)
+                imu_update |= isinstance(ev, ImuSample)
+            elif not was and feed.initialized:
+                started = True
+        return Step(events, updates, imu_update, started)
+
+    def start(self) -> Estimate | None:
+        """Leave the stand now (stand mode): the EKF starts from the standing data. None
+        when they are not complete yet (``feed.ready``)."""
+        if self.feed.initialized or not self.feed.ready:
+            return None
+        return self.feed.start()
+
+    def estimate(self) -> Estimate | None:
+        return self.feed.estimate()
+
+    def ok(self) -> bool:
+        ekf = self.feed.ekf
+        return ekf.t is not None and bool(ekf.health(ekf.t)["ok"])

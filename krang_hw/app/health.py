@@ -1,0 +1,111 @@
+"""What ``krang/health`` measures live, sans-I/O (times are given): frame rates per COB-ID and
+the bus load over the last window, and latency percentiles."""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from krang_hw.bus_timing import frame_bits_worst, load_percent
+
+__all__ = ["BusMonitor", "CpuMonitor", "Latency"]
+
+
+class BusMonitor:
+    """Frames seen per COB-ID and bit times (worst-case stuffing) since the last
+    ``snapshot``; the snapshot turns them into rates (Hz) and a load (% of ``bitrate``)."""
+
+    def __init__(self, bitrate: float = 1_000_000.0) -> None:
+        self.bitrate = bitrate
+        self._counts: dict[int, int] = {}
+        self._bits = 0
+        self._since: float | None = None
+        self.totals: dict[int, int] = {}
+        self.last: dict[str, object] = {"rates_hz": {}, "load_percent": 0.0}
+        self._bits_of = [frame_bits_worst(n) for n in range(9)]
+
+    def frame(self, can_id: int, n_data: int) -> None:
+        self._counts[can_id] = self._counts.get(can_id, 0) + 1
+        self._bits += self._bits_of[min(n_data, 8)]
+
+    def snapshot(self, now: float) -> dict[str, object]:
+        """Rates and load since the previous snapshot (``now`` s, monotonic)."""
+        if self._since is not None and now > self._since:
+            span = now - self._since
+            self.last = {
+                "rates_hz": {f"0x{cid:03X}": n / span for cid, n in sorted(self._counts.items())},
+                "load_percent": load_percent(self._bits, span, self.bitrate),
+                "window_s": span,
+            }
+        for cid, n in self._counts.items():
+            self.totals[cid] = self.totals.get(cid, 0) + n
+        self._counts = {}
+        self._bits = 0
+        self._since = now
+        return self.last
+
+
+class Latency:
+    """The last ``keep`` latencies (s): p50, p99, max, count."""
+
+    def __init__(self, keep: int = 10_000) -> None:
+        self._v: deque[float] = deque(maxlen=keep)
+        self.count = 0
+
+    def add(self, seconds: float) -> None:
+        self._v.append(seconds)
+        self.count += 1
+
+    def percentiles(self) -> dict[str, float | int | None]:
+        if not self._v:
+            return {"p50": None, "p99": None, "max": None, "n": 0}
+        a = np.fromiter(self._v, float)
+        p50, p99 = np.percentile(a, [50, 99])
+        return {"p50": float(p50), "p99": float(p99), "max": float(a.max()),
+                "n": self.count}
+
+    def values(self) -> list[float]:
+        return list(self._v)
+
+
+class CpuMonitor:
+    """The process's CPU in % of one core since the last ``snapshot``, and per thread (by
+    its Python name, from /proc on Linux; empty elsewhere)."""
+
+    def __init__(self) -> None:
+        import time
+
+        self._time = time
+        self._last = (time.monotonic(), time.process_time(), self._threads())
+
+    @staticmethod
+    def _threads() -> dict[str, float]:
+        import os
+        import threading
+
+        names = {t.native_id: t.name for t in threading.enumerate()}
+        out: dict[str, float] = {}
+        try:
+            tick = os.sysconf("SC_CLK_TCK")
+            for tid in os.listdir("/proc/self/task"):
+                with open(f"/proc/self/task/{tid}/stat") as f:
+                    st = f.read()
+                fields = st[st.rindex(")") + 2:].split()
+                name = names.get(int(tid), "native")
+                out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / tick
+        except (OSError, ValueError, IndexError):
+            return {}
+        return out
+
+    def snapshot(self) -> dict[str, object]:
+        t = self._time
+        now, cpu, thr = t.monotonic(), t.process_time(), self._threads()
+        w0, c0, th0 = self._last
+        self._last = (now, cpu, thr)
+        span = now - w0
+        if span <= 0:
+            return {"percent": 0.0, "threads": {}}
+        return {"percent": 100.0 * (cpu - c0) / span,
+                "threads": {k: round(100.0 * (v - th0.get(k, 0.0)) / span, 1)
+                            for k, v in sorted(thr.items())}}

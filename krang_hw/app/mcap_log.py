@@ -1,0 +1,221 @@
+"""The daemon's MCAP log: a bounded queue in front of one writer thread, so writing never
+blocks the CAN path (a full queue drops the record and counts it, never silently). The
+queue is a deque the writer drains in bursts every few ms: no lock, no wake-up per record
+(a ``queue.Queue`` cost the CAN thread several µs and a GIL hand-off per record).
+
+Every channel is JSON with its JSON schema (``messages.SCHEMAS``), chunks are zstd; the
+writer flushes (finishes the chunk, writes it, fsyncs) at least every ``flush_s``, so a
+SIGKILL loses at most that much. A new file starts beyond ``rotate_bytes`` or ``rotate_s``;
+each file begins with the metadata records (configuration, versions, git revision).
+
+A directory that cannot be written, or a full disk, does not stop the robot: the error is in
+``status()`` (the daemon puts it on ``krang/health``), records are dropped and counted while
+it lasts, and a new file is tried every ``retry_s``.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import os
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO, Any
+
+from mcap.writer import CompressionType, Writer
+
+from krang_hw.app import messages
+
+__all__ = ["McapLog"]
+
+DRAIN_S = 0.005  # the writer drains the queue this often
+
+
+class McapLog:
+    def __init__(self, directory: str | Path, metadata: dict[str, dict[str, str]] | None = None,
+                 *, flush_s: float = 1.0, rotate_bytes: float = 1 << 30,
+                 rotate_s: float = 3600.0, queue_size: int = 50_000, retry_s: float = 5.0,
+                 prefix: str = "krang",
+                 opener: Callable[[Path], IO[bytes]] | None = None) -> None:
+        self.directory = Path(directory)
+        self.metadata = dict(metadata or {})
+        self.flush_s = flush_s
+        self.rotate_bytes = rotate_bytes
+        self.rotate_s = rotate_s
+        self.retry_s = retry_s
+        self.prefix = prefix
+        self._open_file = opener or (lambda p: p.open("wb"))
+        self._q: collections.deque[Any] = collections.deque()
+        self._max_queue = queue_size
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._fh: IO[bytes] | None = None
+        self._w: Writer | None = None
+        self._channels: dict[str, int] = {}
+        self._opened_at = 0.0
+        self._retry_at = 0.0
+        self.files: list[Path] = []
+        self.error: str | None = None
+        self.counts = {"queued": 0, "written": 0, "dropped_full": 0, "dropped_error": 0,
+                       "flushes": 0, "files": 0, "errors": 0}
+        self._close_by = 0.0
+
+    # --- the producer side (any thread, never blocks) ---
+    def write(self, topic: str, log_time_ns: int, msg: dict[str, Any] | bytes) -> bool:
+        """Queue one message for channel ``/<topic>``; ``msg`` a payload dict or its
+        encoding. False (and counted) when the queue is full."""
+        if len(self._q) >= self._max_queue:
+            self.counts["dropped_full"] += 1
+            return False
+        self._q.append((topic, log_time_ns, msg))
+        self.counts["queued"] += 1
+        return True
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """A metadata record now (in order with the messages) and in every later file."""
+        self.metadata[name] = dict(data)
+        self._q.append(("", 0, (name, dict(data))))
+
+    def status(self) -> dict[str, Any]:
+        return {"file": str(self.files[-1]) if self.files else None, "error": self.error,
+                "queue": len(self._q), **self.counts}
+
+    # --- lifecycle ---
+    def start(self) -> McapLog:
+        self._thread = threading.Thread(target=self._run, name="krang-mcap", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Write what is queued (within ``timeout_s``) and finish the file."""
+        if self._thread is None:
+            return
+        self._close_by = time.monotonic() + timeout_s
+        self._stop.set()
+        self._thread.join(timeout=timeout_s + 1.0)
+        self._thread = None
+
+    # --- the writer thread ---
+    def _run(self) -> None:
+        next_flush = time.monotonic() + self.flush_s
+        q = self._q
+        try:
+            while True:
+                stopping = self._stop.is_set()
+                while q:
+                    self._handle(q.popleft())
+                    if stopping and time.monotonic() > self._close_by:
+                        self.counts["dropped_full"] += len(q)  # out of time at close
+                        q.clear()
+                now = time.monotonic()
+                if now >= next_flush:
+                    self._flush()
+                    next_flush = now + self.flush_s
+                if stopping:
+                    break
+                self._stop.wait(DRAIN_S)
+        finally:
+            self._finish()
+
+    def _handle(self, item: tuple[str, int, Any]) -> None:
+        topic, t_ns, msg = item
+        if self._w is None and not self._open():
+            self.counts["dropped_error"] += 1
+            return
+        assert self._w is not None
+        try:
+            if not topic:
+                name, data = msg
+                self._w.add_metadata(name, data)
+                return
+            ch = self._channels.get(topic)
+            if ch is None:
+                ch = self._register(topic)
+            data = msg if isinstance(msg, bytes) else messages.encode(msg)
+            self._w.add_message(ch, log_time=t_ns, data=data, publish_time=t_ns)
+            self.counts["written"] += 1
+            if self._fh is not None and (self._fh.tell() > self.rotate_bytes
+                                         or time.monotonic() - self._opened_at > self.rotate_s):
+                self._finish()
+        except OSError as exc:
+            self._fail(exc)
+
+    def _register(self, topic: str) -> int:
+        assert self._w is not None
+        schema = messages.SCHEMAS.get(topic, {"type": "object"})
+        import json
+
+        sid = self._w.register_schema(schema.get("title", topic), "jsonschema",
+                                      json.dumps(schema).encode())
+        ch = self._w.register_channel(f"/{topic}", "json", sid)
+        self._channels[topic] = ch
+        return ch
+
+    def _open(self) -> bool:
+        now = time.monotonic()
+        if now < self._retry_at:
+            return False
+        path = self.directory / time.strftime(f"{self.prefix}-%Y%m%d-%H%M%S.mcap")
+        n = 1
+        while path.exists() or path in self.files:
+            path = path.with_name(f"{path.stem.split('.')[0]}.{n}.mcap")
+            n += 1
+        try:
+            self.directory.mkdir(parents=True, exist_ok=True)
+            fh = self._open_file(path)
+            w = Writer(fh, compression=CompressionType.ZSTD)
+            w.start(profile="", library="krang-hw daemon")
+            for name, data in self.metadata.items():
+                w.add_metadata(name, data)
+            fh.flush()
+        except OSError as exc:
+            self._fail(exc, path)
+            return False
+        self._fh, self._w, self._channels = fh, w, {}
+        self._opened_at = now
+        self.files.append(path)
+        self.counts["files"] += 1
+        self.error = None
+        return True
+
+    def _flush(self) -> None:
+        if self._w is None or self._fh is None:
+            return
+        try:
+            self._w.flush()
+            with contextlib.suppress(OSError, ValueError, AttributeError):
+                os.fsync(self._fh.fileno())
+            self.counts["flushes"] += 1
+        except OSError as exc:
+            self._fail(exc)
+
+    def _finish(self) -> None:
+        w, fh = self._w, self._fh
+        self._w = self._fh = None
+        if w is None or fh is None:
+            return
+        try:
+            w.finish()
+            fh.flush()
+            with contextlib.suppress(OSError, ValueError, AttributeError):
+                os.fsync(fh.fileno())
+        except OSError as exc:
+            self._fail(exc)
+        finally:
+            with contextlib.suppress(OSError):
+                fh.close()
+
+    def _fail(self, exc: OSError, path: Path | None = None) -> None:
+        where = path or (self.files[-1] if self.files else self.directory)
+        self.error = (f"cannot write the MCAP log {where}: {exc.strerror or exc} — "
+                      f"free space or fix [log] dir; retrying every {self.retry_s:g} s")
+        self.counts["errors"] += 1
+        self._retry_at = time.monotonic() + self.retry_s
+        w, fh = self._w, self._fh
+        self._w = self._fh = None
+        if fh is not None:
+            with contextlib.suppress(Exception):
+                fh.close()
+        del w

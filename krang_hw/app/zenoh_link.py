@@ -1,0 +1,89 @@
+"""The daemon's zenoh session: publishers for ``<prefix>/state``, ``/sensors/wheels``,
+``/sensors/imu``, ``/health``, the liveliness token ``<prefix>/alive``, and subscribers for
+``<prefix>/cmd/torque``, ``/cmd/reset``, ``/cmd/start`` that hand raw payloads to callbacks.
+
+Thin: no decoding, no policy (``commands.CommandGate`` and the daemon hold those).
+
+A put releases the GIL and takes it back: with the daemon's 0.2 ms switch interval that
+costs the calling (CAN) thread at most that much per message (measured: frame → put p99
+below 1 ms)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+__all__ = ["PUBLISHED", "ZenohLink", "zenoh_config"]
+
+PUBLISHED = ("state", "sensors/wheels", "sensors/imu", "health")
+COMMANDS = ("cmd/torque", "cmd/reset", "cmd/start")
+
+
+def zenoh_config(table: dict[str, Any]) -> zenoh.Config:
+    """From ``[zenoh]``: a config file when ``config_file`` is set, else mode, connect and
+    listen endpoints and multicast scouting. Errors name the key."""
+    if table.get("config_file"):
+        try:
+            return zenoh.Config.from_file(str(table["config_file"]))
+        except Exception as exc:  # zenoh raises its own ZError
+            raise ValueError(f"[zenoh] config_file {table['config_file']}: {exc}") from exc
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(table.get("mode", "peer")))
+    if table.get("connect"):
+        conf.insert_json5("connect/endpoints", json.dumps(list(table["connect"])))
+    if table.get("listen"):
+        conf.insert_json5("listen/endpoints", json.dumps(list(table["listen"])))
+    conf.insert_json5("scouting/multicast/enabled",
+                      json.dumps(bool(table.get("multicast_scouting", True))))
+    return conf
+
+
+class ZenohLink:
+    def __init__(self, table: dict[str, Any], on_command: Callable[[str, bytes], None],
+                 extra: tuple[str, ...] = ()) -> None:
+        """``on_command(name, payload)`` is called from zenoh's threads for each put on
+        ``<prefix>/cmd/torque|reset|start`` (name without the prefix)."""
+        self.prefix = str(table.get("prefix", "krang")).strip("/")
+        self.session = zenoh.open(zenoh_config(table))
+        self._pubs = {name: self.session.declare_publisher(
+            f"{self.prefix}/{name}",
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.REAL_TIME if name == "state" else zenoh.Priority.DATA,
+            express=name == "state") for name in (*PUBLISHED, *extra)}
+        self._subs = []
+        for name in COMMANDS:
+            def handler(sample: zenoh.Sample, name: str = name) -> None:
+                on_command(name, sample.payload.to_bytes())
+            self._subs.append(self.session.declare_subscriber(f"{self.prefix}/{name}",
+                                                              handler))
+        self._token = self.session.liveliness().declare_token(f"{self.prefix}/alive")
+        self.counts = {name: 0 for name in self._pubs} | {"put_errors": 0, "dropped": 0}
+        self._closed = False
+        self.on_put: Callable[[str, float], None] | None = None  # (name, frame time) after
+
+    def put(self, name: str, payload: bytes, frame_t: float | None = None) -> None:
+        """Publish ``payload`` on ``<prefix>/<name>``; never raises. ``frame_t``: the frame
+        time it came from, reported to ``on_put`` once it is out (latency)."""
+        if self._closed:
+            return
+        try:
+            self._pubs[name].put(payload)
+            self.counts[name] += 1
+        except Exception:  # a failing put must not stop the CAN path
+            self.counts["put_errors"] += 1
+            return
+        if frame_t is not None and self.on_put is not None:
+            self.on_put(name, frame_t)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for undeclarable in (self._token, *self._subs, *self._pubs.values()):
+            with contextlib.suppress(Exception):  # closing anyway
+                undeclarable.undeclare()
+        self.session.close()

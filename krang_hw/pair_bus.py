@@ -1,0 +1,95 @@
+"""A python-can bus over one end of a Unix SOCK_SEQPACKET socket pair: what one end sends,
+the other receives, stamped with the sender's host clock at send (as SocketCAN stamps a
+frame). It joins the daemon and the virtual Krang in a child process (``krang run --sim``)
+on machines without CAN: in one process their Python threads would share one GIL, and
+together they need more than one core (measured: 110% of a core, frames 5 ms late).
+
+Datagrams: a CAN frame is ``b"F"`` + f64 timestamp + u16 id + u8 length + 8 data bytes;
+any other first byte is an out-of-band record (the simulator's truth, a release command),
+handed to ``on_record`` and not returned by ``recv``."""
+
+from __future__ import annotations
+
+import select
+import socket
+import struct
+import time
+from collections.abc import Callable
+
+import can
+
+__all__ = ["PairBus", "bus_pair"]
+
+_FRAME = struct.Struct("<cdHB8s")
+
+
+class PairBus(can.BusABC):
+    def __init__(self, sock: socket.socket, channel: str = "pair",
+                 on_record: Callable[[bytes], None] | None = None, **kwargs: object) -> None:
+        self.sock = sock
+        self.sock.setblocking(False)
+        self.on_record = on_record
+        self.channel_info = f"socket pair '{channel}'"
+        self.closed_by_peer = False
+        super().__init__(channel=channel, **kwargs)  # type: ignore[arg-type]
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        data = bytes(msg.data)
+        self._send(_FRAME.pack(b"F", time.time(), msg.arbitration_id, len(data),
+                               data.ljust(8, b"\0")))
+
+    def send_record(self, record: bytes) -> None:
+        """An out-of-band datagram (first byte not ``F``)."""
+        if record[:1] == b"F":
+            raise ValueError("out-of-band records must not start with F")
+        self._send(record)
+
+    def _send(self, datagram: bytes) -> None:
+        try:
+            self.sock.send(datagram)
+        except BlockingIOError:
+            # the peer is behind by a full socket buffer: wait briefly, then give up
+            select.select([], [self.sock], [], 0.01)
+            try:
+                self.sock.send(datagram)
+            except (BlockingIOError, OSError) as exc:
+                raise can.CanOperationError(f"pair bus send failed: {exc}") from exc
+        except OSError as exc:
+            raise can.CanOperationError(f"pair bus send failed: {exc}") from exc
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while True:
+            try:
+                d = self.sock.recv(256)
+            except BlockingIOError:
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    return None, False
+                if not select.select([self.sock], [], [], left)[0]:
+                    return None, False
+                continue
+            except OSError as exc:
+                raise can.CanOperationError(f"pair bus receive failed: {exc}") from exc
+            if not d:
+                self.closed_by_peer = True
+                raise can.CanOperationError("the other end of the pair bus closed")
+            if d[:1] == b"F" and len(d) == _FRAME.size:
+                _, ts, cid, n, payload = _FRAME.unpack(d)
+                return can.Message(timestamp=ts, arbitration_id=cid, data=payload[:n],
+                                   is_extended_id=False, channel=self.channel_info), False
+            if self.on_record is not None:
+                self.on_record(d)
+
+    def shutdown(self) -> None:
+        try:
+            self.sock.close()
+        finally:
+            super().shutdown()
+
+
+def bus_pair(name: str = "pair") -> tuple[PairBus, PairBus]:
+    """Both ends in this process (tests); ``socket.socketpair`` + ``PairBus`` per end for two
+    processes."""
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    return PairBus(a, f"{name}-a"), PairBus(b, f"{name}-b")
