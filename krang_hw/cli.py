@@ -65,7 +65,7 @@ def _cmd_control(args: argparse.Namespace) -> int:
     from krang_hw.app.controller import run_controller
 
     cfg = KrangConfig.load(args.config) if args.config else KrangConfig.default()
-    return run_controller(cfg, args.course, args.duration)
+    return run_controller(cfg, args.course, args.duration, every=args.every)
 
 
 def _parse_push(text: str) -> object:
@@ -157,6 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "daemon; [robot] and [drivetrain] give the LQR its model)")
         p.add_argument("--course", default="demo", help="set-point course: demo (about 20 s: "
                        "drive, curve, stop, spin) or stand")
+        p.add_argument("--every", type=int, default=1, help="answer every n-th estimate "
+                       "(1: each, at the IMU rate; 2: a 500 Hz controller)")
         p.add_argument("--duration", type=float, default=None,
                        help="stop after this many seconds (default: until Ctrl-C)")
 

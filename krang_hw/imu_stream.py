@@ -64,7 +64,7 @@ class ImuStreamParams:
     listen_s: float = 0.2  # how long to listen before toggling
     toggle_wait_s: float = 0.2  # how long to wait for the stream after a toggle
     max_toggles: int = 3
-    stall_s: float = 0.02  # 20 samples at 1 kHz
+    stall_s: float = 0.05  # 50 samples at 1 kHz; as the drives' liveness (protocol.py)
 
 
 @dataclass(frozen=True, slots=True)

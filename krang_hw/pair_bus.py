@@ -10,7 +10,6 @@ handed to ``on_record`` and not returned by ``recv``."""
 
 from __future__ import annotations
 
-import select
 import socket
 import struct
 import time
@@ -27,7 +26,7 @@ class PairBus(can.BusABC):
     def __init__(self, sock: socket.socket, channel: str = "pair",
                  on_record: Callable[[bytes], None] | None = None, **kwargs: object) -> None:
         self.sock = sock
-        self.sock.setblocking(False)
+        self._timeout: float | None = -1.0  # the socket's current timeout (none set yet)
         self.on_record = on_record
         self.channel_info = f"socket pair '{channel}'"
         self.closed_by_peer = False
@@ -45,30 +44,25 @@ class PairBus(can.BusABC):
         self._send(record)
 
     def _send(self, datagram: bytes) -> None:
+        # non-blocking: a peer behind by a whole socket buffer loses the frame, as a bus
+        # would (the sender counts it), rather than stalling the sender
         try:
-            self.sock.send(datagram)
-        except BlockingIOError:
-            # the peer is behind by a full socket buffer: wait briefly, then give up
-            select.select([], [self.sock], [], 0.01)
-            try:
-                self.sock.send(datagram)
-            except (BlockingIOError, OSError) as exc:
-                raise can.CanOperationError(f"pair bus send failed: {exc}") from exc
+            self.sock.send(datagram, socket.MSG_DONTWAIT)
         except OSError as exc:
             raise can.CanOperationError(f"pair bus send failed: {exc}") from exc
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        # one poll + recv in the socket's own timeout (no exception while frames flow)
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
+            left = None if deadline is None else max(0.0, deadline - time.monotonic())
+            if left != self._timeout:
+                self.sock.settimeout(left)
+                self._timeout = left
             try:
                 d = self.sock.recv(256)
-            except BlockingIOError:
-                left = None if deadline is None else deadline - time.monotonic()
-                if left is not None and left <= 0:
-                    return None, False
-                if not select.select([self.sock], [], [], left)[0]:
-                    return None, False
-                continue
+            except (TimeoutError, BlockingIOError):
+                return None, False
             except OSError as exc:
                 raise can.CanOperationError(f"pair bus receive failed: {exc}") from exc
             if not d:

@@ -96,7 +96,9 @@ class ProtocolConfig:
     startup: StartupParams = field(default_factory=StartupParams)
     imu: ImuStreamParams = field(default_factory=ImuStreamParams)
     limits: TorqueLimits = field(default_factory=TorqueLimits)
-    drive_timeout_s: float = 0.02  # feedback older than this: the drive is lost
+    # feedback older than this: the drive is lost. 50 ms, the watchdog: a Python host on a
+    # busy machine misses 20 ms now and then (measured in krang demo on 2 cores)
+    drive_timeout_s: float = 0.05
     zero_on_imu_loss: bool = True
     counts_per_rev: int = 4000
     gear_ratio: float = 15.0

@@ -35,7 +35,8 @@ COURSES: dict[str, Profile] = {
 
 class ZenohController:
     def __init__(self, config: KrangConfig, course: str = "demo",
-                 session: zenoh.Session | None = None) -> None:
+                 session: zenoh.Session | None = None, every: int = 1) -> None:
+        """``every``: answer every n-th estimate (1: each, at the IMU rate)."""
         if course not in COURSES:
             raise ValueError(f"unknown course {course!r}; known: {', '.join(COURSES)}")
         self.profile = COURSES[course]
@@ -49,6 +50,7 @@ class ZenohController:
         self.pub = self.session.declare_publisher(f"{self.prefix}/cmd/torque",
                                                   express=True,
                                                   priority=zenoh.Priority.REAL_TIME)
+        self.every = max(1, every)
         self.seq = 0
         self.t0: float | None = None
         self.t_prev: float | None = None
@@ -86,6 +88,8 @@ class ZenohController:
             return
         with self._lock:
             self.counts["states"] += 1
+            if self.counts["states"] % self.every:
+                return
             if self.t0 is None:
                 self.t0 = self.t_prev = t
             tc = t - self.t0
@@ -100,7 +104,7 @@ class ZenohController:
             tau = i * self.lqr.torque_per_amp
             self.seq += 1
             msg = {"seq": self.seq, "tau_l": float(tau[0]), "tau_r": float(tau[1]),
-                   "t": time.time()}
+                   "t": time.time(), "state_t": t}
         self.pub.put(json.dumps(msg).encode())
         self.counts["commands"] += 1
 
@@ -112,11 +116,15 @@ class ZenohController:
             self.session.close()
 
 
-def run_controller(config: KrangConfig, course: str, duration_s: float | None) -> int:
+def run_controller(config: KrangConfig, course: str, duration_s: float | None,
+                   every: int = 1) -> int:
     import signal
     import sys
 
-    ctl = ZenohController(config, course)
+    from krang_hw.app.realtime import GcControl
+
+    ctl = ZenohController(config, course, every=every)
+    gcc = GcControl().engage().run_in_background()
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     print(f"krang control: reference LQR on {ctl.prefix}/state → {ctl.prefix}/cmd/torque, "
@@ -127,5 +135,6 @@ def run_controller(config: KrangConfig, course: str, duration_s: float | None) -
         pass
     finally:
         ctl.close()
+        gcc.release()
     print(f"krang control: {ctl.counts}", file=sys.stderr)
     return 0

@@ -15,7 +15,6 @@ current and the Shutdown controlword → the MCAP log finished → the zenoh ses
 from __future__ import annotations
 
 import contextlib
-import gc
 import json
 import math
 import os
@@ -40,6 +39,7 @@ from krang_hw.app.config import KrangConfig
 from krang_hw.app.estimation import FrameEstimator
 from krang_hw.app.health import BusMonitor, CpuMonitor, Latency
 from krang_hw.app.mcap_log import McapLog
+from krang_hw.app.realtime import GcControl
 from krang_hw.driver import KrangDriver
 from krang_hw.frames import Frame, StartupError
 from krang_hw.imu_stream import ImuSample
@@ -47,7 +47,6 @@ from krang_hw.protocol import Side, WheelFeedback
 
 __all__ = ["Daemon", "DaemonOptions", "run_daemon"]
 
-SWITCH_INTERVAL_S = 2e-4
 _PDO_QUANTITY = {Pdo.POSITION: "position", Pdo.VELOCITY: "velocity", Pdo.CURRENT: "current",
                  Pdo.STATUSWORD: "statusword"}
 
@@ -226,8 +225,7 @@ class Daemon:
         self.last_health: dict[str, Any] | None = None
         self.shutdown_times: dict[str, float] = {}
         self._prev_handlers: dict[int, Any] = {}
-        self.gc_stats = {"collections": 0, "max_ms": 0.0}
-        self._switch_interval: float | None = None
+        self.gc = GcControl()
         self.cpu = CpuMonitor()
         self._sim_bus: Any = None
         self._sim_cfg: Path | None = None
@@ -262,9 +260,8 @@ class Daemon:
         from krang_hw.pair_bus import PairBus
 
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-        cfg_file = tempfile.NamedTemporaryFile("w", suffix=".toml", prefix="krang-sim-",
-                                               delete=False)
-        with cfg_file:
+        with tempfile.NamedTemporaryFile("w", suffix=".toml", prefix="krang-sim-",
+                                         delete=False) as cfg_file:
             cfg_file.write(self.config.to_toml(docs=False))
         self._sim_cfg = Path(cfg_file.name)
         pushes = [[p.t_start, p.duration, *p.force_0]
@@ -329,7 +326,8 @@ class Daemon:
             if self.log is not None:
                 self.log.write("cmd/torque", now_ns, {
                     "stamp_ns": now_ns, "seq": r.seq, "tau_l": r.tau_l, "tau_r": r.tau_r,
-                    "accepted": True, "reason": ""})
+                    "accepted": True, "reason": "",
+                    "age_s": None if r.t is None else now_ns / 1e9 - r.t})
             if self.driver is not None:
                 self.driver.command(r.tau_l, r.tau_r)
             if self.config.tables["daemon"]["start_on_first_torque"] and self.pipe is not None:
@@ -386,7 +384,7 @@ class Daemon:
                 ok &= bool(eh.get("ok", False))
         h["commands"] = {**self.gate.counts, "last_rejections": list(self.rejections)}
         h["pipeline"] = dict(pipe.counts)
-        h["gc"] = dict(self.gc_stats)
+        h["gc"] = self.gc.stats()
         h["cpu"] = self.cpu.snapshot()
         h["latency_s"] = pipe.latency.percentiles()
         if self.log is not None:
@@ -444,7 +442,7 @@ class Daemon:
         # the EKF's compiled kernels loaded now, before any frame flows (a first load takes
         # hundreds of ms, long enough to stall the CAN path and trip the drives' liveness)
         FrameEstimator(cfg, start=str(cfg.tables["daemon"]["start"]))
-        self._gc_setup()
+        self.gc.engage()
         bus = self._open_bus()
         self.driver = KrangDriver(bus, cfg.protocol_config(), on_frame=self.pipe.frame,
                                   owns_bus=True)
@@ -474,26 +472,6 @@ class Daemon:
             self.close()
         return status
 
-    def _gc_setup(self) -> None:
-        """No full garbage collection while running: a generation-2 pass over the daemon's
-        objects holds the GIL for 10-40 ms (measured), long enough to stall the CAN path
-        past the drives' 20 ms liveness deadline. What exists after start-up is frozen
-        (never scanned again); automatic collection is off and the main thread collects
-        the young generations at the health rate (well under 1 ms each)."""
-        gc.collect()
-        gc.freeze()
-        gc.disable()
-        # the GIL changes hands every 0.2 ms instead of 5 ms: a thread that holds it (the
-        # MCAP writer, the simulator) delays the CAN thread by at most that much
-        self._switch_interval = sys.getswitchinterval()
-        sys.setswitchinterval(SWITCH_INTERVAL_S)
-
-    def _collect_young(self) -> None:
-        t = time.perf_counter()
-        gc.collect(1)
-        self.gc_stats["collections"] += 1
-        self.gc_stats["max_ms"] = max(self.gc_stats["max_ms"], (time.perf_counter() - t) * 1e3)
-
     def _loop(self) -> int:
         assert self.driver is not None and self.pipe is not None
         period = 1.0 / float(self.config.tables["daemon"]["health_hz"])
@@ -509,7 +487,7 @@ class Daemon:
                 self.exit_reason = "duration"
                 break
             if now >= next_health:
-                self._collect_young()
+                self.gc.collect_young()
                 h = self.health()
                 if self.opt.status_line:
                     _status_line(h, self.pipe.last_state)
@@ -549,9 +527,7 @@ class Daemon:
         for sig, prev in self._prev_handlers.items():
             signal.signal(sig, prev)
         self._prev_handlers.clear()
-        gc.enable()
-        if self._switch_interval is not None:
-            sys.setswitchinterval(self._switch_interval)
+        self.gc.release()
 
 
 def _status_line(h: dict[str, Any], state: dict[str, Any] | None) -> None:

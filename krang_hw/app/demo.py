@@ -36,7 +36,7 @@ def read_run(path: Path) -> dict[str, Any]:
     states: list[list[float]] = []
     truth: list[list[float]] = []
     cmds = {"accepted": 0, "rejected": 0}
-    health: dict[str, Any] = {}
+    health: list[dict[str, Any]] = []
     torque: list[tuple[float, float, float]] = []
     fields = ("x", "psi", "phi", "xdot", "psidot", "phidot")
     with path.open("rb") as f:
@@ -48,13 +48,14 @@ def read_run(path: Path) -> dict[str, Any]:
             elif channel.topic == "/sim/truth":
                 truth.append([d["t"], *(d[k] for k in fields)])
             elif channel.topic == "/health":
-                health = d
+                health.append(d)
             elif d.get("accepted"):
                 cmds["accepted"] += 1
                 torque.append((d["stamp_ns"] / 1e9, d["tau_l"], d["tau_r"]))
             else:
                 cmds["rejected"] += 1
-    return {"state": np.array(states), "truth": np.array(truth), "health": health,
+    return {"state": np.array(states, dtype=float), "truth": np.array(truth, dtype=float),
+            "health": health,
             "commands": cmds, "torque": np.array(torque)}
 
 
@@ -119,12 +120,13 @@ def run_pipeline_demo(out_dir: str | Path = "demo-out", duration_s: float = 24.0
     if quiet:
         daemon_cmd.append("--quiet")
     print(f"krang demo: {' '.join(daemon_cmd[2:])}\n            krang control --config "
-          f"{ctl_path} (the reference LQR, a separate zenoh client)", file=sys.stderr)
+          f"{ctl_path} --every 2 (the reference LQR at 500 Hz, a separate zenoh client)",
+          file=sys.stderr)
     t0 = time.monotonic()
     daemon = subprocess.Popen(daemon_cmd, env=env)
     time.sleep(1.0)  # the daemon's zenoh listener first
     ctl = subprocess.Popen([*krang, "control", "--config", str(ctl_path), "--course", course,
-                            "--duration",
+                            "--every", "2", "--duration",
                             str(duration_s + 30)], env=env, stdout=subprocess.DEVNULL)
     try:
         rc = daemon.wait(timeout=duration_s + 120)
@@ -143,21 +145,27 @@ def run_pipeline_demo(out_dir: str | Path = "demo-out", duration_s: float = 24.0
         print(f"krang demo: the daemon exited with {rc}; see the lines above", file=sys.stderr)
         return 1
     run = read_run(files[-1])
-    s, tr, h = run["state"], run["truth"], run["health"]
-    if len(s) < 100 or len(tr) < 100:
+    s, tr, hs = run["state"], run["truth"], run["health"]
+    if len(s) < 100 or len(tr) < 100 or not hs:
         print(f"krang demo: only {len(s)} estimates were published: the controller never "
               "started the run (is zenoh on the loopback blocked?)", file=sys.stderr)
         return 1
+    # the run ends with the daemon's shutdown (zero current: the robot falls): the summary
+    # covers the course up to 0.5 s before the last estimate, the rates a mid-run health
+    h_mid, h = hs[len(hs) // 2], hs[-1]
     n = min(len(s), len(tr))
+    n = max(1, int(np.searchsorted(s[:n, 0], s[n - 1, 0] - 0.5)))
     err = s[:n, 1:7] - tr[:n, 1:7]
     rmse = np.sqrt(np.mean(err ** 2, axis=0))
     span = s[-1, 0] - s[0, 0]
     png = out / "demo.png"
     _plot(run, png)
     tp = h.get("protocol", {}).get("torque", {})
+    shutdown = 1 if (h.get("torque") or {}).get("tripped") == "SHUTDOWN" else 0
     lat = h.get("latency_s", {})
     log = h.get("log", {})
     fallen = bool(np.max(np.abs(tr[:n, 3])) > math.radians(30))
+    bus = h_mid.get("bus", {})
     rows = [
         ("estimates published", f"{len(s)} over {span:.1f} s ({len(s) / span:.0f} Hz)"),
         ("φ RMSE vs truth", f"{math.degrees(rmse[2]):.4f}°  (max |φ| "
@@ -167,11 +175,13 @@ def run_pipeline_demo(out_dir: str | Path = "demo-out", duration_s: float = 24.0
                             f"{tr[n - 1, 1]:+.3f} m {tr[n - 1, 2]:+.3f} rad"),
         ("torque commands", f"{run['commands']['accepted']} accepted, "
                             f"{run['commands']['rejected']} rejected"),
-        ("bus", f"{sum(h.get('bus', {}).get('rates_hz', {}).values()):.0f} frames/s, load "
-                f"{h.get('bus', {}).get('load_percent', 0):.1f}% (budget "
-                f"{h.get('bus_budget_percent', 0):.1f}%)"),
+        ("bus (mid-run)", f"{sum(bus.get('rates_hz', {}).values()):.0f} frames/s, load "
+                          f"{bus.get('load_percent', 0):.1f}% (budget "
+                          f"{h_mid.get('bus_budget_percent', 0):.1f}%)"),
+        ("daemon CPU (mid-run)", f"{h_mid.get('cpu', {}).get('percent', 0):.0f}% of a core"),
         ("watchdog trips / fault trips", f"{tp.get('watchdog_trips', 0)} / "
-                                         f"{tp.get('fault_trips', 0)}"),
+                                         f"{tp.get('fault_trips', 0) - shutdown} (and the "
+                                         "shutdown's zero)"),
         ("frame → zenoh latency", "-" if lat.get("p50") is None else
          f"p50 {lat['p50'] * 1e3:.2f} ms, p99 {lat['p99'] * 1e3:.2f} ms, max "
          f"{lat['max'] * 1e3:.2f} ms"),

@@ -66,7 +66,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                        "tau_l, tau_r N·m as requested, accepted or rejected with reason", {
         "stamp_ns": _INT, "seq": {"type": ["integer", "null"]},
         "tau_l": {"type": ["number", "null"]}, "tau_r": {"type": ["number", "null"]},
-        "accepted": _BOOL, "reason": _STR}),
+        "accepted": _BOOL, "reason": _STR, "age_s": {"type": ["number", "null"]}}),
     "cmd/start": _obj("krang.Start", "the EKF left the stand: after frame after_seq, at "
                       "t s (frame clock)", {
         "stamp_ns": _INT, "t": _NUM, "after_seq": _INT, "kind": _STR}),

@@ -57,6 +57,9 @@ def main(argv: list[str] | None = None) -> int:
             bus.send_record(TRUTH.pack(b"T", time.time(), t, *s.tolist()))
 
     vk.on_step = on_step
+    from krang_hw.app.realtime import GcControl
+
+    gcc = GcControl().engage().run_in_background()
     vk.start()
     try:
         while not bus.closed_by_peer:
@@ -65,6 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         pass
     finally:
         vk.stop()
+        gcc.release()
     return 0
 
 
