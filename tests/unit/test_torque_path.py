@@ -120,7 +120,7 @@ def test_drive_silence_zeroes_both_motors() -> None:
     bus = _running_bus()
     _drive(bus, 5)
     bus.left.silent = True
-    _drive(bus, 30)
+    _drive(bus, 80)  # past the 50 ms liveness deadline
     assert bus.proto.torque.tripped == TripReason.DRIVE_LOST
     assert bus.right.current == 0.0
 
@@ -129,14 +129,14 @@ def test_imu_loss_zeroes_when_configured() -> None:
     bus = _running_bus()
     _drive(bus, 5)
     bus.dmu.silent = True
-    _drive(bus, 30)
+    _drive(bus, 80)
     assert any(isinstance(e, ImuLost) for e in bus.events)
     assert bus.proto.torque.tripped == TripReason.IMU_LOST
     assert bus.left.current == 0.0 and bus.right.current == 0.0
     bus2 = _running_bus(zero_on_imu_loss=False)
     _drive(bus2, 5)
     bus2.dmu.silent = True
-    _drive(bus2, 30)
+    _drive(bus2, 80)
     assert bus2.proto.torque.tripped is None and bus2.left.current > 10
 
 
