@@ -46,7 +46,7 @@ _PROTOCOL_DEFAULTS: dict[str, dict[str, Any]] = {
     "daemon": {"start": "stand", "start_on_first_torque": False, "health_hz": 10.0,
                "sensors_every": 10, "startup_timeout_s": 30.0},
     "zenoh": {"prefix": "krang", "config_file": "", "mode": "peer", "connect": [],
-              "listen": [], "multicast_scouting": True},
+              "listen": [], "multicast_scouting": True, "username": "", "password": ""},
     "log": {"enabled": True, "dir": "logs", "flush_s": 1.0, "rotate_mb": 1024.0,
             "rotate_s": 3600.0, "queue": 50000},
 }
@@ -95,7 +95,10 @@ _DOCS: dict[str, dict[str, str]] = {
               "mode": "zenoh mode: peer, client or router",
               "connect": "endpoints to connect to, e.g. [\"tcp/192.168.1.10:7447\"]",
               "listen": "endpoints to listen on, e.g. [\"tcp/0.0.0.0:7447\"]",
-              "multicast_scouting": "find peers by UDP multicast"},
+              "multicast_scouting": "find peers by UDP multicast",
+              "username": "user name to authenticate with (zenoh usrpwd; a daemon with the ACL "
+                          "of docs/zenoh/krang-acl.json5 lets only 'controller' command)",
+              "password": "its password"},
     "log": {"enabled": "write the MCAP log",
             "dir": "directory of the MCAP logs (created)",
             "flush_s": "s, the log is flushed at least this often: a SIGKILL loses at "

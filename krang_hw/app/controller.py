@@ -60,6 +60,7 @@ class ZenohController:
         self.counts = {"states": 0, "commands": 0, "bad_states": 0, "start_requests": 0}
         self._lock = threading.Lock()
         self._last_start_put = 0.0
+        self._closed = False
         self._subs = [
             self.session.declare_subscriber(f"{self.prefix}/state", self._on_state),
             self.session.declare_subscriber(f"{self.prefix}/health", self._on_health)]
@@ -78,6 +79,8 @@ class ZenohController:
             self.session.put(f"{self.prefix}/cmd/start", b"{}")
 
     def _on_state(self, sample: zenoh.Sample) -> None:
+        if self._closed:
+            return
         try:
             s = json.loads(sample.payload.to_bytes())
             state = np.array([s["x"], s["psi"], s["phi"], s["xdot"], s["psidot"],
@@ -108,12 +111,12 @@ class ZenohController:
         self.pub.put(json.dumps(msg).encode())
         self.counts["commands"] += 1
 
-    def close(self) -> None:
-        for s in self._subs:
-            s.undeclare()
-        self.pub.undeclare()
-        if self._own_session:
-            self.session.close()
+    def close(self, timeout_s: float = 2.0) -> bool:
+        from krang_hw.app.zenoh_link import close_within
+
+        self._closed = True
+        return close_within(self.session if self._own_session else None,
+                            [*self._subs, self.pub], timeout_s)
 
 
 def run_controller(config: KrangConfig, course: str, duration_s: float | None,
@@ -138,3 +141,4 @@ def run_controller(config: KrangConfig, course: str, duration_s: float | None,
         gcc.release()
     print(f"krang control: {ctl.counts}", file=sys.stderr)
     return 0
+

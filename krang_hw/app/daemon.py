@@ -521,8 +521,9 @@ class Daemon:
             self.log.close(timeout_s=3.0)
         self.shutdown_times["log_s"] = time.monotonic() - t1
         t2 = time.monotonic()
-        if self.link is not None:
-            self.link.close()
+        if self.link is not None and not self.link.close(timeout_s=2.0):
+            print("krang run: the zenoh session did not close within 2 s; exiting anyway",
+                  file=sys.stderr)
         self.shutdown_times["zenoh_s"] = time.monotonic() - t2
         for sig, prev in self._prev_handlers.items():
             signal.signal(sig, prev)

@@ -12,12 +12,13 @@ from __future__ import annotations
 
 import contextlib
 import json
+import threading
 from collections.abc import Callable
 from typing import Any
 
 import zenoh
 
-__all__ = ["PUBLISHED", "ZenohLink", "zenoh_config"]
+__all__ = ["PUBLISHED", "ZenohLink", "close_within", "zenoh_config"]
 
 PUBLISHED = ("state", "sensors/wheels", "sensors/imu", "health")
 COMMANDS = ("cmd/torque", "cmd/reset", "cmd/start")
@@ -39,6 +40,9 @@ def zenoh_config(table: dict[str, Any]) -> zenoh.Config:
         conf.insert_json5("listen/endpoints", json.dumps(list(table["listen"])))
     conf.insert_json5("scouting/multicast/enabled",
                       json.dumps(bool(table.get("multicast_scouting", True))))
+    if table.get("username"):
+        conf.insert_json5("transport/auth/usrpwd", json.dumps(
+            {"user": table["username"], "password": table.get("password", "")}))
     return conf
 
 
@@ -79,11 +83,30 @@ class ZenohLink:
         if frame_t is not None and self.on_put is not None:
             self.on_put(name, frame_t)
 
-    def close(self) -> None:
+    def close(self, timeout_s: float = 2.0) -> bool:
+        """Undeclare everything and close the session, within ``timeout_s``: since zenoh 1.8
+        an undeclare waits for running callbacks, and a wait that does not end must not
+        hold the daemon's exit (the process's end closes the sockets anyway). False when
+        it did not finish in time."""
         if self._closed:
-            return
+            return True
         self._closed = True
-        for undeclarable in (self._token, *self._subs, *self._pubs.values()):
+        return close_within(self.session, [self._token, *self._subs, *self._pubs.values()],
+                            timeout_s)
+
+
+def close_within(session: zenoh.Session | None, entities: list[Any], timeout_s: float) -> bool:
+    """Undeclare ``entities`` and close ``session`` (if given) on a helper thread, waiting
+    at most ``timeout_s``."""
+    def work() -> None:
+        for e in entities:
             with contextlib.suppress(Exception):  # closing anyway
-                undeclarable.undeclare()
-        self.session.close()
+                e.undeclare()
+        if session is not None:
+            with contextlib.suppress(Exception):
+                session.close()
+
+    th = threading.Thread(target=work, name="krang-zenoh-close", daemon=True)
+    th.start()
+    th.join(timeout_s)
+    return not th.is_alive()

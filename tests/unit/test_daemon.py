@@ -1,0 +1,191 @@
+"""``krang run --sim`` end to end, in this process (the virtual Krang in its child process on
+the socket-pair bus): a real zenoh session with access control, the reference LQR as a zenoh
+client, an unauthorized session, bad commands, the MCAP log read back and replayed."""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from mcap.reader import make_reader
+
+from krang_hw.amc_codec import parse_current_command
+from krang_hw.app.config import KrangConfig
+from krang_hw.app.controller import ZenohController
+from krang_hw.app.daemon import Daemon, DaemonOptions
+from krang_hw.frames import Frame
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _client(port: int, user: str, password: str) -> zenoh.Session:
+    c = zenoh.Config()
+    c.insert_json5("mode", '"client"')
+    c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password}))
+    return zenoh.open(c)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    tmp = tmp_path_factory.mktemp("daemon")
+    port = _port()
+    users = tmp / "users.txt"
+    users.write_text("controller:ctl-pw\nviewer:view-pw\nkrang:krang-pw\n")
+    acl = (ROOT / "docs/zenoh/krang-acl.json5").read_text()
+    acl = acl.replace("/etc/krang/zenoh-users.txt", str(users)).replace(
+        "tcp/0.0.0.0:7447", f"tcp/127.0.0.1:{port}").replace('"krang-secret"', '"krang-pw"')
+    (tmp / "acl.json5").write_text(acl)
+    cfg = KrangConfig.loads(f'[zenoh]\nconfig_file = "{tmp / "acl.json5"}"\n'
+                            f'[log]\ndir = "{tmp / "logs"}"\nflush_s = 0.2\n')
+    d = Daemon(cfg, DaemonOptions(sim=True))
+    d.open()
+    loop = threading.Thread(target=d._loop, daemon=True)
+    loop.start()
+    viewer = _client(port, "viewer", "view-pw")
+    states: list[dict] = []
+    sub = viewer.declare_subscriber("krang/state",
+                                    lambda s: states.append(json.loads(s.payload.to_bytes())))
+    ctl_session = _client(port, "controller", "ctl-pw")
+    ctl = ZenohController(cfg, "stand", session=ctl_session)
+    deadline = time.monotonic() + 20
+    while (not d.pipe.est.feed.initialized) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    t_start = time.monotonic()
+    intruder_puts = 0
+    while time.monotonic() - t_start < 3.0:
+        # the viewer may read but not command: none of these may reach the daemon
+        viewer.put("krang/cmd/torque", json.dumps({"seq": 10**9 + intruder_puts,
+                                                   "tau_l": 50.0, "tau_r": 50.0}).encode())
+        viewer.put("krang/cmd/reset", b"{}")
+        intruder_puts += 1
+        time.sleep(0.02)
+    ctl.close()
+    ctl_session.close()
+    time.sleep(0.3)  # the last commands in flight
+    accepted_before_bad = d.gate.counts["accepted"]
+    for payload in (b"\x00\xffnot json", b'{"seq": 1}', b'{"seq": 2, "tau_l": NaN, "tau_r": 0}',
+                    b'{"seq": 3, "tau_l": 1e9, "tau_r": 0}', b'{"seq": "4", "tau_l": 0, '
+                    b'"tau_r": 0}', b'{"seq": 1, "tau_l": 1.0, "tau_r": 1.0}'):
+        d.on_command("cmd/torque", payload)
+    counts = dict(d.gate.counts)
+    torque_counts = dict(d.driver.proto.torque.counts)
+    health = d.health()
+    d.stop_requested.set()
+    loop.join(timeout=5)
+    d.close()
+    sub.undeclare()
+    viewer.close()
+    return {"daemon": d, "states": states, "counts": counts, "torque": torque_counts,
+            "health": health, "intruder_puts": intruder_puts, "ctl": dict(ctl.counts),
+            "accepted_before_bad": accepted_before_bad, "files": d.log.files}
+
+
+def test_state_is_published_and_the_robot_balances(run: dict) -> None:
+    st = run["states"]
+    assert len(st) > 1500  # ~1 kHz for ≥ 3 s
+    assert {"t", "stamp_ns", "x", "phi", "sigma_phidot", "torque_source", "ok"} <= set(st[-1])
+    assert max(abs(s["phi"]) for s in st) < np.radians(3)
+    assert run["ctl"]["commands"] > 1000 and run["ctl"]["start_requests"] >= 1
+    # the controller's commands went through the torque path (not a robot that merely
+    # stood at its equilibrium)
+    assert run["accepted_before_bad"] > 0.8 * run["ctl"]["commands"]
+    assert any(s["torque_source"] == "commanded" for s in st)
+
+
+def test_only_the_authorized_controller_commands(run: dict) -> None:
+    c = run["counts"]
+    assert run["intruder_puts"] > 50
+    # every accepted command is the controller's (its seq < 10**9), none of the viewer's got
+    # through: they would have been accepted (valid) or out of order, never silently lost
+    assert run["accepted_before_bad"] <= run["ctl"]["commands"]
+    assert c["out_of_order"] == 1  # only the one deliberate repeat below
+    assert c["accepted"] == run["accepted_before_bad"]
+
+
+def test_bad_commands_are_rejected_counted_and_never_on_the_bus(run: dict) -> None:
+    c = run["counts"]
+    assert c["malformed"] == 2 and c["non_finite"] == 1 and c["implausible"] == 1
+    assert c["wrong_type"] == 1 and c["out_of_order"] == 1
+    assert run["torque"]["accepted"] == c["accepted"]  # only accepted ones reached the path
+    lim = run["daemon"].config.protocol_config().limits
+    for f in run["files"]:
+        with f.open("rb") as fh:
+            for _, _ch, m in make_reader(fh).iter_messages(topics=["/can/tx"]):
+                d = json.loads(m.data)
+                if d["id"] in (0x2E2, 0x2E9):
+                    _, counts = parse_current_command(Frame(d["id"], bytes.fromhex(d["data"])))
+                    amps = abs(counts) * 60.0 / 2**15
+                    assert amps <= lim.max_current_a + 0.01
+    h = run["health"]
+    assert h["commands"]["non_finite"] == 1 and h["commands"]["last_rejections"]
+
+
+def test_shutdown_zeroes_the_motors_then_finishes_the_log(run: dict) -> None:
+    d = run["daemon"]
+    times = d.shutdown_times
+    assert times["motors_s"] < 1.5 and times["log_s"] < 3.5 and times["zenoh_s"] < 2.0
+    (f,) = run["files"]
+    with f.open("rb") as fh:
+        tx = [json.loads(m.data) for _, _c, m in make_reader(fh).iter_messages(
+            topics=["/can/tx"], log_time_order=False)]
+    last = tx[-4:]
+    assert {t["id"] for t in last[:2]} == {0x2E2, 0x2E9}
+    assert all(parse_current_command(Frame(t["id"], bytes.fromhex(t["data"])))[1] == 0
+               for t in last[:2])
+    assert {t["id"] for t in last[2:]} == {0x620, 0x621}  # controlword Shutdown by SDO
+
+
+def test_the_log_has_every_topic_with_a_schema_and_the_metadata(run: dict) -> None:
+    (f,) = run["files"]
+    with f.open("rb") as fh:
+        r = make_reader(fh)
+        summary = r.get_summary()
+        topics = {ch.topic for ch in summary.channels.values()}
+        meta = {m.name: m.metadata for m in r.iter_metadata()}
+        assert all(s.encoding == "jsonschema" for s in summary.schemas.values())
+    assert {"/can/rx", "/can/tx", "/sensors/wheels", "/sensors/imu", "/cmd/torque",
+            "/cmd/start", "/state", "/health"} <= topics
+    assert {"config", "versions", "git", "estimator", "run"} <= set(meta)
+    assert KrangConfig.loads(meta["config"]["toml"]).tables == run["daemon"].config.tables
+
+
+def test_replaying_the_log_reproduces_the_published_state_bit_for_bit(run: dict) -> None:
+    from krang_hw.protocol import Side
+    from krang_hw.startup import DriveConstants
+    from replay.engine import Replay
+    from replay.logs import daemon_log_info, read_log
+
+    (f,) = run["files"]
+    info = daemon_log_info(f)
+    assert info is not None and info.start_after_seq is not None
+    cfg = KrangConfig.loads(info.config_toml)
+    rep = Replay(cfg, start=info.start_mode,
+                 constants={Side(s): DriveConstants(int(c["k_p"]), float(c["k_s"]),
+                                                    int(c["k_i"]))
+                            for s, c in info.constants.items()},
+                 begin_seq=info.begin_seq, start_after_seq=info.start_after_seq)
+    rows = []
+    rep.run(read_log(f), on_row=rows.append)
+    with f.open("rb") as fh:
+        logged = [json.loads(m.data) for _, _c, m in make_reader(fh).iter_messages(
+            topics=["/state"], log_time_order=False)]
+    assert len(rows) == len(logged) > 1500
+    names = ("x", "psi", "phi", "xdot", "psidot", "phidot")
+    for row, s in zip(rows, logged, strict=True):
+        assert row.t_frame == s["t"]
+        assert row.state.tolist() == [s[n] for n in names]
+        assert row.sigma.tolist() == [s[f"sigma_{n}"] for n in names]
