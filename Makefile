@@ -8,7 +8,7 @@ STAMP   = $(VENV)/.installed
 .PHONY: demo test test-unit test-hil lint bench bench-accuracy clean help
 
 help:
-	@echo "make demo       the reference robot balancing in simulation, LQR fed by the EKF"
+	@echo "make demo       the real pipeline: krang run --sim + the LQR over zenoh, a 20-s course"
 	@echo "make test       whole suite: unit tests natively, HIL tests on vcan (UML if needed)"
 	@echo "make test-unit  unit tests only";
 	@echo "make test-hil   hardware-in-the-loop tests only (scripts/with-vcan)"
@@ -20,7 +20,10 @@ $(STAMP): pyproject.toml
 	scripts/bootstrap "$(PYTHON)" "$(VENV)"
 	@touch $@
 
+# the kernels compiled once first: the demo's three processes would otherwise each compile
+# them at the same time, on a fresh machine
 demo: $(STAMP)
+	$(PY) scripts/warm-kernels
 	$(VENV)/bin/krang demo --out demo-out
 
 test: test-unit test-hil

@@ -209,8 +209,10 @@ def build_parser() -> argparse.ArgumentParser:
         add_args(p)
         p.set_defaults(func=func)
     from replay.cli import add_parser as add_replay  # light: imports only argparse and io
+    from replay.play import add_parser as add_play
 
     add_replay(sub)
+    add_play(sub)
     return parser
 
 

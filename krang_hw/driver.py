@@ -77,7 +77,8 @@ class KrangDriver:
         self.io = {"rx": 0, "tx": 0, "tx_errors": 0, "rx_errors": 0, "not_modelled": 0,
                    "callback_errors": 0, "bus_down": 0, "bus_recoveries": 0}
         self.bus_down = False  # the interface stopped working (ip link set down, unplugged)
-        self.bus_error: str | None = None  # the last receive error, while down
+        self.bus_error: str | None = None  # the last error, while down
+        self._tx_errors_in_row = 0
         self.last_imu: ImuSample | None = None
         self.error: BaseException | None = None
         self._lock = threading.RLock()
@@ -191,10 +192,18 @@ class KrangDriver:
             try:
                 self.bus.send(to_message(f))
                 self.io["tx"] += 1
+                self._tx_errors_in_row = 0
                 if self.on_frame is not None:
                     self._tap(Frame(f.can_id, f.data, time.time()), "tx")
-            except (can.CanError, OSError):
+            except (can.CanError, OSError) as exc:
+                # a SocketCAN interface that is down fails sends (ENETDOWN) while its
+                # receive just stays silent: the sends are what tell
                 self.io["tx_errors"] += 1
+                self._tx_errors_in_row += 1
+                if self._tx_errors_in_row >= BUS_DOWN_AFTER_ERRORS and not self.bus_down:
+                    self.bus_down = True
+                    self.io["bus_down"] += 1
+                    self.bus_error = f"send: {type(exc).__name__}: {exc}"
 
     def _tap(self, frame: Frame, direction: str) -> None:
         try:
@@ -221,7 +230,7 @@ class KrangDriver:
                 try:
                     msg = self.bus.recv(timeout=POLL_INTERVAL_S)
                     errors = 0
-                    if self.bus_down:  # the interface works again: resume, no restart
+                    if self.bus_down and msg is not None:  # it works again: resume
                         self.bus_down = False
                         self.bus_error = None
                         self.io["bus_recoveries"] += 1

@@ -91,3 +91,30 @@ def test_estimator_section(tmp_path: Path) -> None:
     f.write_text("[estimator]\naccel_noise_density = [1e-4, 1e-4]\n")
     with pytest.raises(ValueError, match="accel_noise_density must be a list of 3 numbers"):
         KrangConfig.load(f)
+
+
+def test_every_key_has_its_unit_and_meaning_and_the_example_loads() -> None:
+    from krang_hw.app.config import key_docs
+
+    cfg = KrangConfig.default()
+    docs = key_docs()
+    missing = [f"[{s}] {k}" for s, v in cfg.tables.items() for k in v if not docs[s].get(k)]
+    assert not missing
+    example = KrangConfig.load(Path(__file__).resolve().parents[2] / "docs" / "krang.toml")
+    assert example.tables["bus"]["channel"] == "can0"
+    assert example.bus_budget().verdict == "ok"
+    for line in cfg.to_toml().splitlines():  # the printed form carries the notes
+        if " = " in line:
+            assert "#" in line, line
+
+
+def test_a_budget_above_the_bus_is_refused_with_what_to_do(tmp_path: Path) -> None:
+    from krang_hw.app.daemon import Daemon
+
+    f = tmp_path / "k.toml"
+    f.write_text("[drives]\ntpdo_mask = 15\n")
+    with pytest.raises(ValueError, match=r"126\.0%.*tpdo_mask = 10"):
+        Daemon(KrangConfig.load(f))._check_budget()
+    f.write_text('[daemon]\nstart = "sideways"\n')
+    with pytest.raises(ValueError, match="start must be one of"):
+        KrangConfig.load(f)

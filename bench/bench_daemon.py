@@ -1,0 +1,164 @@
+"""The daemon's cost, natively, in one run:
+
+1. Live: ``krang run --sim`` (the virtual Krang in its child process) with the reference
+   LQR as a zenoh client (``krang control``, 500 Hz), for ``--seconds``: the daemon
+   process's CPU per second of robot time, frame → zenoh-put latency of the state (p50, p99,
+   max), frames/s and drops, MCAP bytes per minute — read from its own ``/health``.
+2. Per frame, on the frames that run logged: the project's ``Pipeline`` (one frame order,
+   fast JSON writers, the MCAP writer's deque) beside the straightforward pipeline
+   (``json.dumps`` of a dict per message, a ``queue.Queue`` to the MCAP writer thread), both
+   with the same EKF and decode, publishing into a no-op: µs of CPU per frame.
+
+    python bench/bench_daemon.py [--seconds 20]
+
+Targets (the daemon issue): latency p99 ≤ 1 ms, the daemon ≤ 50% of one core.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from mcap.reader import make_reader
+
+from krang_hw.app import messages
+from krang_hw.app.config import KrangConfig
+from krang_hw.app.daemon import Pipeline
+from krang_hw.app.mcap_log import McapLog
+from krang_hw.protocol import Side
+from krang_hw.startup import DriveConstants
+from replay.logs import read_log
+
+
+def live(seconds: float, out: Path) -> Path:
+    from krang_hw.app.demo import _free_port
+
+    port = _free_port()
+    cfg = out / "bench.toml"
+    cfg.write_text(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\nmulticast_scouting = false\n'
+                   f'[log]\ndir = "{out / "logs"}"\n')
+    ctl = out / "ctl.toml"
+    ctl.write_text(f'[zenoh]\nmode = "client"\nconnect = ["tcp/127.0.0.1:{port}"]\n'
+                   "multicast_scouting = false\n")
+    krang = [sys.executable, "-m", "krang_hw.cli"]
+    d = subprocess.Popen([*krang, "run", "--sim", "--config", str(cfg), "--duration",
+                          str(seconds + 3), "--quiet"])
+    time.sleep(1.0)
+    c = subprocess.Popen([*krang, "control", "--config", str(ctl), "--course", "stand",
+                          "--every", "2", "--duration", str(seconds + 20)],
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    d.wait(timeout=seconds + 120)
+    c.terminate()
+    c.wait(timeout=10)
+    (f,) = sorted((out / "logs").glob("*.mcap"))
+    with f.open("rb") as fh:
+        hs = [json.loads(m.data) for _, _c, m in make_reader(fh).iter_messages(
+            topics=["/health"])]
+    run = [h for h in hs if (h.get("estimator") or {}).get("initialized")][:-2]
+    cpu = np.array([h["cpu"]["percent"] for h in run[2:]])
+    rates = np.array([sum(h["bus"]["rates_hz"].values()) for h in run[2:]])
+    last = run[-1]
+    lat = last["latency_s"]
+    span = run[-1]["uptime_s"] - run[0]["uptime_s"]
+    log = last["log"]
+    print(f"live, {span:.0f} s of robot time (krang run --sim + krang control at 500 Hz):")
+    print(f"  daemon CPU            {np.median(cpu):5.1f}% of one core (median of 10 Hz "
+          f"samples; p90 {np.percentile(cpu, 90):.1f}%)")
+    print(f"  frame → zenoh put     p50 {lat['p50'] * 1e3:.2f} ms  p99 {lat['p99'] * 1e3:.2f} ms"
+          f"  max {lat['max'] * 1e3:.2f} ms  ({lat['n']} states)")
+    print(f"  frames                {np.median(rates):.0f}/s; dropped: log "
+          f"{log['dropped_full'] + log['dropped_error']}, zenoh "
+          f"{last['zenoh'].get('put_errors', 0)}; late EKF samples "
+          f"{last['estimator']['late_dropped']}")
+    print(f"  MCAP                  {f.stat().st_size / (hs[-1]['uptime_s'] / 60) / 1e6:.1f} "
+          f"MB per minute ({log['written']} records)")
+    return f
+
+
+class NaivePipeline(Pipeline):
+    """The straightforward version: every message a dict through ``json.dumps``, a
+    ``queue.Queue`` to the writer thread."""
+
+    def frame(self, f, direction):  # type: ignore[no-untyped-def]
+        with self.lock:
+            seq = self.seq
+            self.seq += 1
+            self.bus.frame(f.can_id, len(f.data))
+            self._q.put((f"can/{direction}", json.dumps(
+                messages.can_frame(f.timestamp, f.can_id, f.data, seq)).encode()))
+            step = self.est.frame(f)
+            for ev in step.events:
+                self._q.put(("event", json.dumps({"t": getattr(ev, "t", 0.0),
+                                                  "kind": type(ev).__name__}).encode()))
+            if step.imu_update:
+                e = self.est.estimate()
+                msg = messages.state(e.t, e.state, e.sigma, e.torque_source, self.est.ok(),
+                                     time.time_ns())
+                data = json.dumps(msg).encode()
+                self.publish("state", data, f.timestamp)
+                self._q.put(("state", data))
+
+
+def per_frame(log: Path) -> None:
+    frames = [lf for lf in read_log(log)]
+    cfg = KrangConfig.default()
+    c = DriveConstants(600, 20000.0, 1)
+    results = {}
+    for name in ("straightforward", "project"):
+        with tempfile.TemporaryDirectory() as tmp:
+            if name == "project":
+                mlog = McapLog(tmp).start()
+                pipe = Pipeline(cfg, mlog, lambda *a: None)
+            else:
+                pipe = NaivePipeline(cfg, None, lambda *a: None)
+                pipe._q = queue.Queue(maxsize=50_000)
+                stop = threading.Event()
+
+                def drain(q=pipe._q, stop=stop) -> None:
+                    while not stop.is_set() or not q.empty():
+                        try:
+                            q.get(timeout=0.01)
+                        except queue.Empty:
+                            continue
+                th = threading.Thread(target=drain, daemon=True)
+                th.start()
+            pipe.begin({Side.LEFT: c, Side.RIGHT: c}, "flying")
+            t0, w0 = time.process_time(), time.perf_counter()
+            for lf in frames:
+                pipe.frame(lf.frame, "tx" if lf.tx else "rx")
+            if name == "project":
+                mlog.close()
+            else:
+                stop.set()
+                th.join()
+            results[name] = ((time.process_time() - t0) / len(frames) * 1e6,
+                             (time.perf_counter() - w0) / len(frames) * 1e6)
+    print(f"per frame, {len(frames)} frames of that run (decode + EKF + log + publish):")
+    for name, (cpu, wall) in results.items():
+        print(f"  {name:16s} {cpu:6.1f} µs CPU per frame ({wall:.1f} µs wall)")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=20.0)
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        f = live(args.seconds, Path(tmp))
+        per_frame(f)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

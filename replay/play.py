@@ -1,0 +1,106 @@
+"""``krang play LOG --channel vcan0 [--speed 1.0] [--loop]``: put a log's frames onto a CAN
+bus with their original timing (or ``speed`` times faster), as can-utils' canplayer does, so
+a recorded drive can feed the daemon in a test. Every format ``krang replay`` reads.
+
+The timing is a pure schedule (``schedule``: frames and the log clock in, send times out);
+the bus loop around it sleeps until each frame's time and sends it. Frames the host sent in
+a daemon log (``/can/tx``) are skipped with ``--rx-only``: the daemon under test sends its
+own."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Iterable, Iterator
+
+from replay.logs import LogFrame
+
+__all__ = ["add_parser", "play", "schedule"]
+
+
+def schedule(frames: Iterable[LogFrame], speed: float = 1.0,
+             rx_only: bool = False) -> Iterator[tuple[float, LogFrame]]:
+    """(seconds after the first frame at which to send, frame): the log's own spacing
+    divided by ``speed``. A clock that runs backwards in the log (frames out of order)
+    sends at once, never waits."""
+    if not speed > 0:
+        raise ValueError(f"speed must be > 0, got {speed}")
+    t0 = None
+    for lf in frames:
+        if rx_only and lf.tx:
+            continue
+        if t0 is None:
+            t0 = lf.frame.timestamp
+        yield max(0.0, (lf.frame.timestamp - t0) / speed), lf
+
+
+def play(bus: object, frames: Iterable[LogFrame], speed: float = 1.0,
+         rx_only: bool = False, clock=time.monotonic, sleep=time.sleep) -> dict[str, int]:
+    """Send ``frames`` on the python-can ``bus`` on their schedule; returns counts."""
+    import can
+
+    from krang_hw.driver import to_message
+
+    counts = {"sent": 0, "errors": 0, "late": 0}
+    start = clock()
+    for at, lf in schedule(frames, speed, rx_only):
+        delay = start + at - clock()
+        if delay > 0:
+            sleep(delay)
+        elif delay < -0.01:
+            counts["late"] += 1
+        try:
+            bus.send(to_message(lf.frame))  # type: ignore[attr-defined]
+            counts["sent"] += 1
+        except (can.CanError, OSError):
+            counts["errors"] += 1
+    return counts
+
+
+def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser("play", help="put a log's frames onto a CAN bus with their timing",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("log", help="the log file (candump, .asc, .blf, .trc, .csv, MCAP; .gz)")
+    p.add_argument("--channel", default="vcan0", help="CAN channel (default vcan0)")
+    p.add_argument("--interface", default="socketcan", help="python-can interface")
+    p.add_argument("--speed", type=float, default=1.0, help="time factor (2: twice as fast)")
+    p.add_argument("--loop", action="store_true", help="play again and again until Ctrl-C")
+    p.add_argument("--rx-only", action="store_true",
+                   help="skip the frames the host sent (a daemon log's /can/tx)")
+    p.set_defaults(func=_cmd_play)
+
+
+def _cmd_play(args: argparse.Namespace) -> int:
+    import can
+
+    from replay.logs import LogError, LogStats, read_log
+
+    try:
+        read_log(args.log)  # fails before the bus opens when the file cannot be read
+    except LogError as e:
+        print(f"krang play: {e}", file=sys.stderr)
+        return 2
+    try:
+        bus = can.Bus(interface=args.interface, channel=args.channel)
+    except (OSError, can.CanError) as exc:
+        print(f"krang play: cannot open {args.interface} '{args.channel}': {exc}. For a "
+              "virtual bus: sudo ip link add dev vcan0 type vcan && sudo ip link set vcan0 up",
+              file=sys.stderr)
+        return 1
+    total = {"sent": 0, "errors": 0, "late": 0}
+    try:
+        while True:
+            stats = LogStats()
+            c = play(bus, read_log(args.log, stats), args.speed, args.rx_only)
+            for k, v in c.items():
+                total[k] += v
+            if not args.loop:
+                break
+    except KeyboardInterrupt:
+        pass
+    finally:
+        bus.shutdown()
+    print(f"krang play: {total['sent']} frames sent, {total['errors']} errors, "
+          f"{total['late']} more than 10 ms late", file=sys.stderr)
+    return 0 if total["errors"] == 0 else 1
