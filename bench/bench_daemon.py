@@ -111,7 +111,11 @@ class NaivePipeline(Pipeline):
 
 
 def per_frame(log: Path) -> None:
+    import gc
+
     frames = [lf for lf in read_log(log)]
+    gc.collect()
+    gc.freeze()  # as the daemon does: no full collection over the 160,000 frames held here
     cfg = KrangConfig.default()
     c = DriveConstants(600, 20000.0, 1)
     results = {}

@@ -31,6 +31,7 @@ from krang_hw.app import messages
 __all__ = ["McapLog"]
 
 DRAIN_S = 0.005  # the writer drains the queue this often
+ROTATE_CHECK_EVERY = 256
 
 
 class McapLog:
@@ -136,8 +137,11 @@ class McapLog:
             data = msg if isinstance(msg, bytes) else messages.encode(msg)
             self._w.add_message(ch, log_time=t_ns, data=data, publish_time=t_ns)
             self.counts["written"] += 1
-            if self._fh is not None and (self._fh.tell() > self.rotate_bytes
-                                         or time.monotonic() - self._opened_at > self.rotate_s):
+            # rotation checked every ROTATE_CHECK_EVERY records: a file's tell() costs a
+            # system call, and it was 17% of a core at 7,000 records/s
+            if self.counts["written"] % ROTATE_CHECK_EVERY == 0 and self._fh is not None and (
+                    self._fh.tell() > self.rotate_bytes
+                    or time.monotonic() - self._opened_at > self.rotate_s):
                 self._finish()
         except OSError as exc:
             self._fail(exc)
