@@ -373,6 +373,15 @@ _RECOVER_STATES = (_ENC_STATES, _ENC_STATES, np.array([4, 5, 6, 7, 8]),
 # seconds would otherwise overflow it to inf and NaN)
 _RECOVER_MAX_SIGMA = np.array([100.0, 2 * math.pi, 0.5, 5.0, 5.0, 5.0, 0.2, 0.2, 0.2,
                                2.0, 2.0, 2.0, 1.0, 2.0, 1000.0, 1.0, 50.0, 50.0])
+_SINGLE_ENC = (SENSORS.index("encoder_left"), SENSORS.index("encoder_right"))
+# wheel slip (KrangEkf._slip_detector): gated updates in a row, while the other encoder was
+# accepted within SLIP_OTHER_RECENT_S; the slip ends when the encoder's innovation changes
+# by less than SLIP_RATE_END rad/s over SLIP_SETTLE_S, or after SLIP_MAX_S
+SLIP_STREAK = 3
+SLIP_OTHER_RECENT_S = 0.005
+SLIP_SETTLE_S = 0.03
+SLIP_RATE_END = 0.05
+SLIP_MAX_S = 1.0
 _ACCEL_SLOT = SENSORS.index("accel")
 _GYRO_SLOT = SENSORS.index("gyro")
 _PUSH = 14
@@ -426,6 +435,15 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         self._imu_nis_avg = 0.0
         self._imu_t: float | None = None
         self.push_alarm = False
+        # wheel slip: per single-encoder slot (left, right) the run of gated updates while
+        # the other wheel agrees, the slip's start (NaN: none), the innovations seen during
+        # it, and the offset each encoder carries after slips (rad)
+        self._slip_streak = [0, 0]
+        self._slip_since = [math.nan, math.nan]
+        self._slip_seen: list[deque[tuple[float, float]]] = [deque(maxlen=256),
+                                                             deque(maxlen=256)]
+        self.encoder_offset = [0.0, 0.0]
+        self.slips = {"encoder_left": 0, "encoder_right": 0}
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -659,13 +677,21 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         in its own frame). Each sensor is gated on its own NIS (its block of S); the
         accepted ones update together (Joseph form). Returns the per-sensor results, or None
         when ``t`` is older than ``max_late_s``."""
-        zs = (_as_measurement("encoders", encoders, 2),
+        if encoder_left is not None:
+            encoder_left = encoder_left - self.encoder_offset[0]
+        if encoder_right is not None:
+            encoder_right = encoder_right - self.encoder_offset[1]
+        zs = [_as_measurement("encoders", encoders, 2),
               _as_measurement("encoder_rates", encoder_rates, 2),
               _as_measurement("gyro", gyro, 3), _as_measurement("accel", accel, 3),
               _as_measurement("encoder_left", encoder_left, 1),
-              _as_measurement("encoder_right", encoder_right, 1))
+              _as_measurement("encoder_right", encoder_right, 1)]
         if not self.predict_to(t):
             return None
+        for i, slot in enumerate(_SINGLE_ENC):
+            if zs[slot].size and not math.isnan(self._slip_since[i]):
+                self._slipping(t, i, float(zs[slot][0]))
+                zs[slot] = _EMPTY  # de-weighted completely while the wheel slips
         for slot in range(kern.N_SLOTS):
             since = self._gated_since[slot]
             if (zs[slot].size and not math.isnan(since)
@@ -689,6 +715,9 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
             nis = max(out[kern.OUT_NIS + _ACCEL_SLOT] if zs[_ACCEL_SLOT].size else 0.0,
                       out[kern.OUT_NIS + _GYRO_SLOT] if zs[_GYRO_SLOT].size else 0.0)
             self._push_detector(t, float(nis))
+        for i, slot in enumerate(_SINGLE_ENC):
+            if zs[slot].size:
+                self._slip_detector(t, i, bool(out[kern.OUT_ACCEPTED + slot]))
         if m:
             self.K = self._K[:, :m]
         return UpdateResults(t, out)
@@ -713,6 +742,53 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         self.recoveries[SENSORS[slot]] += 1
         self._last_recovery_t = t
         self._gated_since[slot] = np.nan
+
+    def _slip_detector(self, t: float, i: int, accepted: bool) -> None:
+        """A wheel slips (loses traction: its encoder runs fast) when its encoder is gated
+        ``SLIP_STREAK`` times in a row while the other wheel's is accepted and the IMU agrees
+        with the model (no shove). From then on that encoder is left out (``_slipping``),
+        and the lockout recovery, which would pull x and ψ to the slipping wheel, is not
+        run for it."""
+        other = _SINGLE_ENC[1 - i]
+        last = self._last_out[other]
+        other_ok = (last is not None and t - last[0] < SLIP_OTHER_RECENT_S
+                    and bool(last[1][kern.OUT_ACCEPTED + other]))
+        if accepted or not other_ok or self.push_alarm:
+            self._slip_streak[i] = 0
+            return
+        self._slip_streak[i] += 1
+        if self._slip_streak[i] >= SLIP_STREAK:
+            self._slip_streak[i] = 0
+            self._slip_since[i] = t
+            self._slip_seen[i].clear()
+            self._gated_since[_SINGLE_ENC[i]] = np.nan
+            self.slips[SENSORS[_SINGLE_ENC[i]]] += 1
+
+    def _slipping(self, t: float, i: int, z: float) -> None:
+        """During a slip: watch the encoder's innovation against the model's wheel angle.
+        The slip is over when that innovation stops changing (the encoder's rate agrees
+        with the model's again, over ``SLIP_SETTLE_S``); the angle it gained is then that
+        encoder's offset, so it rejoins without a jump. After ``SLIP_MAX_S`` it rejoins in
+        any case (the other sensors may be the ones that are wrong)."""
+        h, _, _ = self.measurement_model(SENSORS[_SINGLE_ENC[i]])
+        y = z - float(h[0])
+        seen = self._slip_seen[i]
+        seen.append((t, y))
+        while seen and t - seen[0][0] > SLIP_SETTLE_S:
+            seen.popleft()
+        settled = (len(seen) >= 3 and t - self._slip_since[i] >= SLIP_SETTLE_S
+                   and seen[-1][0] - seen[0][0] >= 0.8 * SLIP_SETTLE_S
+                   and abs(seen[-1][1] - seen[0][1]) / (seen[-1][0] - seen[0][0])
+                   < SLIP_RATE_END)
+        if settled or t - self._slip_since[i] > SLIP_MAX_S:
+            self.encoder_offset[i] += y
+            self._slip_since[i] = math.nan
+            seen.clear()
+
+    @property
+    def slipping(self) -> list[str]:
+        """The encoders left out now because their wheel slips."""
+        return [SENSORS[_SINGLE_ENC[i]] for i in range(2) if not math.isnan(self._slip_since[i])]
 
     def _push_detector(self, t: float, nis: float) -> None:
         """Raise the push force's process noise, and the spread of the wheel-torque
@@ -798,7 +874,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
                      or bool(np.any(np.diag(self.P) < 0.0)) or self.P[2, 2] > (2 * DEG) ** 2)
         return {"stale": stale, "gated_often": often, "diverging": bool(diverging),
                 "recovering": now - self._last_recovery_t < 1.0,
-                "push_alarm": self.push_alarm,
+                "push_alarm": self.push_alarm, "slipping": self.slipping,
                 "ok": not (stale or often or diverging)}
 
 
