@@ -66,7 +66,8 @@ def test_phi_and_x_do_not_follow_the_spinning_wheel(runs: dict) -> None:
     during = (t - T0 >= SLIP_T) & (t - T0 < SLIP_T + SLIP_S + 0.2)
     after = t - T0 >= SLIP_T + SLIP_S + 0.2
     phi_rmse = math.degrees(float(np.sqrt(np.mean(err[during, 2] ** 2))))
-    phi_rmse_clean = math.degrees(float(np.sqrt(np.mean(err_c[during, 2] ** 2))))
+    during_c = (t_c - T0 >= SLIP_T) & (t_c - T0 < SLIP_T + SLIP_S + 0.2)
+    phi_rmse_clean = math.degrees(float(np.sqrt(np.mean(err_c[during_c, 2] ** 2))))
     assert phi_rmse < phi_rmse_clean + 0.01, (phi_rmse, phi_rmse_clean)
     # the wheel gained 0.3 x 0.3 s x ~6 rad/s ≈ 0.5 rad ≈ 0.13 m: x must not take it
     x0 = err[0, 0]
