@@ -31,6 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
 
 from krang_hw.app import messages
 from krang_hw.app.config import KrangConfig
@@ -98,9 +99,10 @@ class NaivePipeline(Pipeline):
             self._q.put((f"can/{direction}", json.dumps(
                 messages.can_frame(f.timestamp, f.can_id, f.data, seq)).encode()))
             step = self.est.frame(f)
-            for ev in step.events:
-                self._q.put(("event", json.dumps({"t": getattr(ev, "t", 0.0),
-                                                  "kind": type(ev).__name__}).encode()))
+            for ev in step.events:  # the sensors, as dicts through json.dumps
+                self._q.put(("sensors", json.dumps({
+                    "t": getattr(ev, "t", 0.0), "kind": type(ev).__name__,
+                    "value": getattr(ev, "value", None)}).encode()))
             if step.imu_update:
                 e = self.est.estimate()
                 msg = messages.state(e.t, e.state, e.sigma, e.torque_source, self.est.ok(),
@@ -128,13 +130,23 @@ def per_frame(log: Path) -> None:
                 pipe = NaivePipeline(cfg, None, lambda *a: None)
                 pipe._q = queue.Queue(maxsize=50_000)
                 stop = threading.Event()
+                fh = (Path(tmp) / "naive.mcap").open("wb")
+                writer = Writer(fh, compression=CompressionType.ZSTD)
+                writer.start()
+                sid = writer.register_schema("any", "jsonschema", b"{}")
+                channels: dict[str, int] = {}
 
-                def drain(q=pipe._q, stop=stop) -> None:
+                def drain(q=pipe._q, stop=stop, w=writer, channels=channels,
+                          sid=sid) -> None:
                     while not stop.is_set() or not q.empty():
                         try:
-                            q.get(timeout=0.01)
+                            topic, data = q.get(timeout=0.01)
                         except queue.Empty:
                             continue
+                        ch = channels.get(topic)
+                        if ch is None:
+                            ch = channels[topic] = w.register_channel(f"/{topic}", "json", sid)
+                        w.add_message(ch, log_time=0, data=data, publish_time=0)
                 th = threading.Thread(target=drain, daemon=True)
                 th.start()
             pipe.begin({Side.LEFT: c, Side.RIGHT: c}, "flying")
@@ -146,6 +158,8 @@ def per_frame(log: Path) -> None:
             else:
                 stop.set()
                 th.join()
+                writer.finish()
+                fh.close()
             results[name] = ((time.process_time() - t0) / len(frames) * 1e6,
                              (time.perf_counter() - w0) / len(frames) * 1e6)
     print(f"per frame, {len(frames)} frames of that run (decode + EKF + log + publish):")

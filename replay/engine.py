@@ -205,8 +205,7 @@ class Replay:
     def _row(self) -> Row:
         est = self.feed.estimate()
         assert est is not None and self.t0 is not None
-        ekf = self.feed.ekf
-        ok = bool(ekf.health(ekf.t if ekf.t is not None else 0.0)["ok"])
+        ok = self.est.ok()
         row = Row(est.t - self.t0, est.state, est.sigma, ok, est.torque_source, est.t)
         if self.rows % self.decimate == 0:
             self.series.append(row)

@@ -189,3 +189,4 @@ def test_replaying_the_log_reproduces_the_published_state_bit_for_bit(run: dict)
         assert row.t_frame == s["t"]
         assert row.state.tolist() == [s[n] for n in names]
         assert row.sigma.tolist() == [s[f"sigma_{n}"] for n in names]
+        assert row.ok == s["ok"] and row.torque_source == s["torque_source"]
