@@ -37,6 +37,7 @@ STATE_COLUMNS = ("t", "x", "psi", "phi", "xdot", "psidot", "phidot", "sigma_x", 
                  "sigma_phi", "sigma_xdot", "sigma_psidot", "sigma_phidot")
 CSV_COLUMNS = (*STATE_COLUMNS, "ok")
 BIN_S = 0.1  # s, the report's time bins
+MAX_SERIES = 20_000  # rows kept for the report's state plots
 
 
 @dataclass(frozen=True, slots=True)
@@ -164,7 +165,9 @@ class Replay:
         self.t_last = 0.0
         self.rows = 0
         self.decimate = decimate
-        self.series: list[Row] = []  # every decimate-th row, for the report
+        # every decimate-th row, for the report; at most MAX_SERIES of them: when full, every
+        # other one is dropped and the step doubles, so memory stays bounded for any length
+        self.series: list[Row] = []
         self.bins_bits: dict[int, int] = {}
         self.started_at: float | None = None
         self.directions = {"tx": 0, "rx": 0, "unknown": 0}
@@ -209,6 +212,9 @@ class Replay:
         row = Row(est.t - self.t0, est.state, est.sigma, ok, est.torque_source, est.t)
         if self.rows % self.decimate == 0:
             self.series.append(row)
+            if len(self.series) > MAX_SERIES:
+                self.series = self.series[::2]
+                self.decimate *= 2
         self.rows += 1
         return row
 

@@ -221,3 +221,16 @@ def test_compare_against_a_reference_csv(cut_log: Path, drive: tuple[list[str], 
     rc = main(["replay", str(cut_log), "-q", "--compare", str(out)])
     line = next(ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("RMSE"))
     assert all(float(p.split()[1]) == 0.0 for p in line.split(": ", 1)[1].split(", "))
+
+
+def test_the_report_series_stays_bounded_and_spans_the_log(cut_log: Path,
+                                                            monkeypatch: pytest.MonkeyPatch
+                                                            ) -> None:
+    from replay import engine
+    from replay.logs import read_log
+
+    monkeypatch.setattr(engine, "MAX_SERIES", 40)
+    rep = engine.Replay()
+    rep.run(read_log(cut_log))
+    assert rep.rows > 1000 and len(rep.series) <= 41
+    assert rep.series[0].t < 0.1 and rep.series[-1].t > rep.t_last - 0.5
