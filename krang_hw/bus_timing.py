@@ -1,14 +1,23 @@
 """CAN bus timing of classic frames (docs/krang-hardware.md, "Bus"): how long a frame
-holds the bus, the load of a set of frames, and the budget of Krang's configured traffic."""
+holds the bus, the load of a set of frames, the budget of Krang's configured traffic, and
+when frames reach the host on a shared bus: each waits until its sender has it ready, then
+for the bus, where the lowest identifier among the waiting frames wins arbitration; it is
+stamped when its last bit is received, plus the host's interrupt and scheduling jitter
+(``arbitrate``, ``host_stamps``: what the simulated buses use)."""
 
 from __future__ import annotations
 
+import heapq
+from collections.abc import Sequence
 from dataclasses import dataclass
+
+import numpy as np
 
 from krang_hw.amc_codec import CURRENT_COMMAND, FEEDBACK_I16, FEEDBACK_I32, STATUSWORD
 from krang_hw.dmu_codec import HALF
 
-__all__ = ["BusBudget", "frame_bits_worst", "krang_budget", "load_percent"]
+__all__ = ["BusBudget", "arbitrate", "frame_bits_worst", "host_stamps", "krang_budget",
+           "load_percent"]
 
 WARN_PERCENT = 90.0
 REFUSE_PERCENT = 100.0
@@ -74,3 +83,34 @@ def krang_budget(tpdo_mask: int, tpdo_period_ms: int, imu_rate_hz: float,
     streams.append(("DMU rate+accel", HALF.size, 2.0 * imu_rate_hz))
     streams.append(("current commands", CURRENT_COMMAND.size, command_rate_hz * drives))
     return BusBudget(tuple(streams), bitrate)
+
+
+def arbitrate(frames: Sequence[tuple[int, int, float]], bitrate: float = 1_000_000.0,
+              bus_free_at: float = -np.inf) -> tuple[list[float], float]:
+    """``frames``: (CAN id, data bytes, time the sender has it ready, s). Returns the time
+    each frame's reception completes (in the order given) and when the bus is free again.
+    Frame lengths at worst-case bit stuffing, interframe space included."""
+    order = sorted(range(len(frames)), key=lambda i: frames[i][2])
+    done = [0.0] * len(frames)
+    waiting: list[tuple[int, int]] = []  # (id, index): the lowest id wins
+    t = bus_free_at
+    k = 0
+    while k < len(order) or waiting:
+        if not waiting:
+            t = max(t, frames[order[k]][2])
+        while k < len(order) and frames[order[k]][2] <= t:
+            i = order[k]
+            heapq.heappush(waiting, (frames[i][0], i))
+            k += 1
+        _, i = heapq.heappop(waiting)
+        t += frame_bits_worst(min(frames[i][1], 8)) / bitrate
+        done[i] = t
+    return done, t
+
+
+def host_stamps(done: Sequence[float], jitter_s: float, rng: np.random.Generator) -> list[float]:
+    """Reception times as the host stamps them: later by a random delay (half-normal with
+    scale ``jitter_s``), never earlier."""
+    if jitter_s <= 0:
+        return list(done)
+    return [t + abs(float(rng.normal(0.0, jitter_s))) for t in done]

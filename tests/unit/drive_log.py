@@ -1,7 +1,9 @@
 """Recording a candump log of the virtual Krang driving in closed loop, with the truth beside
-it: what `krang replay` is tested on. Frames are stamped as on a real bus: each trails its
-sampling instant by a per-device latency and a random spread (and the host's own commands
-are in the log, stamped when sent)."""
+it: what `krang replay` is tested on. Frames are stamped as on a real bus
+(``krang_hw.bus_timing.arbitrate``): each is ready a device-specific moment after its
+sampling instant, then waits for the bus, where the lowest identifier wins, and is stamped
+when received plus the host's jitter; the host's own commands are in the log too, queued
+the same way."""
 
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ import numpy as np
 from estimator.model import WipModel
 from estimator.params import DriveTrain, RobotParams
 from krang_hw.app.virtual_krang import VirtualKrang
+from krang_hw.bus_timing import arbitrate, host_stamps
 from krang_hw.frames import Frame
 from krang_hw.protocol import KrangProtocol, ProtocolConfig
 from krang_hw.sim.control import LqrController, Reference
@@ -23,9 +26,10 @@ from krang_hw.sim.scenarios import Profile
 
 ROBOT, DRIVE = RobotParams.reference(), DriveTrain.reference()
 T0 = 1_700_000_000.0  # the log's clock: epoch seconds, as candump writes them
-DRIVE_LATENCY = {0x20: 3.0e-4, 0x21: 5.0e-4}  # s, per drive node
-IMU_LATENCY = 4.0e-4
-SPREAD = 5e-5  # s, uniform ± this
+DRIVE_READY = {0x20: 1.5e-4, 0x21: 3.0e-4}  # s after sampling the frame is ready, per drive
+IMU_READY = 1.0e-4
+COMMAND_READY = 1.0e-4  # after the step the host computed it in
+HOST_JITTER = 2e-5  # s, the host's stamp delay scale
 
 
 def record(seconds: float, profile: Profile, pushes: tuple[Push, ...] = (), seed: int = 1,
@@ -46,20 +50,21 @@ def record(seconds: float, profile: Profile, pushes: tuple[Push, ...] = (), seed
         for f in vk.step():
             deliver(proto.receive(Frame(f.can_id, f.data, vk.t), vk.t)[1])
         deliver(proto.poll(vk.t)[1])
-    lines: list[str] = []
+    lines: list[tuple[float, str]] = []
     truth: list[tuple[float, ...]] = []
     t_start = vk.t
     x_ref = psi_ref = 0.0
+    bus_free = -math.inf
     while vk.t - t_start < seconds:
         rx = vk.step()
         now = vk.t
         t_log = T0 + (now - t_start)
         truth.append((t_log, *vk.plant.reduced_state()))
+        on_bus: list[tuple[Frame, float]] = []
         for f in rx:
             node = 0x20 if 0x2E3 <= f.can_id <= 0x2E6 else 0x21
-            lat = IMU_LATENCY if f.can_id in (0x40, 0x50) else DRIVE_LATENCY[node]
-            stamp = t_log + lat + rng.uniform(-SPREAD, SPREAD)
-            lines.append((stamp, f"({stamp:.6f}) can0 {f.can_id:03X}#{f.data.hex().upper()}"))
+            ready = IMU_READY if f.can_id in (0x40, 0x50) else DRIVE_READY[node]
+            on_bus.append((f, t_log + ready))
             deliver(proto.receive(Frame(f.can_id, f.data, now), now)[1])
         deliver(proto.poll(now)[1])
         v, r, a, j, s = profile(now - t_start)
@@ -68,9 +73,12 @@ def record(seconds: float, profile: Profile, pushes: tuple[Push, ...] = (), seed
         tau = ctrl.torques(vk.plant.reduced_state(),
                            Reference(v, r, a, j, s, x_ref, psi_ref))
         for f in proto.command_torque(float(tau[0]), float(tau[1]), now):
-            stamp = t_log + 1e-4
-            lines.append((stamp, f"({stamp:.6f}) can0 {f.can_id:03X}#{f.data.hex().upper()}"))
+            on_bus.append((f, t_log + COMMAND_READY))
             vk._handle(f)
+        done, bus_free = arbitrate([(f.can_id, len(f.data), t) for f, t in on_bus],
+                                   bus_free_at=bus_free)
+        for (f, _), stamp in zip(on_bus, host_stamps(done, HOST_JITTER, rng), strict=True):
+            lines.append((stamp, f"({stamp:.6f}) can0 {f.can_id:03X}#{f.data.hex().upper()}"))
     bus.shutdown()
     lines.sort(key=lambda p: p[0])  # as received: in timestamp order
     return [ln for _, ln in lines], np.array(truth)
