@@ -93,13 +93,8 @@ def run(args: argparse.Namespace) -> int:
         # replay reproduces its /state bit for bit
         if not args.config and info.config_toml:
             cfg = KrangConfig.loads(info.config_toml, f"{args.log} (its configuration)")
-        from krang_hw.protocol import Side
-        from krang_hw.startup import DriveConstants
-
         if info.constants:
-            replay_kw["constants"] = {
-                Side(side): DriveConstants(int(c["k_p"]), float(c["k_s"]), int(c["k_i"]))
-                for side, c in info.constants.items()}
+            replay_kw["constants"] = info.drive_constants()
         replay_kw["begin_seq"] = info.begin_seq
         replay_kw["start_after_seq"] = info.start_after_seq
         start = args.start or info.start_mode or "flying"

@@ -26,6 +26,8 @@ from pathlib import Path
 from typing import IO
 
 from krang_hw.frames import Frame
+from krang_hw.protocol import Side
+from krang_hw.startup import DriveConstants
 
 __all__ = ["DaemonLogInfo", "LogError", "LogFrame", "LogStats", "daemon_log_info", "detect_format",
            "read_log"]
@@ -240,6 +242,13 @@ class DaemonLogInfo:
     begin_seq: int | None = None
     start_mode: str | None = None
     start_after_seq: int | None = None
+
+    def drive_constants(self) -> dict[Side, DriveConstants] | None:
+        """The constants each drive reported to the daemon at start-up, or None."""
+        if not self.constants:
+            return None
+        return {Side(side): DriveConstants(int(c["k_p"]), float(c["k_s"]), int(c["k_i"]))
+                for side, c in self.constants.items()}
 
 
 def daemon_log_info(path: str | Path) -> DaemonLogInfo | None:

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import threading
 import time
-from typing import Any
 
 import numpy as np
 import zenoh
@@ -56,7 +55,6 @@ class ZenohController:
         self.t_prev: float | None = None
         self.x_ref = self.psi_ref = 0.0
         self.started = False
-        self.last_health: dict[str, Any] | None = None
         self.counts = {"states": 0, "commands": 0, "bad_states": 0, "start_requests": 0}
         self._lock = threading.Lock()
         self._last_start_put = 0.0
@@ -70,7 +68,6 @@ class ZenohController:
             h = json.loads(sample.payload.to_bytes())
         except ValueError:
             return
-        self.last_health = h
         est = h.get("estimator") or {}
         now = time.monotonic()
         if est.get("ready") and not est.get("initialized") and now - self._last_start_put > 0.5:

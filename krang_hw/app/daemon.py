@@ -23,6 +23,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,7 +54,7 @@ _PDO_QUANTITY = {Pdo.POSITION: "position", Pdo.VELOCITY: "velocity", Pdo.CURRENT
 
 @dataclass
 class DaemonOptions:
-    sim: bool = False  # the virtual Krang in this process, on python-can's virtual bus
+    sim: bool = False  # the virtual Krang in a child process, on a socket-pair bus
     duration_s: float | None = None  # wall seconds, None: until a signal
     log_dir: str | None = None  # overrides [log] dir
     zenoh: bool = True
@@ -76,11 +77,9 @@ class Pipeline:
         self.lock = threading.Lock()
         self.seq = 0
         self.est: FrameEstimator | None = None
-        self.begin_seq: int | None = None
         self.bus = BusMonitor(float(config.tables["bus"]["bitrate"]))
         self.latency = Latency()
         self.start_requested = False
-        self.start_info: dict[str, Any] | None = None
         self.on_state: Callable[[dict[str, Any]], None] | None = None
         self.on_start: Callable[[], None] | None = None
         self.truth: Callable[[], tuple[float, Any]] | None = None  # --sim: (t_sim, state)
@@ -95,7 +94,6 @@ class Pipeline:
         est = FrameEstimator(self.config, start=start, constants=constants)
         with self.lock:
             self.est = est
-            self.begin_seq = self.seq
             if self.log is not None:
                 self.log.add_metadata("estimator", {
                     "begin_seq": str(self.seq), "start": start,
@@ -141,10 +139,10 @@ class Pipeline:
             e = est.start()
             if e is not None:
                 self.start_requested = False
-                self.start_info = {"stamp_ns": time.time_ns(), "t": e.t, "after_seq": seq,
-                                   "kind": "standing"}
                 if self.log is not None:
-                    self.log.write("cmd/start", int(f.timestamp * 1e9), self.start_info)
+                    self.log.write("cmd/start", int(f.timestamp * 1e9), {
+                        "stamp_ns": time.time_ns(), "t": e.t, "after_seq": seq,
+                        "kind": "standing"})
                 if self.on_start is not None:
                     self.on_start()
 
@@ -214,15 +212,14 @@ class Daemon:
         self.gate = CommandGate(reject_above_nm=float(config.tables["commands"]
                                                       ["reject_above_nm"]),
                                 max_age_s=float(config.tables["commands"]["max_age_s"]))
-        self.rejections: list[str] = []  # the last few, for health
+        self.rejections: deque[str] = deque(maxlen=5)  # the last few, for health
         self.driver: KrangDriver | None = None
         self.sim: Any = None
         self.log: McapLog | None = None
         self.link: Any = None
         self.pipe: Pipeline | None = None
         self.started_at = time.monotonic()
-        self.health_count = 0
-        self.last_health: dict[str, Any] | None = None
+        self.budget_percent = 0.0  # the configured bus load, checked at open
         self.shutdown_times: dict[str, float] = {}
         self._prev_handlers: dict[int, Any] = {}
         self.gc = GcControl()
@@ -234,6 +231,7 @@ class Daemon:
     # --- set-up ---
     def _check_budget(self) -> str:
         b = self.config.bus_budget()
+        self.budget_percent = b.percent
         if b.verdict == "refuse":
             raise ValueError(f"{b.describe()}: more than the bus carries. Send fewer TPDOs "
                              "([drives] tpdo_mask = 10: position and current), a longer "
@@ -306,7 +304,7 @@ class Daemon:
             self._reject(f"internal error: {type(exc).__name__}: {exc}")
 
     def _reject(self, reason: str) -> None:
-        self.rejections = ([*self.rejections, reason])[-5:]
+        self.rejections.append(reason)
 
     def _on_command(self, name: str, payload: bytes) -> None:
         now_ns = time.time_ns()
@@ -347,7 +345,7 @@ class Daemon:
         now = time.monotonic()
         bus = pipe.bus.snapshot(now)
         h: dict[str, Any] = {"t": time.time(), "uptime_s": now - self.started_at,
-                             "bus": bus, "bus_budget_percent": self.config.bus_budget().percent}
+                             "bus": bus, "bus_budget_percent": self.budget_percent}
         ok = True
         if drv is not None:
             c = drv.counters()
@@ -397,8 +395,6 @@ class Daemon:
             h["sim"] = {"t": self._truth[0] if self._truth else None,
                         "running": self.sim.poll() is None}
         h["ok"] = bool(ok)
-        self.health_count += 1
-        self.last_health = h
         data = messages.encode(h)
         if self.link is not None:
             self.link.put("health", data)

@@ -188,13 +188,7 @@ class EstimatorFeed:
             self.counts["before_init"] += 1
             self._maybe_start(t)
             return False
-        r = self.ekf.update(t, gyro=ev.gyro, accel=ev.accel)
-        if r is None:
-            self.counts["late_dropped"] += 1
-            return False
-        self.last_update = r
-        self.counts["imu_updates"] += 1
-        return True
+        return self._applied(self.ekf.update(t, gyro=ev.gyro, accel=ev.accel), "imu_updates")
 
     def _position_update(self, ev: WheelFeedback) -> bool:
         assert ev.value is not None
@@ -209,11 +203,15 @@ class EstimatorFeed:
         angle = ev.value - self._zero[ev.side]
         r = (self.ekf.update(t, encoder_left=angle) if ev.side == Side.LEFT
              else self.ekf.update(t, encoder_right=angle))
+        return self._applied(r, "position_updates")
+
+    def _applied(self, r: UpdateResults | None, counter: str) -> bool:
+        """Count an update (None: too late, dropped by the EKF) and keep its results."""
         if r is None:
             self.counts["late_dropped"] += 1
             return False
         self.last_update = r
-        self.counts["position_updates"] += 1
+        self.counts[counter] += 1
         return True
 
     def estimate(self) -> Estimate | None:

@@ -1,8 +1,12 @@
-"""What ``krang/health`` measures live, sans-I/O (times are given): frame rates per COB-ID and
-the bus load over the last window, and latency percentiles."""
+"""What ``krang/health`` measures live: frame rates per COB-ID and the bus load over the last
+window, latency percentiles (both sans-I/O: times are given), and the process's CPU per
+thread (``CpuMonitor`` reads the clocks and, on Linux, /proc)."""
 
 from __future__ import annotations
 
+import os
+import threading
+import time
 from collections import deque
 
 import numpy as np
@@ -21,7 +25,6 @@ class BusMonitor:
         self._counts: dict[int, int] = {}
         self._bits = 0
         self._since: float | None = None
-        self.totals: dict[int, int] = {}
         self.last: dict[str, object] = {"rates_hz": {}, "load_percent": 0.0}
         self._bits_of = [frame_bits_worst(n) for n in range(9)]
 
@@ -38,8 +41,6 @@ class BusMonitor:
                 "load_percent": load_percent(self._bits, span, self.bitrate),
                 "window_s": span,
             }
-        for cid, n in self._counts.items():
-            self.totals[cid] = self.totals.get(cid, 0) + n
         self._counts = {}
         self._bits = 0
         self._since = now
@@ -65,25 +66,16 @@ class Latency:
         return {"p50": float(p50), "p99": float(p99), "max": float(a.max()),
                 "n": self.count}
 
-    def values(self) -> list[float]:
-        return list(self._v)
-
 
 class CpuMonitor:
     """The process's CPU in % of one core since the last ``snapshot``, and per thread (by
     its Python name, from /proc on Linux; empty elsewhere)."""
 
     def __init__(self) -> None:
-        import time
-
-        self._time = time
         self._last = (time.monotonic(), time.process_time(), self._threads())
 
     @staticmethod
     def _threads() -> dict[str, float]:
-        import os
-        import threading
-
         names = {t.native_id: t.name for t in threading.enumerate()}
         out: dict[str, float] = {}
         try:
@@ -99,8 +91,7 @@ class CpuMonitor:
         return out
 
     def snapshot(self) -> dict[str, object]:
-        t = self._time
-        now, cpu, thr = t.monotonic(), t.process_time(), self._threads()
+        now, cpu, thr = time.monotonic(), time.process_time(), self._threads()
         w0, c0, th0 = self._last
         self._last = (now, cpu, thr)
         span = now - w0

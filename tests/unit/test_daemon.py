@@ -165,7 +165,6 @@ def test_the_log_has_every_topic_with_a_schema_and_the_metadata(run: dict) -> No
 
 def test_replaying_the_log_reproduces_the_published_state_bit_for_bit(run: dict) -> None:
     from krang_hw.protocol import Side
-    from krang_hw.startup import DriveConstants
     from replay.engine import Replay
     from replay.logs import daemon_log_info, read_log
 
@@ -173,10 +172,9 @@ def test_replaying_the_log_reproduces_the_published_state_bit_for_bit(run: dict)
     info = daemon_log_info(f)
     assert info is not None and info.start_after_seq is not None
     cfg = KrangConfig.loads(info.config_toml)
-    rep = Replay(cfg, start=info.start_mode,
-                 constants={Side(s): DriveConstants(int(c["k_p"]), float(c["k_s"]),
-                                                    int(c["k_i"]))
-                            for s, c in info.constants.items()},
+    constants = info.drive_constants()
+    assert constants is not None and set(constants) == {Side.LEFT, Side.RIGHT}
+    rep = Replay(cfg, start=info.start_mode, constants=constants,
                  begin_seq=info.begin_seq, start_after_seq=info.start_after_seq)
     rows = []
     rep.run(read_log(f), on_row=rows.append)

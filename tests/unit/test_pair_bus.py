@@ -1,0 +1,40 @@
+"""The socket-pair bus (``krang run --sim``): frames both ways with the sender's clock,
+out-of-band records to the callback only, a closed peer reported."""
+
+from __future__ import annotations
+
+import time
+
+import can
+import pytest
+
+from krang_hw.pair_bus import bus_pair
+
+
+def test_frames_both_ways_stamped_at_send_and_records_kept_apart() -> None:
+    a, b = bus_pair("t")
+    records: list[bytes] = []
+    b.on_record = records.append
+    try:
+        t0 = time.time()
+        a.send(can.Message(arbitration_id=0x2E3, data=b"\x27\x00\x01\x02\x03\x04",
+                           is_extended_id=False))
+        a.send_record(b"T-truth")
+        a.send(can.Message(arbitration_id=0x40, data=b"", is_extended_id=False))
+        m1, m2 = b.recv(timeout=1.0), b.recv(timeout=1.0)
+        assert (m1.arbitration_id, bytes(m1.data)) == (0x2E3, b"\x27\x00\x01\x02\x03\x04")
+        assert (m2.arbitration_id, bytes(m2.data)) == (0x40, b"")
+        assert t0 <= m1.timestamp <= m2.timestamp <= time.time()
+        assert records == [b"T-truth"]
+        assert b.recv(timeout=0.01) is None
+        b.send(can.Message(arbitration_id=0x2E2, data=b"\x8f\x00\x00\x00",
+                           is_extended_id=False))
+        assert a.recv(timeout=1.0).arbitration_id == 0x2E2
+        with pytest.raises(ValueError):
+            a.send_record(b"F is a frame")
+    finally:
+        a.shutdown()
+    with pytest.raises(can.CanOperationError, match="closed"):
+        b.recv(timeout=1.0)
+    assert b.closed_by_peer
+    b.shutdown()
