@@ -438,13 +438,19 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         # wheel slip: per single-encoder slot (left, right) the run of gated updates while
         # the other wheel agrees, the slip's start (NaN: none), the innovations seen during
         # it, and the offset each encoder carries after slips (rad)
-        self._slip_streak = [0, 0]
-        self._slip_since = [math.nan, math.nan]
         self._slip_seen: list[deque[tuple[float, float]]] = [deque(maxlen=256),
                                                              deque(maxlen=256)]
-        self.encoder_offset = [0.0, 0.0]
         self.slips = {"encoder_left": 0, "encoder_right": 0}
+        self._reset_slips()
         self._warm_up()
+
+    def _reset_slips(self) -> None:
+        """No slip under way, no encoder offset: the encoders' zero is the new start's."""
+        self._slip_streak = [0, 0]
+        self._slip_since = [math.nan, math.nan]
+        self.encoder_offset = [0.0, 0.0]
+        for seen in self._slip_seen:
+            seen.clear()
 
     def _warm_up(self) -> None:
         """Run every kernel once on scratch copies: numba loads (or, the first time on a
@@ -501,6 +507,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         ``init_sigma`` is used."""
         self.t = t
         self._torque_pending.clear()
+        self._reset_slips()
         self.x = np.zeros(N_STATE)
         self.x[2] = phi
         self.x[12] = 1.0  # efficiency: the model's
