@@ -10,43 +10,28 @@ import math
 import numpy as np
 import pytest
 
+from krang_hw.app.bus_recorder import Slip
 from krang_hw.app.config import KrangConfig
-from krang_hw.frames import Frame
 from replay.engine import Replay
-from replay.logs import LogFrame
-from tests.unit.drive_log import DRIVE_AND_TURN, T0, record, truth_at
+from replay.logs import read_log
+from tests.unit.drive_log import DRIVE_AND_TURN, T0, record, truth_at, write_log
 
 SLIP_T, SLIP_S, SLIP_GAIN = 3.0, 0.3, 0.3
-LEFT_POSITION = 0x2E3
-
-
-def _frames(lines: list[str], slip: bool) -> list[LogFrame]:
-    """The log as frames from 2 s on; with ``slip``, the left encoder gains SLIP_GAIN of its
-    own motion during [SLIP_T, SLIP_T + SLIP_S) and keeps what it gained."""
-    out, extra, prev = [], 0.0, None
-    for ln in lines:
-        stamp = float(ln[1:ln.index(")")])
-        cid, data = ln.split()[2].split("#")
-        can_id, raw = int(cid, 16), bytes.fromhex(data)
-        if can_id == LEFT_POSITION:
-            counts = int.from_bytes(raw[2:6], "little", signed=True)
-            if prev is not None and slip and SLIP_T <= stamp - T0 < SLIP_T + SLIP_S:
-                extra += SLIP_GAIN * (counts - prev)
-            prev = counts
-            raw = raw[:2] + int(counts + round(extra)).to_bytes(4, "little", signed=True)
-        if stamp >= T0 + 2.0:
-            out.append(LogFrame(Frame(can_id, raw, stamp)))
-    return out
 
 
 @pytest.fixture(scope="module")
-def runs() -> dict[str, tuple[Replay, np.ndarray, np.ndarray]]:
-    lines, truth = record(5.0, DRIVE_AND_TURN, seed=3)
+def runs(tmp_path_factory: pytest.TempPathFactory
+         ) -> dict[str, tuple[Replay, np.ndarray, np.ndarray]]:
+    """The same drive twice (seed 3), once with the left wheel slipping; replayed from 2 s."""
+    d = tmp_path_factory.mktemp("slip")
     res = {}
     for name in ("clean", "slip"):
+        slip = Slip(SLIP_T, SLIP_S, SLIP_GAIN, "left") if name == "slip" else None
+        lines, truth = record(5.0, DRIVE_AND_TURN, seed=3, slip=slip)
+        log = write_log(d / f"{name}.log", lines)
         rep = Replay(KrangConfig.default(), start="flying")
         rows = []
-        rep.run(_frames(lines, name == "slip"), on_row=rows.append)
+        rep.run(read_log(log), t_from=2.0, on_row=rows.append)
         t = np.array([r.t_frame for r in rows])
         est = np.array([r.state for r in rows])
         res[name] = (rep, t, est - truth_at(truth, t))

@@ -1,0 +1,162 @@
+"""A candump log of the virtual Krang driving in closed loop, with the truth beside it: what
+`krang replay`'s tests and the real-bus Monte Carlo (``bench/bench_real_bus.py``) run on.
+
+Frames are stamped as on a real bus (``krang_hw.bus_timing.arbitrate``): each is ready a
+device-specific moment after its sampling instant (plus a random part), then waits for the
+bus, where the lowest identifier wins, and is stamped when received plus the host's jitter.
+The host's own current commands are in the log too, queued the same way. The controller is
+the reference LQR on the plant's true state, so the log's estimates can be judged alone.
+The start-up SDO exchange is not logged: the log starts mid-stream, like a robot's log.
+"""
+
+from __future__ import annotations
+
+import gzip
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import NamedTuple
+
+import can
+import numpy as np
+from numpy.typing import NDArray
+
+from estimator.model import WipModel
+from estimator.params import DriveTrain, RobotParams
+from krang_hw.amc_codec import Pdo, pdo_id
+from krang_hw.app.virtual_krang import VirtualKrang
+from krang_hw.bus_timing import arbitrate, host_stamps
+from krang_hw.dmu_codec import ACCEL_ID, RATE_ID
+from krang_hw.frames import Frame
+from krang_hw.protocol import KrangProtocol, ProtocolConfig
+from krang_hw.sim.control import LqrController, Reference
+from krang_hw.sim.plant import Push
+from krang_hw.sim.scenarios import Profile
+
+__all__ = ["T0", "BusTiming", "Recording", "Slip", "record", "truth_at", "write_log"]
+
+T0 = 1_700_000_000.0  # s, the log's clock at its first step: epoch seconds, as candump's
+LEFT_NODE, RIGHT_NODE = 0x20, 0x21
+
+
+@dataclass(frozen=True)
+class BusTiming:
+    """When frames are ready after their sampling instant (s), per drive node, for the DMU
+    and for the host's commands (after the step they were computed in); ``ready_spread_s``
+    adds a uniform random part to each; ``host_jitter_s`` the scale of the host's stamp
+    delay (half-normal, never early). Default: 0.15/0.3 ms per drive (0.2–0.6 ms once
+    queued, as the independent simulator of ``krang-drive-1``), 20 µs host jitter."""
+
+    drive_ready_s: dict[int, float] = field(
+        default_factory=lambda: {LEFT_NODE: 1.5e-4, RIGHT_NODE: 3.0e-4})
+    imu_ready_s: float = 1.0e-4
+    command_ready_s: float = 1.0e-4
+    ready_spread_s: float = 0.0
+    host_jitter_s: float = 2.0e-5
+
+
+@dataclass(frozen=True)
+class Slip:
+    """One wheel loses traction: its encoder gains ``gain`` of its own motion during
+    [t_start, t_start + duration) s of the log, and keeps what it gained."""
+
+    t_start: float
+    duration: float
+    gain: float = 0.3
+    side: str = "left"
+
+
+class Recording(NamedTuple):
+    """candump ``-l`` lines in reception order, and the truth: rows (t s on the log's clock,
+    x m, ψ rad, φ rad, ẋ m/s, ψ̇ rad/s, φ̇ rad/s) at every plant step."""
+
+    lines: list[str]
+    truth: NDArray[np.float64]
+
+
+def record(seconds: float, profile: Profile, pushes: tuple[Push, ...] = (), seed: int = 1,
+           imu_rate_hz: float = 1000.0, timing: BusTiming | None = None,
+           slip: Slip | None = None, plant_robot: RobotParams | None = None) -> Recording:
+    """``seconds`` of driving ``profile`` with ``pushes`` (times s from the log's start);
+    ``plant_robot`` the simulated robot when it differs from the reference (the controller
+    and every reader assume the reference)."""
+    timing = timing or BusTiming()
+    rng = np.random.default_rng(seed)
+    robot, drive = RobotParams.reference(), DriveTrain.reference()
+    bus = can.Bus(interface="virtual", channel=f"bus-recorder-{seed}-{id(rng)}",
+                  receive_own_messages=False)
+    vk = VirtualKrang(bus, seed=seed, imu_rate_hz=imu_rate_hz, robot=plant_robot or robot)
+    proto = KrangProtocol(ProtocolConfig())
+    ctrl = LqrController(WipModel(robot), drive)
+    slip_id = pdo_id(LEFT_NODE if slip is None or slip.side == "left" else RIGHT_NODE,
+                     Pdo.POSITION)
+    slip_extra, slip_prev = 0.0, None
+
+    def deliver(frames: list[Frame]) -> None:
+        for f in frames:
+            vk._handle(f)
+
+    deliver(proto.start(vk.t))
+    while not proto.drives_ready:  # start-up (not logged)
+        for f in vk.step():
+            deliver(proto.receive(Frame(f.can_id, f.data, vk.t), vk.t)[1])
+        deliver(proto.poll(vk.t)[1])
+    lines: list[tuple[float, str]] = []
+    truth: list[tuple[float, ...]] = []
+    t_start = vk.t
+    vk.plant.pushes = [replace(p, t_start=p.t_start + t_start) for p in pushes]  # log time
+    x_ref = psi_ref = 0.0
+    bus_free = -math.inf
+    while vk.t - t_start < seconds:
+        rx = vk.step()
+        now = vk.t
+        t_rel = now - t_start
+        t_log = T0 + t_rel
+        truth.append((t_log, *vk.plant.reduced_state()))
+        on_bus: list[tuple[Frame, float]] = []
+        for f in rx:
+            deliver(proto.receive(Frame(f.can_id, f.data, now), now)[1])
+            if f.can_id in (RATE_ID, ACCEL_ID):
+                ready = timing.imu_ready_s
+            else:
+                ready = timing.drive_ready_s[LEFT_NODE if f.can_id < pdo_id(RIGHT_NODE, Pdo(0))
+                                             else RIGHT_NODE]
+            if slip is not None and f.can_id == slip_id:
+                counts = int.from_bytes(f.data[2:6], "little", signed=True)
+                if slip_prev is not None and slip.t_start <= t_rel < slip.t_start + slip.duration:
+                    slip_extra += slip.gain * (counts - slip_prev)
+                slip_prev = counts
+                f = Frame(f.can_id, f.data[:2] + int(counts + round(slip_extra)).to_bytes(
+                    4, "little", signed=True) + f.data[6:])
+            if timing.ready_spread_s > 0:
+                ready += float(rng.uniform(0.0, timing.ready_spread_s))
+            on_bus.append((f, t_log + ready))
+        deliver(proto.poll(now)[1])
+        v, r, a, j, s = profile(t_rel)
+        x_ref += v * vk.plant.dt
+        psi_ref += r * vk.plant.dt
+        tau = ctrl.torques(vk.plant.reduced_state(), Reference(v, r, a, j, s, x_ref, psi_ref))
+        for f in proto.command_torque(float(tau[0]), float(tau[1]), now):
+            on_bus.append((f, t_log + timing.command_ready_s))
+            vk._handle(f)
+        done, bus_free = arbitrate([(f.can_id, len(f.data), t) for f, t in on_bus],
+                                   bus_free_at=bus_free)
+        for (f, _), stamp in zip(on_bus, host_stamps(done, timing.host_jitter_s, rng),
+                                 strict=True):
+            lines.append((stamp, f"({stamp:.6f}) can0 {f.can_id:03X}#{f.data.hex().upper()}"))
+    bus.shutdown()
+    lines.sort(key=lambda p: p[0])  # as received: in timestamp order
+    return Recording([ln for _, ln in lines], np.array(truth))
+
+
+def write_log(path: Path, lines: list[str]) -> Path:
+    """The lines as a candump file, gzip-compressed when ``path`` ends in .gz."""
+    opener = gzip.open if path.suffix == ".gz" else open
+    with opener(path, "wt") as f:  # type: ignore[operator]
+        f.write("\n".join(lines) + "\n")
+    return path
+
+
+def truth_at(truth: NDArray[np.float64], t_abs: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Truth (N, 6) interpolated at the absolute times ``t_abs`` s."""
+    return np.column_stack([np.interp(t_abs, truth[:, 0], truth[:, 1 + i]) for i in range(6)])
