@@ -1,0 +1,252 @@
+"""Monte Carlo of the estimator on a real bus: the virtual Krang driving in closed loop,
+recorded as candump logs with real-bus frame timing (each frame ready 0.15/0.3 ms after its
+sampling instant per drive plus a random 0–0.2 ms, queued by CAN-ID priority on the 1 Mbit/s
+bus, stamped with 20 µs of host jitter: ``krang_hw.app.bus_recorder``), then replayed
+through the daemon's own path (``replay.engine.Replay``: protocol → EstimatorFeed → EKF,
+flying start) and compared with the truth.
+
+Scenarios (random per run, seeded):
+
+- ``quiet``       driving at up to 1.5 m/s and turning at up to ±1.2 rad/s, nothing else;
+- ``shove``       the same with one shove of 50–100 N for 0.1–0.3 s, any horizontal
+                  direction, at 4–8 s;
+- ``turn``        driving at up to 1 m/s and turning at ±1.5 rad/s;
+- ``flying``      driving at up to 2 m/s and turning at up to ±1.5 rad/s; the log cut at a
+                  random 3–6 s, the replay starts on the cut's first frame;
+- ``slip``        the ``quiet`` drive with one wheel slipping (its encoder 20–50% fast for
+                  0.2–0.5 s at 4–8 s);
+
+each with the DMU at 1 kHz and at 200 Hz (``@200``). Per scenario: φ, ẋ, x RMSE (after the
+first 0.5 s of the replay; x relative to where the filter started), the mean 6-state NEES,
+per sensor the mean NIS and the fraction of gated updates, recoveries, push alarms and
+slips; for shoves x and ẋ errors 0.5 s after the shove ends (the x error the shove added);
+for flying starts φ and ẋ errors 1 s after the first frame.
+
+    python bench/bench_real_bus.py --runs 10 --out bench-out
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import multiprocessing as mp
+import pickle
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from krang_hw.app.bus_recorder import T0, BusTiming, Slip, record, truth_at, write_log  # noqa: E402
+from krang_hw.app.config import KrangConfig  # noqa: E402
+from krang_hw.sim.plant import Push  # noqa: E402
+from krang_hw.sim.scenarios import Profile  # noqa: E402
+from replay.engine import Replay  # noqa: E402
+from replay.logs import read_log  # noqa: E402
+from replay.timing import identify_timing, with_timing  # noqa: E402
+
+DEG = math.pi / 180.0
+SCENARIOS = ("quiet", "shove", "turn", "flying", "slip")
+RATES = (1000.0, 200.0)
+DURATION = 12.0
+SENSORS = ("gyro", "accel", "encoder_left", "encoder_right")
+
+
+def _drive(rng: np.random.Generator, v_max: float, r_max: float, r_min: float = 0.0
+           ) -> tuple[Profile, float, float]:
+    v = float(rng.uniform(0.3, v_max))
+    r = float(rng.uniform(r_min, r_max)) * float(rng.choice((-1.0, 1.0)))
+    # up to speed over 1.5 s from 0.5 s; the turn from 1.5 s
+    return Profile(accel=((0.5, 1.5, v / 1.5),), yaw_rate=((1.5, 60.0, r),)), v, r
+
+
+def plan(scen: str, seed: int) -> dict:
+    rng = np.random.default_rng([seed, SCENARIOS.index(scen)])
+    p: dict = {"pushes": (), "slip": None, "cut": 0.0, "duration": DURATION}
+    if scen in ("quiet", "shove", "slip"):
+        p["profile"], p["v"], p["r"] = _drive(rng, 1.5, 1.2)
+    elif scen == "turn":
+        p["profile"], p["v"], p["r"] = _drive(rng, 1.0, 1.5, 1.5)
+    else:
+        p["profile"], p["v"], p["r"] = _drive(rng, 2.0, 1.5)
+        p["cut"] = float(rng.uniform(3.0, 6.0))
+        p["duration"] = p["cut"] + 4.0
+    if scen == "shove":
+        f, d, a = rng.uniform(50, 100), rng.uniform(0.1, 0.3), rng.uniform(0, 2 * math.pi)
+        p["pushes"] = (Push(float(rng.uniform(4, 8)), float(d),
+                            (float(f * math.cos(a)), float(f * math.sin(a)), 0.0)),)
+        p["shove"] = (float(f), float(d), math.degrees(float(a)))
+    if scen == "slip":
+        p["slip"] = Slip(float(rng.uniform(4, 8)), float(rng.uniform(0.2, 0.5)),
+                         float(rng.uniform(0.2, 0.5)), str(rng.choice(("left", "right"))))
+    return p
+
+
+def _replay(log: Path, cfg: KrangConfig, truth: np.ndarray, p: dict) -> dict:
+    rep = Replay(cfg, start="flying")
+    t, est, cov = [], [], []
+
+    def on_row(row) -> None:
+        t.append(row.t_frame)
+        est.append(row.state)
+        cov.append(rep.feed.ekf.P[:6, :6].copy())
+
+    rep.run(read_log(log), t_from=p["cut"], on_row=on_row)
+    t_a, est_a, cov_a = np.array(t), np.array(est), np.array(cov)
+    err = est_a - truth_at(truth, t_a)
+    err[:, :2] -= err[0, :2]  # x and ψ: relative to where the filter started
+    t_rel = t_a - T0
+    keep = t_rel >= p["cut"] + 0.5
+    nees = np.einsum("ni,nij,nj->n", err[keep], np.linalg.inv(cov_a[keep]), err[keep])
+    sig = np.sqrt(np.diagonal(cov_a[keep], axis1=1, axis2=2))
+    s = rep.summary()
+    out = {"fell": bool(np.max(np.abs(truth_at(truth, t_a)[:, 2])) > 0.5),
+           "phi_rmse": float(np.sqrt(np.mean(err[keep, 2] ** 2))),
+           "xd_rmse": float(np.sqrt(np.mean(err[keep, 3] ** 2))),
+           "x_rmse": float(np.sqrt(np.mean(err[keep, 0] ** 2))),
+           "nees": float(np.mean(nees)),
+           "e2s2": np.mean((err[keep] / sig) ** 2, axis=0).tolist(),
+           "sensors": {n: s["sensors"][n] for n in SENSORS if n in s["sensors"]},
+           "push_alarms": s["push_alarms"], "slips": dict(rep.feed.ekf.slips)}
+    if p["pushes"]:
+        push = p["pushes"][0]
+        i0 = int(np.searchsorted(t_rel, push.t_start))
+        i1 = min(len(t_rel) - 1, int(np.searchsorted(t_rel, push.t_start + push.duration + 0.5)))
+        out["after_x"] = float(abs(err[i1, 0] - err[i0, 0]))
+        out["after_xd"] = float(abs(err[i1, 3]))
+    if p["cut"]:
+        i1 = int(np.searchsorted(t_rel, p["cut"] + 1.0))
+        out["fly_phi"] = float(abs(err[i1, 2]))
+        out["fly_xd"] = float(abs(err[i1, 3]))
+    return out
+
+
+def one_run(job: tuple[str, float, int]) -> dict:
+    """One log, replayed twice: with the configured frame timing (what the daemon does
+    online) and with the timing identified from the log (what `krang replay` does)."""
+    scen, rate, seed = job
+    p = plan(scen, seed)
+    rec = record(p["duration"], p["profile"], p["pushes"], seed=seed, imu_rate_hz=rate,
+                 timing=BusTiming(ready_spread_s=2e-4), slip=p["slip"])
+    cfg = KrangConfig.default()
+    with tempfile.TemporaryDirectory() as d:
+        log = write_log(Path(d) / "run.log", rec.lines)
+        online = _replay(log, cfg, rec.truth, p)
+        frames = (lf for lf in read_log(log) if lf.frame.timestamp - T0 >= p["cut"])
+        fit = identify_timing(frames, cfg)
+        identified = _replay(log, with_timing(cfg, fit), rec.truth, p)
+    return {"scenario": scen, "rate": rate, "seed": seed, "v": p["v"], "r": p["r"],
+            "shove": p.get("shove"), "online": online, "identified": identified,
+            "timing": (fit.latency_s, fit.sigma_s)}
+
+
+def _fmt_table(results: list[dict]) -> list[str]:
+    lines = ["| scenario | runs | φ RMSE ° (mean / max) | ẋ RMSE cm/s | x RMSE cm | NEES (6) "
+             "| mean NIS gyro / accel / enc L / enc R (dof 3/3/1/1) "
+             "| e²/σ² x, ψ, φ, ẋ, ψ̇, φ̇ | gated % max per sensor | recoveries | push alarms | slips "
+             "| fell |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for scen in SCENARIOS:
+        for rate in RATES:
+            rs = [r for r in results if r["scenario"] == scen and r["rate"] == rate]
+            if not rs:
+                continue
+            name = scen if rate == 1000.0 else f"{scen}@200"
+            phi = [r["phi_rmse"] / DEG for r in rs]
+            nis = [np.mean([r["sensors"][n]["mean_nis"] for r in rs]) for n in SENSORS]
+            gated = max(100 * r["sensors"][n]["gated_fraction"] for r in rs for n in SENSORS)
+            rec = sum(sum(r["sensors"][n]["recoveries"] for n in SENSORS) for r in rs)
+            lines.append(
+                f"| {name} | {len(rs)} | {np.mean(phi):.4f} / {np.max(phi):.4f} "
+                f"| {100 * np.mean([r['xd_rmse'] for r in rs]):.2f} "
+                f"| {100 * np.mean([r['x_rmse'] for r in rs]):.2f} "
+                f"| {np.mean([r['nees'] for r in rs]):.2f} "
+                f"| {' / '.join(f'{v:.2f}' for v in nis)} "
+                f"| {', '.join(f'{v:.1f}' for v in np.mean([r['e2s2'] for r in rs], axis=0))} "
+                f"| {gated:.2f} | {rec} "
+                f"| {sum(r['push_alarms'] for r in rs)} "
+                f"| {sum(sum(r['slips'].values()) for r in rs)} "
+                f"| {sum(r['fell'] for r in rs)} |")
+    return lines
+
+
+def _fmt_targets(results: list[dict]) -> list[str]:
+    out = ["", "| target | measured (worst run) |", "|---|---|"]
+    gated = max((100 * r["sensors"][n]["gated_fraction"], r["scenario"], n)
+                for r in results for n in SENSORS)
+    out.append(f"| no sensor gated in > 1% of its updates | {gated[0]:.2f}% ({gated[1]}, "
+               f"{gated[2]}) |")
+    sh = [r for r in results if "after_x" in r]
+    if sh:
+        out.append(f"| shove: x within 1 cm 0.5 s after | "
+                   f"{100 * max(r['after_x'] for r in sh):.2f} cm |")
+        out.append(f"| shove: ẋ within 2 cm/s 0.5 s after | "
+                   f"{100 * max(r['after_xd'] for r in sh):.2f} cm/s |")
+        out.append(f"| shove runs: φ RMSE ≤ 0.1° | "
+                   f"{max(r['phi_rmse'] for r in sh) / DEG:.4f}° |")
+    fl = [r for r in results if "fly_phi" in r]
+    if fl:
+        out.append(f"| flying start: φ within 0.2° 1 s after | "
+                   f"{max(r['fly_phi'] for r in fl) / DEG:.4f}° |")
+        out.append(f"| flying start: ẋ within 2 cm/s 1 s after | "
+                   f"{100 * max(r['fly_xd'] for r in fl):.2f} cm/s |")
+    r200 = [r for r in results if r["rate"] == 200.0]
+    if r200:
+        w = max(r200, key=lambda r: r["phi_rmse"])
+        out.append(f"| DMU at 200 Hz: φ RMSE ≤ 0.1° | {w['phi_rmse'] / DEG:.4f}° "
+                   f"({w['scenario']}) |")
+    tu = [r for r in results if r["scenario"] == "turn"]
+    for n in SENSORS:
+        inside = sum(r["sensors"][n]["nis_band_95"][0] <= r["sensors"][n]["mean_nis"]
+                     <= r["sensors"][n]["nis_band_95"][1] for r in tu)
+        if tu:
+            out.append(f"| turning at 1.5 rad/s: {n} mean NIS in its 95% band | "
+                       f"{inside} of {len(tu)} runs (mean NIS "
+                       f"{np.mean([r['sensors'][n]['mean_nis'] for r in tu]):.2f}) |")
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--runs", type=int, default=10)
+    ap.add_argument("--scenarios", default=",".join(SCENARIOS))
+    ap.add_argument("--rates", default="1000,200")
+    ap.add_argument("--jobs", type=int, default=mp.cpu_count())
+    ap.add_argument("--out", default="bench-out")
+    args = ap.parse_args()
+    out = Path(args.out)
+    (out / "real_bus_runs").mkdir(parents=True, exist_ok=True)
+    jobs = [(s, float(r), seed) for seed in range(args.runs)
+            for s in args.scenarios.split(",") for r in args.rates.split(",")]
+
+    def path_of(job: tuple[str, float, int]) -> Path:
+        return out / "real_bus_runs" / f"{job[0]}_{int(job[1])}_{job[2]}.pkl"
+
+    todo = [j for j in jobs if not path_of(j).exists()]
+    t0 = time.perf_counter()
+    from tqdm import tqdm
+    with mp.Pool(args.jobs) as pool:
+        for res in tqdm(pool.imap_unordered(one_run, todo), total=len(todo), unit="run"):
+            path_of((res["scenario"], res["rate"], res["seed"])).write_bytes(pickle.dumps(res))
+    results = [pickle.loads(path_of(j).read_bytes()) for j in jobs]
+    lines = [f"# Real-bus Monte Carlo, {args.runs} runs per scenario "
+             f"({time.perf_counter() - t0:.0f} s)"]
+    for variant, title in (("online", "configured frame timing (the daemon, online)"),
+                           ("identified", "timing identified from each log (krang replay)")):
+        flat = [{**r[variant], "scenario": r["scenario"], "rate": r["rate"]} for r in results]
+        lines += ["", f"## {title}", "", *_fmt_table(flat), *_fmt_targets(flat)]
+    lat = np.array([r["timing"][0] for r in results]) * 1e3
+    sig = np.array([r["timing"][1] for r in results]) * 1e6
+    lines += ["", f"Identified latency left/right: {lat[:, 0].mean():.3f}/{lat[:, 1].mean():.3f}"
+              f" ms (mean), spread {sig[:, 0].mean():.0f}/{sig[:, 1].mean():.0f} µs"]
+    (out / "real_bus.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    print(f"wrote {out}/real_bus.md")
+
+
+if __name__ == "__main__":
+    main()
