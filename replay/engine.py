@@ -30,14 +30,56 @@ from krang_hw.protocol import Side
 from krang_hw.startup import DriveConstants
 from replay.logs import LogFrame
 
-__all__ = ["CSV_COLUMNS", "STATE_COLUMNS", "IdStats", "Replay", "Row", "SensorStats"]
+__all__ = ["CSV_COLUMNS", "STATE_COLUMNS", "IdStats", "Replay", "Row", "SensorStats", "TimeBins"]
 
 Vec = NDArray[np.float64]
 STATE_COLUMNS = ("t", "x", "psi", "phi", "xdot", "psidot", "phidot", "sigma_x", "sigma_psi",
                  "sigma_phi", "sigma_xdot", "sigma_psidot", "sigma_phidot")
 CSV_COLUMNS = (*STATE_COLUMNS, "ok")
-BIN_S = 0.1  # s, the report's time bins
+BIN_S = 0.1  # s, the report's time bins at first
+MAX_BINS = 4_000  # bins kept per statistic: beyond, neighbours merge and the width doubles
 MAX_SERIES = 20_000  # rows kept for the report's state plots
+
+
+class TimeBins:
+    """Sums over time bins of ``width`` s (BIN_S at first), at most MAX_BINS of them: when
+    a new bin would make one more, pairs of neighbours merge and the width doubles, so a
+    statistic's memory is bounded for any log length and its bins still span the log."""
+
+    __slots__ = ("bins", "n", "width")
+
+    def __init__(self, n: int) -> None:
+        self.n = n  # values summed per bin
+        self.width = BIN_S
+        self.bins: dict[int, list[float]] = {}
+
+    def add(self, t: float, *values: float) -> None:
+        k = int(t // self.width)
+        b = self.bins.get(k)
+        if b is None:
+            if len(self.bins) >= MAX_BINS:
+                self._merge()
+                k = int(t // self.width)
+                b = self.bins.get(k)
+            if b is None:
+                b = self.bins[k] = [0.0] * self.n
+        for i, v in enumerate(values):
+            b[i] += v
+
+    def _merge(self) -> None:
+        merged: dict[int, list[float]] = {}
+        for k, vals in self.bins.items():
+            m = merged.setdefault(k // 2, [0.0] * self.n)
+            for i, v in enumerate(vals):
+                m[i] += v
+        self.bins = merged
+        self.width *= 2.0
+
+    def series(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(bin start times s (N,), sums (N, n)) in time order."""
+        keys = sorted(self.bins)
+        return (np.array(keys, dtype=float) * self.width,
+                np.array([self.bins[k] for k in keys], dtype=float).reshape(len(keys), self.n))
 
 
 @dataclass(frozen=True, slots=True)
@@ -55,7 +97,8 @@ class Row:
 
 @dataclass
 class SensorStats:
-    """One sensor's updates: counts, NIS sum, and per-BIN_S bins for the report."""
+    """One sensor's updates: counts, NIS sum, and time bins of (updates, gated, NIS sum)
+    for the report."""
 
     name: str
     dof: int
@@ -63,7 +106,7 @@ class SensorStats:
     gated: int = 0
     nis_sum: float = 0.0
     nis_finite: int = 0
-    bins: dict[int, list[float]] = field(default_factory=dict)  # bin → [n, gated, NIS sum]
+    bins: TimeBins = field(default_factory=lambda: TimeBins(3))
 
     def add(self, t: float, nis: float, accepted: bool) -> None:
         self.updates += 1
@@ -72,10 +115,7 @@ class SensorStats:
         if math.isfinite(nis):
             self.nis_sum += nis
             self.nis_finite += 1
-        b = self.bins.setdefault(int(t // BIN_S), [0.0, 0.0, 0.0])
-        b[0] += 1
-        b[1] += 0.0 if accepted else 1.0
-        b[2] += nis if math.isfinite(nis) else 0.0
+        self.bins.add(t, 1.0, 0.0 if accepted else 1.0, nis if math.isfinite(nis) else 0.0)
 
     @property
     def mean_nis(self) -> float:
@@ -168,7 +208,7 @@ class Replay:
         # every decimate-th row, for the report; at most MAX_SERIES of them: when full, every
         # other one is dropped and the step doubles, so memory stays bounded for any length
         self.series: list[Row] = []
-        self.bins_bits: dict[int, int] = {}
+        self.bins_bits = TimeBins(1)  # bit times on the bus
         self.started_at: float | None = None
         self.directions = {"tx": 0, "rx": 0, "unknown": 0}
         # called for every sensor update: (sensor, t s absolute, y, S diagonal, NIS, accepted)
@@ -187,8 +227,7 @@ class Replay:
         if st is None:
             st = self.ids[f.can_id] = IdStats()
         st.add(t_rel, len(f.data))
-        b = int(t_rel // BIN_S)
-        self.bins_bits[b] = self.bins_bits.get(b, 0) + frame_bits_worst(min(len(f.data), 8))
+        self.bins_bits.add(t_rel, frame_bits_worst(min(len(f.data), 8)))
         if self.begin_seq is not None and (lf.seq is None or lf.seq < self.begin_seq):
             return None
         step = self.est.frame(f)

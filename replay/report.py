@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from replay.engine import BIN_S, Replay
+from replay.engine import Replay
 
 __all__ = ["write_report"]
 
@@ -63,10 +63,9 @@ def _nis(rep: Replay, out: Path) -> None:
     fig, axes = plt.subplots(len(sensors) + 1, 1, figsize=(12, 2.2 * (len(sensors) + 1)),
                              sharex=True, squeeze=False)
     for ax, s in zip(axes[:-1, 0], sensors, strict=False):
-        keys = sorted(s.bins)
-        t = np.array(keys) * BIN_S
-        n = np.array([s.bins[k][0] for k in keys])
-        mean = np.array([s.bins[k][2] for k in keys]) / np.maximum(n, 1)
+        t, sums = s.bins.series()
+        n = sums[:, 0]
+        mean = sums[:, 2] / np.maximum(n, 1)
         nn = max(1, int(np.median(n)))
         lo, hi = chi2.ppf([0.025, 0.975], nn * s.dof) / nn
         ax.semilogy(t, np.maximum(mean, 1e-3), lw=0.8, label=f"{s.name}: bin mean NIS")
@@ -77,9 +76,8 @@ def _nis(rep: Replay, out: Path) -> None:
         ax.grid(alpha=0.3)
     ax = axes[-1, 0]
     for s in sensors:
-        keys = sorted(s.bins)
-        frac = [s.bins[k][1] / max(1.0, s.bins[k][0]) for k in keys]
-        ax.plot(np.array(keys) * BIN_S, frac, lw=0.8, label=s.name)
+        t, sums = s.bins.series()
+        ax.plot(t, sums[:, 1] / np.maximum(sums[:, 0], 1.0), lw=0.8, label=s.name)
     ax.set_ylabel("gated fraction")
     ax.set_xlabel("t [s]")
     ax.legend(loc="upper right", fontsize=7)
@@ -103,10 +101,9 @@ def _bus(rep: Replay, out: Path) -> None:
     axes[1].legend(fontsize=7)
     for ax in axes[:2]:
         ax.tick_params(axis="x", labelrotation=60, labelsize=7)
-    keys = sorted(rep.bins_bits)
+    t, bits = rep.bins_bits.series()
     bitrate = float(rep.config.tables["bus"]["bitrate"])
-    axes[2].plot(np.array(keys) * BIN_S,
-                 [100.0 * rep.bins_bits[k] / (bitrate * BIN_S) for k in keys], lw=0.8)
+    axes[2].plot(t, 100.0 * bits[:, 0] / (bitrate * rep.bins_bits.width), lw=0.8)
     axes[2].set_ylabel("bus load [%] (worst-case stuffing)")
     axes[2].set_xlabel("t [s]")
     for ax in axes:

@@ -234,3 +234,17 @@ def test_the_report_series_stays_bounded_and_spans_the_log(cut_log: Path,
     rep.run(read_log(cut_log))
     assert rep.rows > 1000 and len(rep.series) <= 41
     assert rep.series[0].t < 0.1 and rep.series[-1].t > rep.t_last - 0.5
+    # the time bins of every statistic too: merged, wider, and nothing lost
+    monkeypatch.setattr(engine, "MAX_BINS", 8)
+    rep = engine.Replay()
+    rep.run(read_log(cut_log))
+    for stat in (*rep.sensors.values(), rep.bins_bits):
+        bins = stat.bins if isinstance(stat, engine.SensorStats) else stat
+        if isinstance(stat, engine.SensorStats) and not stat.updates:
+            continue
+        t, _ = bins.series()
+        assert len(t) <= 8 and bins.width >= engine.BIN_S * 2
+        assert t[0] < 0.5 and t[-1] + bins.width > rep.t_last
+    enc = rep.sensors["encoder_left"]
+    assert enc.bins.series()[1][:, 0].sum() == enc.updates
+    assert rep.bins_bits.series()[1][:, 0].sum() == sum(s.bits for s in rep.ids.values())
