@@ -38,7 +38,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
         cfg.tables["bus"]["channel"] = args.channel
     if args.no_log:
         cfg.tables["log"]["enabled"] = False
-    opts = DaemonOptions(sim=args.sim, duration_s=args.duration, log_dir=args.log_dir,
+    if args.listen and args.sim:
+        print("krang run: --listen and --sim exclude each other (the simulator needs "
+              "the daemon's commands)", file=sys.stderr)
+        return 2
+    opts = DaemonOptions(sim=args.sim, listen=args.listen, duration_s=args.duration,
+                         log_dir=args.log_dir,
                          zenoh=not args.no_zenoh, status_line=not args.quiet,
                          sim_kwargs={"pushes": tuple(args.sim_push)} if args.sim_push else {})
     try:
@@ -145,6 +150,10 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--duration", type=float, default=None,
                        help="stop after this many seconds (default: until Ctrl-C/SIGTERM)")
         p.add_argument("--log-dir", default=None, help="override [log] dir for the MCAP logs")
+        p.add_argument("--listen", action="store_true",
+                       help="receive only: no start-up, nothing ever sent, torque commands "
+                            "refused; the estimator starts in motion from the frames it "
+                            "sees (beside another controller, or on a log from `krang play`)")
         p.add_argument("--no-log", action="store_true", help="no MCAP log")
         p.add_argument("--no-zenoh", action="store_true", help="no zenoh session (log only)")
         p.add_argument("-q", "--quiet", action="store_true", help="no live status line")

@@ -44,7 +44,9 @@ from krang_hw.app.realtime import GcControl
 from krang_hw.driver import KrangDriver
 from krang_hw.frames import Frame, StartupError
 from krang_hw.imu_stream import ImuSample
+from krang_hw.listener import BusListener
 from krang_hw.protocol import Side, WheelFeedback
+from krang_hw.startup import DriveConstants
 
 __all__ = ["Daemon", "DaemonOptions", "run_daemon"]
 
@@ -55,6 +57,7 @@ _PDO_QUANTITY = {Pdo.POSITION: "position", Pdo.VELOCITY: "velocity", Pdo.CURRENT
 @dataclass
 class DaemonOptions:
     sim: bool = False  # the virtual Krang in a child process, on a socket-pair bus
+    listen: bool = False  # receive only: no start-up, nothing sent, commands refused
     duration_s: float | None = None  # wall seconds, None: until a signal
     log_dir: str | None = None  # overrides [log] dir
     zenoh: bool = True
@@ -214,6 +217,7 @@ class Daemon:
                                 max_age_s=float(config.tables["commands"]["max_age_s"]))
         self.rejections: deque[str] = deque(maxlen=5)  # the last few, for health
         self.driver: KrangDriver | None = None
+        self.listener: BusListener | None = None
         self.sim: Any = None
         self.log: McapLog | None = None
         self.link: Any = None
@@ -308,6 +312,14 @@ class Daemon:
 
     def _on_command(self, name: str, payload: bytes) -> None:
         now_ns = time.time_ns()
+        if name == "cmd/torque" and self.opt.listen:
+            self.gate.counts["listen_only"] = self.gate.counts.get("listen_only", 0) + 1
+            self._reject("listen-only: this daemon sends nothing on the bus")
+            if self.log is not None:
+                self.log.write("cmd/torque", now_ns, {
+                    "stamp_ns": now_ns, "seq": None, "tau_l": None, "tau_r": None,
+                    "accepted": False, "reason": "listen_only: this daemon sends nothing"})
+            return
         if name == "cmd/torque":
             r = self.gate.check(payload, now_ns / 1e9)
             if isinstance(r, Rejection):
@@ -363,6 +375,11 @@ class Daemon:
                       "torque": {"tripped": tp.tripped.name if tp and tp.tripped else None,
                                  "latched": bool(tp and tp.latched)}})
             ok &= proto.imu.state.value == "streaming" and not drv.bus_down
+        if self.listener is not None:
+            lc = self.listener.counts
+            h["listen"] = {**lc, "down": self.listener.bus_down,
+                           "error": self.listener.bus_error}
+            ok &= not self.listener.bus_down
         est = pipe.est
         if est is not None:
             ekf = est.feed.ekf
@@ -439,6 +456,14 @@ class Daemon:
         # hundreds of ms, long enough to stall the CAN path and trip the drives' liveness)
         FrameEstimator(cfg, start=str(cfg.tables["daemon"]["start"]))
         self.gc.engage()
+        if self.opt.listen:
+            # no start-up to read the drives' constants from: the configuration's, as in a
+            # replay; no stand to leave either: the estimator starts from what it sees
+            dt = cfg.drivetrain()
+            c = DriveConstants(dt.k_p, dt.switching_frequency_hz, dt.k_i)
+            self.pipe.begin({Side.LEFT: c, Side.RIGHT: c}, "flying")
+            self.listener = BusListener(cfg.open_bus(), self.pipe.frame).start()
+            return
         bus = self._open_bus()
         self.driver = KrangDriver(bus, cfg.protocol_config(), on_frame=self.pipe.frame,
                                   owns_bus=True)
@@ -469,14 +494,14 @@ class Daemon:
         return status
 
     def _loop(self) -> int:
-        assert self.driver is not None and self.pipe is not None
+        assert self.pipe is not None
         period = 1.0 / float(self.config.tables["daemon"]["health_hz"])
         t_end = None if self.opt.duration_s is None else time.monotonic() + self.opt.duration_s
         next_health = time.monotonic()
         while not self.stop_requested.is_set():
-            if self.driver.error is not None:
-                print(f"krang run: the CAN I/O thread failed: {self.driver.error}",
-                      file=sys.stderr)
+            io = self.driver or self.listener
+            if io is not None and io.error is not None:
+                print(f"krang run: the CAN I/O thread failed: {io.error}", file=sys.stderr)
                 return 1
             now = time.monotonic()
             if t_end is not None and now >= t_end:
@@ -501,6 +526,8 @@ class Daemon:
         t0 = time.monotonic()
         if self.driver is not None:
             self.driver.close()  # zero current, Shutdown controlword, I/O thread joined (1 s)
+        if self.listener is not None:
+            self.listener.close()
         self.shutdown_times["motors_s"] = time.monotonic() - t0
         if self.sim is not None:
             try:
