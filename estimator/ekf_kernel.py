@@ -176,6 +176,79 @@ def _torque_var(mc: Vec, tc: Vec, x: Vec, tau: Vec) -> tuple[float, float]:
 
 
 @njit(cache=True)
+def _transition(J: Vec, dt: float, decay: float, a_d: float, F: Vec) -> None:
+    """F_d = I + F dt + the dt²/2 terms of the positions, from J = ∂qdd/∂state (3,18); F
+    must be the identity outside the entries written here."""
+    half = 0.5 * dt * dt
+    for i in range(3):
+        for k in range(2, 6):
+            F[i, k] = J[i, k] * half
+            F[3 + i, k] = J[i, k] * dt
+        F[i, 3 + i] += dt
+        F[3 + i, 3 + i] += 1.0
+        for k in PARAM_COLS:
+            F[i, k] = J[i, k] * half
+            F[3 + i, k] = J[i, k] * dt
+    F[2, 2] += 1.0  # the one diagonal entry the loop above overwrote
+    F[14, 14] = decay
+    F[16, 16] = F[17, 17] = a_d
+
+
+@njit(cache=True)
+def _advance_mean(x: Vec, acc: Vec, dt: float, decay: float, a_d: float) -> None:
+    """Constant acceleration over the step: q += qd dt + qdd dt²/2, qd += qdd dt. (Euler's
+    q += qd_new dt would leave the rates behind by qdd dt/2: 1.4 mm/s at 2.7 m/s².) The push
+    decays over its time constant, the torque disturbances by their correlation."""
+    half = 0.5 * dt * dt
+    for i in range(3):
+        x[i] += x[3 + i] * dt + acc[i] * half
+        x[3 + i] += acc[i] * dt
+    x[14] *= decay
+    x[16] *= a_d
+    x[17] *= a_d
+
+
+@njit(cache=True)
+def _process_noise(mc: Vec, tc: Vec, x: Vec, tau: Vec, dt: float, a_d: float, Q: Vec) -> None:
+    """q_rate dt on the diagonal; the torque disturbances' σ²(1 - a²) on top."""
+    for i in range(N):
+        for j in range(N):
+            Q[i, j] = 0.0
+        Q[i, i] = tc[Q_RATE + i] * dt
+    vl, vr = _torque_var(mc, tc, x, tau)
+    Q[16, 16] += vl * (1.0 - a_d * a_d)
+    Q[17, 17] += vr * (1.0 - a_d * a_d)
+
+
+@njit(cache=True)
+def _propagate_covariance(F: Vec, P: Vec, Q: Vec, A: Vec) -> None:
+    """P = F P Fᵀ + Q, symmetrized, skipping F's zeros (F is the identity plus 6x9 + 3
+    entries); A (18,18) is scratch."""
+    for i in range(N):
+        for j in range(N):
+            A[i, j] = 0.0
+        for k in range(N):
+            f = F[i, k]
+            if f != 0.0:
+                for j in range(N):
+                    A[i, j] += f * P[k, j]
+    for i in range(N):
+        for j in range(N):
+            P[i, j] = Q[i, j]
+    for j in range(N):
+        for k in range(N):
+            f = F[j, k]
+            if f != 0.0:
+                for i in range(N):
+                    P[i, j] += A[i, k] * f
+    for i in range(N):
+        for j in range(i + 1, N):
+            m = 0.5 * (P[i, j] + P[j, i])
+            P[i, j] = m
+            P[j, i] = m
+
+
+@njit(cache=True)
 def predict(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, dt: float, n: int, F: Vec, Q: Vec,
             lin: Vec) -> None:
     """``n`` prediction steps of ``dt`` s each: the mean with the step's acceleration held
@@ -193,58 +266,10 @@ def predict(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, dt: float, n: int, F: Ve
     a_d = math.exp(-dt / tc[TORQUE_CORR])
     for _ in range(n):
         _qdd_now(mc, tc, x, tau, lin, acc)
-        half = 0.5 * dt * dt
-        for i in range(3):
-            for k in range(2, 6):
-                F[i, k] = J[i, k] * half
-                F[3 + i, k] = J[i, k] * dt
-            F[i, 3 + i] += dt
-            F[3 + i, 3 + i] += 1.0
-            for k in PARAM_COLS:
-                F[i, k] = J[i, k] * half
-                F[3 + i, k] = J[i, k] * dt
-        F[2, 2] += 1.0  # the one diagonal entry the loop above overwrote
-        F[14, 14] = decay
-        F[16, 16] = F[17, 17] = a_d
-        # constant acceleration over the step: q += qd dt + qdd dt²/2, qd += qdd dt. (Euler's
-        # q += qd_new dt would leave the rates behind by qdd dt/2: 1.4 mm/s at 2.7 m/s².)
-        for i in range(3):
-            x[i] += x[3 + i] * dt + acc[i] * half
-            x[3 + i] += acc[i] * dt
-        x[14] *= decay
-        x[16] *= a_d
-        x[17] *= a_d
-        for i in range(N):
-            for j in range(N):
-                Q[i, j] = 0.0
-            Q[i, i] = tc[Q_RATE + i] * dt
-        vl, vr = _torque_var(mc, tc, x, tau)
-        Q[16, 16] += vl * (1.0 - a_d * a_d)
-        Q[17, 17] += vr * (1.0 - a_d * a_d)
-        # A = F P, skipping F's zeros (F is the identity plus 6x9 + 3 entries)
-        for i in range(N):
-            for j in range(N):
-                A[i, j] = 0.0
-            for k in range(N):
-                f = F[i, k]
-                if f != 0.0:
-                    for j in range(N):
-                        A[i, j] += f * P[k, j]
-        # P = A Fᵀ + Q, symmetrized
-        for i in range(N):
-            for j in range(N):
-                P[i, j] = Q[i, j]
-        for j in range(N):
-            for k in range(N):
-                f = F[j, k]
-                if f != 0.0:
-                    for i in range(N):
-                        P[i, j] += A[i, k] * f
-        for i in range(N):
-            for j in range(i + 1, N):
-                m = 0.5 * (P[i, j] + P[j, i])
-                P[i, j] = m
-                P[j, i] = m
+        _transition(J, dt, decay, a_d, F)
+        _advance_mean(x, acc, dt, decay, a_d)
+        _process_noise(mc, tc, x, tau, dt, a_d, Q)
+        _propagate_covariance(F, P, Q, A)
         linearize(mc, tc, x, tau, lin)
 
 
@@ -363,101 +388,78 @@ def _chol_solve(L: Vec, n: int, b: Vec) -> None:
 
 
 @njit(cache=True)
-def measure(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, enc: Vec, rate: Vec,
-            gyro: Vec, accel: Vec, enc_l: Vec, enc_r: Vec, t: float, out: Vec, K: Vec,
-            stats: Vec, last_t: Vec) -> int:
-    """One batched update with the sensors whose arrays are not empty: ``enc`` (2,) rad,
-    ``rate`` (2,) rad/s, ``gyro`` (3,) rad/s, ``accel`` (3,) m/s², ``enc_l`` and ``enc_r``
-    (1,) rad, all taken at ``t`` s.
-    Each is gated on its own NIS against the gate for its dimension; the accepted ones
-    update x and P together (Joseph form, P symmetrized).
-
-    Writes ``out`` (layout above), the gain into K[:, :m], the per-sensor counts and gating
-    ring into ``stats`` and ``t`` into last_t[slot]. Returns m, the number of rows applied.
-    A non-positive-definite S is gated (NIS = inf)."""
-    z = np.empty(N_SENSOR_ROWS)
-    present = np.zeros(N_SLOTS, dtype=np.bool_)
-    for slot in range(N_SLOTS):
-        out[OUT_NIS + slot] = math.nan
-        out[OUT_ACCEPTED + slot] = 0.0
-        out[OUT_PRESENT + slot] = 0.0
-    for slot, v in enumerate((enc, rate, gyro, accel, enc_l, enc_r)):
-        if v.size == 0:
-            continue
-        present[slot] = True
-        for i in range(SENSOR_DIMS[slot]):
-            z[SENSOR_OFFSETS[slot] + i] = v[i]
-    y_out = out[OUT_Y:OUT_S]
-    S_out = out[OUT_S:OUT_NIS].reshape((N_SENSOR_ROWS, N_SENSOR_ROWS))
-    accepted = np.zeros(N_SLOTS, dtype=np.bool_)
-    Hs = np.empty((N_SENSOR_ROWS, N))
-    Rs = np.zeros((N_SENSOR_ROWS, N_SENSOR_ROWS))
+def _innovate(mc: Vec, tc: Vec, slot: int, x: Vec, P: Vec, tau: Vec, lin: Vec, z: Vec,
+              y_out: Vec, S_out: Vec, Hs: Vec, Rs: Vec, PHt: Vec) -> float:
+    """One sensor's rows: innovation y, H and R into the stacked arrays, P Hᵀ, its own
+    block of S; returns its NIS (inf when that block is not positive definite)."""
     h = np.empty(3)
     Hb = np.empty((3, N))
     Rb = np.empty((3, 3))
-    PHt = np.empty((N, N_SENSOR_ROWS))
-    for slot in range(N_SLOTS):
-        if not present[slot]:
-            continue
-        off = SENSOR_OFFSETS[slot]
-        m = sensor_model(mc, tc, slot, x, tau, lin, h, Hb, Rb)
-        for i in range(m):
-            y_out[off + i] = z[off + i] - h[i]
+    off = SENSOR_OFFSETS[slot]
+    m = sensor_model(mc, tc, slot, x, tau, lin, h, Hb, Rb)
+    for i in range(m):
+        y_out[off + i] = z[off + i] - h[i]
+        for k in range(N):
+            Hs[off + i, k] = Hb[i, k]
+        for k in range(m):
+            Rs[off + i, off + k] = Rb[i, k]
+    # P Hᵀ for these rows, and the sensor's own block of S
+    for r in range(off, off + m):
+        for i in range(N):
+            v = 0.0
             for k in range(N):
-                Hs[off + i, k] = Hb[i, k]
-            for k in range(m):
-                Rs[off + i, off + k] = Rb[i, k]
-        # P Hᵀ for these rows, and the sensor's own block of S
-        for r in range(off, off + m):
-            for i in range(N):
-                v = 0.0
-                for k in range(N):
-                    v += P[i, k] * Hs[r, k]
-                PHt[i, r] = v
-        Sb = np.empty((3, 3))
+                v += P[i, k] * Hs[r, k]
+            PHt[i, r] = v
+    Sb = np.empty((3, 3))
+    for a in range(m):
+        for b in range(m):
+            v = Rs[off + a, off + b]
+            for k in range(N):
+                v += Hs[off + a, k] * PHt[k, off + b]
+            Sb[a, b] = v
+            S_out[off + a, off + b] = v
+    yb = np.empty(3)
+    for a in range(m):
+        yb[a] = y_out[off + a]
+    nis = math.inf
+    if _cholesky(Sb, m):
+        _chol_solve(Sb, m, yb)
+        nis = 0.0
         for a in range(m):
-            for b in range(m):
-                v = Rs[off + a, off + b]
-                for k in range(N):
-                    v += Hs[off + a, k] * PHt[k, off + b]
-                Sb[a, b] = v
-                S_out[off + a, off + b] = v
-        yb = np.empty(3)
-        for a in range(m):
-            yb[a] = y_out[off + a]
-        nis = math.inf
-        if _cholesky(Sb, m):
-            _chol_solve(Sb, m, yb)
-            nis = 0.0
-            for a in range(m):
-                nis += y_out[off + a] * yb[a]
-            if not math.isfinite(nis):
-                nis = math.inf
-        ok = nis <= tc[GATES + m]
-        accepted[slot] = ok
-        out[OUT_NIS + slot] = nis
-        out[OUT_ACCEPTED + slot] = 1.0 if ok else 0.0
-        out[OUT_PRESENT + slot] = 1.0
-        last_t[slot] = t
-        stats[ST_COUNTS + 2 * slot + (0 if ok else 1)] += 1
-        # ring of the last RING outcomes (1 = gated), with a running sum
-        pos = stats[ST_POS + slot]
-        cell = ST_RING + RING * slot + pos
-        stats[ST_SUM + slot] += (0 if ok else 1) - stats[cell]
-        stats[cell] = 0 if ok else 1
-        stats[ST_POS + slot] = (pos + 1) % RING
-        if stats[ST_FILL + slot] < RING:
-            stats[ST_FILL + slot] += 1
-    # the accepted rows, stacked
-    rows = np.empty(N_SENSOR_ROWS, dtype=np.int64)
-    m = 0
-    for slot in range(N_SLOTS):
-        if accepted[slot]:
-            for i in range(SENSOR_DIMS[slot]):
-                rows[m] = SENSOR_OFFSETS[slot] + i
-                m += 1
-    if m == 0:
-        return 0
+            nis += y_out[off + a] * yb[a]
+        if not math.isfinite(nis):
+            nis = math.inf
+    return nis
+
+
+@njit(cache=True)
+def _count(stats: Vec, slot: int, ok: bool) -> None:
+    """The outcome into the counts and the ring of the last RING outcomes (1 = gated)."""
+    stats[ST_COUNTS + 2 * slot + (0 if ok else 1)] += 1
+    pos = stats[ST_POS + slot]
+    cell = ST_RING + RING * slot + pos
+    stats[ST_SUM + slot] += (0 if ok else 1) - stats[cell]
+    stats[cell] = 0 if ok else 1
+    stats[ST_POS + slot] = (pos + 1) % RING
+    if stats[ST_FILL + slot] < RING:
+        stats[ST_FILL + slot] += 1
+
+
+@njit(cache=True)
+def _recount_as_gated(stats: Vec, slot: int) -> None:
+    """The last outcome ``_count`` recorded as accepted becomes gated."""
+    stats[ST_COUNTS + 2 * slot] -= 1
+    stats[ST_COUNTS + 2 * slot + 1] += 1
+    cell = ST_RING + RING * slot + (stats[ST_POS + slot] - 1) % RING
+    stats[cell] = 1
+    stats[ST_SUM + slot] += 1
+
+
+@njit(cache=True)
+def _joint_update(x: Vec, P: Vec, Hs: Vec, Rs: Vec, PHt: Vec, y_out: Vec, rows: Vec, m: int,
+                  K: Vec) -> bool:
+    """The accepted rows ``rows[:m]`` together: K = P Hᵀ S⁻¹, x += K y, P in Joseph form,
+    symmetrized. False (nothing applied) when their joint S is not positive definite."""
     S = np.empty((m, m))
     HPHt = np.empty((m, m))
     for a in range(m):
@@ -467,16 +469,8 @@ def measure(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, enc: Vec, rate
                 v += Hs[rows[a], k] * PHt[k, rows[b]]
             HPHt[a, b] = v
             S[a, b] = v + Rs[rows[a], rows[b]]
-    if not _cholesky(S, m):  # the blocks were SPD, the whole is not: apply nothing
-        for slot in range(N_SLOTS):
-            if accepted[slot]:  # and count them as gated
-                out[OUT_ACCEPTED + slot] = 0.0
-                stats[ST_COUNTS + 2 * slot] -= 1
-                stats[ST_COUNTS + 2 * slot + 1] += 1
-                cell = ST_RING + RING * slot + (stats[ST_POS + slot] - 1) % RING
-                stats[cell] = 1
-                stats[ST_SUM + slot] += 1
-        return 0
+    if not _cholesky(S, m):
+        return False
     # K = P Hᵀ S⁻¹, row by row: S K[i]ᵀ = (P Hᵀ)[i]ᵀ
     col = np.empty(m)
     for i in range(N):
@@ -512,4 +506,66 @@ def measure(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, enc: Vec, rate
             for a in range(m):
                 w += -K[j, a] * PHt[i, rows[a]] - X[j, a] * K[i, a] + KR[j, a] * K[i, a]
             P[i, j] = P[j, i] = 0.5 * (v + w)
+    return True
+
+
+@njit(cache=True)
+def measure(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, enc: Vec, rate: Vec,
+            gyro: Vec, accel: Vec, enc_l: Vec, enc_r: Vec, t: float, out: Vec, K: Vec,
+            stats: Vec, last_t: Vec) -> int:
+    """One batched update with the sensors whose arrays are not empty: ``enc`` (2,) rad,
+    ``rate`` (2,) rad/s, ``gyro`` (3,) rad/s, ``accel`` (3,) m/s², ``enc_l`` and ``enc_r``
+    (1,) rad, all taken at ``t`` s.
+    Each is gated on its own NIS against the gate for its dimension; the accepted ones
+    update x and P together (Joseph form, P symmetrized).
+
+    Writes ``out`` (layout above), the gain into K[:, :m], the per-sensor counts and gating
+    ring into ``stats`` and ``t`` into last_t[slot]. Returns m, the number of rows applied.
+    A non-positive-definite S is gated (NIS = inf)."""
+    z = np.empty(N_SENSOR_ROWS)
+    present = np.zeros(N_SLOTS, dtype=np.bool_)
+    for slot in range(N_SLOTS):
+        out[OUT_NIS + slot] = math.nan
+        out[OUT_ACCEPTED + slot] = 0.0
+        out[OUT_PRESENT + slot] = 0.0
+    for slot, v in enumerate((enc, rate, gyro, accel, enc_l, enc_r)):
+        if v.size == 0:
+            continue
+        present[slot] = True
+        for i in range(SENSOR_DIMS[slot]):
+            z[SENSOR_OFFSETS[slot] + i] = v[i]
+    y_out = out[OUT_Y:OUT_S]
+    S_out = out[OUT_S:OUT_NIS].reshape((N_SENSOR_ROWS, N_SENSOR_ROWS))
+    accepted = np.zeros(N_SLOTS, dtype=np.bool_)
+    Hs = np.empty((N_SENSOR_ROWS, N))
+    Rs = np.zeros((N_SENSOR_ROWS, N_SENSOR_ROWS))
+    PHt = np.empty((N, N_SENSOR_ROWS))
+    for slot in range(N_SLOTS):
+        if not present[slot]:
+            continue
+        nis = _innovate(mc, tc, slot, x, P, tau, lin, z, y_out, S_out, Hs, Rs, PHt)
+        ok = nis <= tc[GATES + SENSOR_DIMS[slot]]
+        accepted[slot] = ok
+        out[OUT_NIS + slot] = nis
+        out[OUT_ACCEPTED + slot] = 1.0 if ok else 0.0
+        out[OUT_PRESENT + slot] = 1.0
+        last_t[slot] = t
+        _count(stats, slot, ok)
+    # the accepted rows, stacked
+    rows = np.empty(N_SENSOR_ROWS, dtype=np.int64)
+    m = 0
+    for slot in range(N_SLOTS):
+        if accepted[slot]:
+            for i in range(SENSOR_DIMS[slot]):
+                rows[m] = SENSOR_OFFSETS[slot] + i
+                m += 1
+    if m == 0:
+        return 0
+    if not _joint_update(x, P, Hs, Rs, PHt, y_out, rows, m, K):
+        # the blocks were SPD, the whole is not: nothing applied, all counted as gated
+        for slot in range(N_SLOTS):
+            if accepted[slot]:
+                out[OUT_ACCEPTED + slot] = 0.0
+                _recount_as_gated(stats, slot)
+        return 0
     return m
