@@ -125,23 +125,27 @@ def _replay(log: Path, cfg: KrangConfig, truth: np.ndarray, p: dict) -> dict:
     return out
 
 
-def one_run(job: tuple[str, float, int]) -> dict:
-    """One log, replayed twice: with the configured frame timing (what the daemon does
-    online) and with the timing identified from the log (what `krang replay` does)."""
-    scen, rate, seed = job
+def one_run(job: tuple[str, float, int, dict, bool]) -> dict:
+    """One log, replayed with the configured frame timing (what the daemon does online)
+    and, with ``identify``, with the timing identified from the log (`krang replay
+    --timing identify`). ``overrides``: [estimator] keys changed from the defaults."""
+    scen, rate, seed, overrides, identify = job
     p = plan(scen, seed)
     rec = record(p["duration"], p["profile"], p["pushes"], seed=seed, imu_rate_hz=rate,
                  timing=BusTiming(ready_spread_s=2e-4), slip=p["slip"])
     cfg = KrangConfig.default()
+    cfg.tables["estimator"].update(overrides)
+    identified, fit = None, None
     with tempfile.TemporaryDirectory() as d:
         log = write_log(Path(d) / "run.log", rec.lines)
         online = _replay(log, cfg, rec.truth, p)
-        frames = (lf for lf in read_log(log) if lf.frame.timestamp - T0 >= p["cut"])
-        fit = identify_timing(frames, cfg)
-        identified = _replay(log, with_timing(cfg, fit), rec.truth, p)
+        if identify:
+            frames = (lf for lf in read_log(log) if lf.frame.timestamp - T0 >= p["cut"])
+            fit = identify_timing(frames, cfg)
+            identified = _replay(log, with_timing(cfg, fit), rec.truth, p)
     return {"scenario": scen, "rate": rate, "seed": seed, "v": p["v"], "r": p["r"],
             "shove": p.get("shove"), "online": online, "identified": identified,
-            "timing": (fit.latency_s, fit.sigma_s)}
+            "timing": None if fit is None else (fit.latency_s, fit.sigma_s)}
 
 
 def _fmt_table(results: list[dict]) -> list[str]:
@@ -217,13 +221,21 @@ def main() -> None:
     ap.add_argument("--rates", default="1000,200")
     ap.add_argument("--jobs", type=int, default=mp.cpu_count())
     ap.add_argument("--out", default="bench-out")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="an [estimator] key changed from the defaults (repeatable)")
+    ap.add_argument("--no-identify", action="store_true",
+                    help="only the configured timing (no identified-timing replay)")
     args = ap.parse_args()
+    overrides = {}
+    for kv in args.set:
+        k, v = kv.split("=", 1)
+        overrides[k] = float(v)
     out = Path(args.out)
     (out / "real_bus_runs").mkdir(parents=True, exist_ok=True)
-    jobs = [(s, float(r), seed) for seed in range(args.runs)
+    jobs = [(s, float(r), seed, overrides, not args.no_identify) for seed in range(args.runs)
             for s in args.scenarios.split(",") for r in args.rates.split(",")]
 
-    def path_of(job: tuple[str, float, int]) -> Path:
+    def path_of(job: tuple) -> Path:
         return out / "real_bus_runs" / f"{job[0]}_{int(job[1])}_{job[2]}.pkl"
 
     todo = [j for j in jobs if not path_of(j).exists()]
@@ -232,15 +244,21 @@ def main() -> None:
     with mp.Pool(args.jobs) as pool:
         for res in tqdm(pool.imap_unordered(one_run, todo), total=len(todo), unit="run"):
             path_of((res["scenario"], res["rate"], res["seed"])).write_bytes(pickle.dumps(res))
+    if overrides:
+        print(f"[estimator] overrides: {overrides}")
     results = [pickle.loads(path_of(j).read_bytes()) for j in jobs]
     lines = [f"# Real-bus Monte Carlo, {args.runs} runs per scenario "
              f"({time.perf_counter() - t0:.0f} s)"]
     for variant, title in (("online", "configured frame timing (the daemon, online)"),
-                           ("identified", "timing identified from each log (krang replay)")):
+                           ("identified", "timing identified from each log (krang replay "
+                                          "--timing identify)")):
+        if any(r[variant] is None for r in results):
+            continue
         flat = [{**r[variant], "scenario": r["scenario"], "rate": r["rate"]} for r in results]
         lines += ["", f"## {title}", "", *_fmt_table(flat), *_fmt_targets(flat)]
-    lat = np.array([r["timing"][0] for r in results]) * 1e3
-    sig = np.array([r["timing"][1] for r in results]) * 1e6
+    fits = [r["timing"] for r in results if r["timing"] is not None]
+    lat = np.array([f[0] for f in fits] or [(np.nan, np.nan)]) * 1e3
+    sig = np.array([f[1] for f in fits] or [(np.nan, np.nan)]) * 1e6
     lines += ["", f"Identified latency left/right: {lat[:, 0].mean():.3f}/{lat[:, 1].mean():.3f}"
               f" ms (mean), spread {sig[:, 0].mean():.0f}/{sig[:, 1].mean():.0f} µs"]
     (out / "real_bus.md").write_text("\n".join(lines) + "\n")

@@ -1,7 +1,7 @@
 """Extended Kalman filter on the Kane model: fuses wheel encoders, gyro and accelerometer
 into x, ψ, φ and their rates, with gyro and accelerometer biases.
 
-State (18,), SI units::
+State (20,), SI units::
 
     0 x     forward distance, m        3 ẋ   m/s      6-8   gyro bias, rad/s (sensor axes)
     1 ψ     heading, rad               4 ψ̇   rad/s    9-11  accel bias, m/s² (sensor axes)
@@ -10,6 +10,7 @@ State (18,), SI units::
                                                        14 F push force on the body, N
                                                        15 c encoders' zero, rad
                                                        16-17 d_L, d_R torque disturbance, N·m
+                                                       18-19 δ_L, δ_R latency error, s
 
 Process model: the Kane dynamics (``WipModel``) driven by the wheel torques
 τ_i = η τ_cmd,i - b (θ̇_i + φ̇) + d_i, with the efficiency η (torque constant × gearbox)
@@ -24,6 +25,14 @@ given the analytic ∂qdd/∂state. Pushes are a state too: a horizontal force F
 nominal point of the body (``push_point``), a first-order Gauss-Markov process; without it
 the small model noise that makes the accelerometer bias observable through the dynamics
 could not follow a push.
+
+The drives' frames reach the host a latency after their sampling instant; the feed dates
+each the configured latency before its timestamp, and δ_L, δ_R are how much longer each
+drive's true latency is (a random constant, prior spread latency_sigma_s): the encoder
+reads θ - ω δ, ω its rate relative to the body. Unmodelled, a latency off by δ moves x and ψ
+by r ω δ while the filter, which trusts the encoders most, is sure of both (the real-bus
+Monte Carlo: ψ errors 20-50 σ); as states they carry that uncertainty, and are learned
+while the wheels accelerate.
 
 The encoders measure θ + φ + c, with c = -φ at their start-up zero. c is a state because
 that φ is itself only estimated: c starts perfectly anti-correlated with the initial pitch
@@ -67,7 +76,7 @@ __all__ = ["N_STATE", "SENSORS", "EkfTuning", "FlyingInit", "KrangEkf", "Standin
            "UpdateResult", "UpdateResults"]
 
 Vec = NDArray[np.float64]
-N_STATE = 18
+N_STATE = 20
 MAX_PENDING_TORQUES = 256  # torque commands held ahead of the filter's time
 DEG = math.pi / 180.0
 
@@ -83,7 +92,10 @@ class EkfTuning:
     torque_corr_s: float = 0.02  # s
     efficiency_walk: float = 2e-4  # 1/√s (η, b: nearly constant; temperature, wear)
     friction_walk: float = 2e-3  # N·m·s/rad/√s
-    push_sigma: float = 10.0  # N, stationary spread of the push force
+    # half of what it was: shoves raise it through the push alarm (below), so quiet
+    # driving is not estimated with a shove's uncertainty (at 3 N the alarm catches a
+    # 60 N push too late: balance_push ANEES 9.9, above its 4-run band; at 5 N 8.3)
+    push_sigma: float = 5.0  # N, stationary spread of the push force
     push_time_s: float = 0.3  # its correlation time
     push_point: tuple[float, float, float] = (0.0, 0.9, 0.0)  # m, x1y1z1
     # small: the model is trusted, which is what makes the accelerometer bias along the
@@ -102,6 +114,9 @@ class EkfTuning:
     encoder_latency_s: tuple[float, float] = (4e-4, 4e-4)  # s, left and right drive
     imu_latency_s: float = 4e-4  # s
     encoder_time_sigma_s: tuple[float, float] = (1.2e-4, 1.2e-4)  # s, left and right
+    # ... and the configured latency's own error δ (states 18-19): its prior spread and walk
+    latency_sigma_s: float = 2e-4  # s
+    latency_walk: float = 1e-5  # s/√s: a drive's latency may drift
     # a sensor gated for this long without a break means the filter is wrong, not the
     # sensor: the covariance of the states it sees is inflated until it is accepted again
     recover_after_s: float = 0.03  # s
@@ -110,7 +125,8 @@ class EkfTuning:
     # push_alarm_gain times its own and the torque disturbance's spread push_alarm_torque_gain
     push_alarm_nis: float = 12.0  # (3 dof: 3 is its mean)
     push_alarm_s: float = 0.01  # s, smoothing
-    push_alarm_gain: float = 400.0  # × the push force's process noise during the alarm
+    # 1600 × (5 N)²: the alarm's level, (200 N)² over the correlation time, as before
+    push_alarm_gain: float = 1600.0  # × the push force's process noise during the alarm
     push_alarm_torque_gain: float = 20.0  # on torque_abs_sigma, during the alarm
     gate_probability: float = 0.99999  # χ² gate: updates with a NIS beyond it are gated
     max_late_s: float = 0.005  # older samples are dropped
@@ -122,7 +138,7 @@ class EkfTuning:
                                       1e-4, 3e-3, 0.02, 0.02, 0.02,
                                      0.02 * DEG, 0.02 * DEG, 0.02 * DEG,
                                      0.004 * G0, 0.004 * G0, 0.004 * G0, 0.1, 0.5, 5.0, 0.0,
-                                     0.05, 0.05)
+                                     0.05, 0.05)  # states 0-17; 18-19: latency_sigma_s
 
 
 @dataclass(frozen=True)
@@ -305,6 +321,14 @@ class FlyingInit:
                          for i, w in enumerate(self._wheels)])
 
 
+def _initial_P(tn: EkfTuning) -> Vec:
+    """The initial covariance: init_sigma² on the diagonal, latency_sigma_s² for δ_L, δ_R."""
+    if len(tn.init_sigma) != N_STATE - 2:
+        raise ValueError(f"init_sigma needs {N_STATE - 2} values (states 0-17), "
+                         f"got {len(tn.init_sigma)}")
+    return np.diag(np.square([*tn.init_sigma, tn.latency_sigma_s, tn.latency_sigma_s]))
+
+
 def _tie_encoder_zero(P: Vec) -> Vec:
     """c = -φ at the start: the encoders' zero's row and column are φ's, negated."""
     P[15, :] = -P[2, :]
@@ -372,7 +396,7 @@ _RECOVER_STATES = (_ENC_STATES, _ENC_STATES, np.array([4, 5, 6, 7, 8]),
 # above): repeated recoveries must not grow P without bound (a sensor that disagrees for
 # seconds would otherwise overflow it to inf and NaN)
 _RECOVER_MAX_SIGMA = np.array([100.0, 2 * math.pi, 0.5, 5.0, 5.0, 5.0, 0.2, 0.2, 0.2,
-                               2.0, 2.0, 2.0, 1.0, 2.0, 1000.0, 1.0, 50.0, 50.0])
+                               2.0, 2.0, 2.0, 1.0, 2.0, 1000.0, 1.0, 50.0, 50.0, 1e-3, 1e-3])
 _SINGLE_ENC = (SENSORS.index("encoder_left"), SENSORS.index("encoder_right"))
 # wheel slip (KrangEkf._slip_detector): gated updates in a row, while the other encoder was
 # accepted within SLIP_OTHER_RECENT_S; the slip ends when the encoder's innovation changes
@@ -409,7 +433,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         self.r_imu = np.array(imu.position, dtype=float)
         self.x = np.zeros(N_STATE)
         self.x[12] = 1.0
-        self.P = np.diag(np.square(tn.init_sigma))
+        self.P = _initial_P(tn)
         self.t: float | None = None
         self.tau = np.zeros(2)
         self._torque_pending: deque[tuple[float, Vec]] = deque()
@@ -422,6 +446,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         self._K = np.zeros((N_STATE, N_SENSOR_ROWS))
         self._stats = np.zeros(kern.STATS_SIZE, dtype=np.int64)
         self._last_t = np.full(kern.N_SLOTS, np.nan)
+
         self._last_out: list[tuple[float, Vec] | None] = [None] * kern.N_SLOTS
         self.counts = {"predicts": 0, "late_dropped": 0, "late_applied": 0,
                        "push_alarms": 0}
@@ -493,6 +518,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         q[12] = tn.efficiency_walk**2
         q[13] = tn.friction_walk**2
         q[14] = 2.0 * tn.push_sigma**2 / tn.push_time_s
+        q[18:20] = tn.latency_walk**2
         tc[kern.GATES] = math.inf
         for k in range(1, N_SENSOR_ROWS + 1):
             tc[kern.GATES + k] = float(chi2.ppf(tn.gate_probability, k))
@@ -515,7 +541,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         if accel_bias is not None:
             self.x[9:12] = accel_bias
         self.x[15] = -phi  # the encoders' zero is this pose
-        P = np.diag(np.square(self.tuning.init_sigma))
+        P = _initial_P(self.tuning)
         if cov is not None:
             P[np.ix_(_INIT_IX, _INIT_IX)] = cov
         self.P = _tie_encoder_zero(P)
@@ -561,7 +587,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
                 break
         self.x[15] = -self.x[2]
         gb = math.radians(imu.gyro_bias_dps)
-        sig = np.array(self.tuning.init_sigma, dtype=float)
+        sig = np.sqrt(np.diag(_initial_P(self.tuning)))
         sig[2] = phi_sigma
         sig[3] = math.hypot(0.02, gb / mc[kern.BR])  # ẋ: wheels' rate window and φ̇'s bias
         sig[4] = 0.02
@@ -724,7 +750,9 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
             self._push_detector(t, float(nis))
         for i, slot in enumerate(_SINGLE_ENC):
             if zs[slot].size:
-                self._slip_detector(t, i, bool(out[kern.OUT_ACCEPTED + slot]))
+                # ahead: the encoder read more than the model in the wheel's own direction
+                ahead = out[kern.OUT_Y + SENSOR_OFFSETS[slot]] * out[kern.OUT_W + i] > 0.0
+                self._slip_detector(t, i, bool(out[kern.OUT_ACCEPTED + slot]), bool(ahead))
         if m:
             self.K = self._K[:, :m]
         return UpdateResults(t, out)
@@ -750,17 +778,19 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         self._last_recovery_t = t
         self._gated_since[slot] = np.nan
 
-    def _slip_detector(self, t: float, i: int, accepted: bool) -> None:
+    def _slip_detector(self, t: float, i: int, accepted: bool, ahead: bool) -> None:
         """A wheel slips (loses traction: its encoder runs fast) when its encoder is gated
-        ``SLIP_STREAK`` times in a row while the other wheel's is accepted and the IMU agrees
-        with the model (no shove). From then on that encoder is left out (``_slipping``),
+        ``SLIP_STREAK`` times in a row, each time ``ahead`` of the model (it read more than
+        the model in the wheel's own direction: a frame stamped late reads behind, a
+        spinning wheel ahead), while the other wheel's is accepted and the IMU agrees with
+        the model (no shove). From then on that encoder is left out (``_slipping``),
         and the lockout recovery, which would pull x and ψ to the slipping wheel, is not
         run for it."""
         other = _SINGLE_ENC[1 - i]
         last = self._last_out[other]
         other_ok = (last is not None and t - last[0] < SLIP_OTHER_RECENT_S
                     and bool(last[1][kern.OUT_ACCEPTED + other]))
-        if accepted or not other_ok or self.push_alarm:
+        if accepted or not ahead or not other_ok or self.push_alarm:
             self._slip_streak[i] = 0
             return
         self._slip_streak[i] += 1

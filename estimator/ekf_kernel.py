@@ -27,7 +27,7 @@ __all__ = ["LIN_SIZE", "N_SENSOR_ROWS", "OUT_SIZE", "SENSORS", "SENSOR_DIMS",
            "sensor_model"]
 
 Vec = NDArray[np.float64]
-N = 18  # state dimension (estimator.ekf.N_STATE)
+N = 20  # state dimension (estimator.ekf.N_STATE)
 PARAM_COLS = (12, 13, 14, 16, 17)  # η, b, push, torque disturbances: enter through qdd
 
 # measurement slots: both wheels' angles, both wheels' rates, gyro, accelerometer, and each
@@ -71,7 +71,7 @@ GATES = _tc.field(13)  # χ² gate by measurement dimension 0..12
 VAR_ENC_TIME = _tc.field(2)  # s², left/right timestamp spread of the drives' frames
 TC_SIZE = _tc.size
 
-# the linearization buffer ``lin`` (LIN_SIZE,): J = ∂qdd/∂state (3,18), qdd (3,),
+# the linearization buffer ``lin`` (LIN_SIZE,): J = ∂qdd/∂state (3,20), qdd (3,),
 # dtau = ∂qdd/∂τ (3,2), A⁻¹ (3,3), and the point (x, τ) it was taken at
 _lin = _Layout()
 LIN_J = _lin.field(3 * N)
@@ -91,6 +91,7 @@ OUT_S = _out.field(N_SENSOR_ROWS * N_SENSOR_ROWS)
 OUT_NIS = _out.field(N_SLOTS)
 OUT_ACCEPTED = _out.field(N_SLOTS)
 OUT_PRESENT = _out.field(N_SLOTS)
+OUT_W = _out.field(2)  # rad/s, the wheels' predicted rates relative to the body (prior)
 OUT_SIZE = _out.size
 
 # per-sensor statistics ``stats`` (STATS_SIZE,) int64: (updates, gated) per slot, then a ring
@@ -105,9 +106,10 @@ ST_RING = _st.field(N_SLOTS * RING)
 STATS_SIZE = _st.size
 
 
+
 @njit(cache=True)
 def linearize(mc: Vec, tc: Vec, x: Vec, tau: Vec, lin: Vec) -> None:
-    """qdd and J = ∂qdd/∂state (3,18) at the state x with the commanded torques tau, into
+    """qdd and J = ∂qdd/∂state (3,20) at the state x with the commanded torques tau, into
     ``lin`` (layout above), with the point they were taken at.
 
     Wheel torques τ_i = η τ_cmd,i - b (θ̇_i + φ̇) + d_i and a push F along x0 at the push
@@ -177,7 +179,7 @@ def _torque_var(mc: Vec, tc: Vec, x: Vec, tau: Vec) -> tuple[float, float]:
 
 @njit(cache=True)
 def _transition(J: Vec, dt: float, decay: float, a_d: float, F: Vec) -> None:
-    """F_d = I + F dt + the dt²/2 terms of the positions, from J = ∂qdd/∂state (3,18); F
+    """F_d = I + F dt + the dt²/2 terms of the positions, from J = ∂qdd/∂state (3,20); F
     must be the identity outside the entries written here."""
     half = 0.5 * dt * dt
     for i in range(3):
@@ -223,7 +225,7 @@ def _process_noise(mc: Vec, tc: Vec, x: Vec, tau: Vec, dt: float, a_d: float, Q:
 @njit(cache=True)
 def _propagate_covariance(F: Vec, P: Vec, Q: Vec, A: Vec) -> None:
     """P = F P Fᵀ + Q, symmetrized, skipping F's zeros (F is the identity plus 6x9 + 3
-    entries); A (18,18) is scratch."""
+    entries); A (20,20) is scratch."""
     for i in range(N):
         for j in range(N):
             A[i, j] = 0.0
@@ -255,7 +257,7 @@ def predict(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, dt: float, n: int, F: Ve
     constant, F_d its Jacobian (I + F dt + the dt²/2 terms of the positions),
     P = F_d P F_dᵀ + Q, then a new linearization.
 
-    F (18,18) must be the identity outside the entries written here; Q (18,18) receives the
+    F (20,20) must be the identity outside the entries written here; Q (20,20) receives the
     last step's process noise: q_rate dt on the diagonal, and for the torque disturbances,
     first-order Gauss-Markov processes of correlation time τ_c, σ²(1 - a²) with
     a = exp(-dt/τ_c) and σ² from ``_torque_var``."""
@@ -286,9 +288,17 @@ def _wheel_row(mc: Vec, tc: Vec, x: Vec, row: int, base: int, sign: float, h: Ve
     if base == 0:
         H[row, 15] = 1.0
         h[row] += x[15]
-        # a frame stamped σ_t off its sampling instant is off by (wheel rate) σ_t
         side = 0 if sign < 0.0 else 1
         rate = wheel_rates(mc, x[3], x[4], x[5])[side]
+        # the drive's latency is δ (state 18 + side) longer than the configured one the
+        # feed dated the frame with: the angle read is the one of δ earlier, θ - ω δ
+        dl = x[18 + side]
+        h[row] -= rate * dl
+        H[row, 18 + side] = -rate
+        H[row, 3] = -dl * mc[BR]
+        H[row, 4] = -dl * sign * mc[BL]
+        H[row, 5] = -dl
+        # a frame stamped σ_t off its sampling instant is off by (wheel rate) σ_t
         R[row, row] = tc[VAR_ENC] + rate * rate * tc[VAR_ENC_TIME + side]
     else:
         R[row, row] = tc[VAR_RATE]
@@ -297,7 +307,7 @@ def _wheel_row(mc: Vec, tc: Vec, x: Vec, row: int, base: int, sign: float, h: Ve
 @njit(cache=True)
 def sensor_model(mc: Vec, tc: Vec, slot: int, x: Vec, tau: Vec, lin: Vec, h: Vec, H: Vec,
                  R: Vec) -> int:
-    """Prediction h, Jacobian H (rows, 18) and noise R of sensor ``slot`` (index into
+    """Prediction h, Jacobian H (rows, 20) and noise R of sensor ``slot`` (index into
     SENSORS) at the state x; returns its dimension. Rows of h, H and R beyond it are left."""
     m = SENSOR_DIMS[slot]
     for i in range(m):
@@ -524,6 +534,9 @@ def measure(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, enc: Vec, rate
     A non-positive-definite S is gated (NIS = inf)."""
     z = np.empty(N_SENSOR_ROWS)
     present = np.zeros(N_SLOTS, dtype=np.bool_)
+    w = wheel_rates(mc, x[3], x[4], x[5])
+    out[OUT_W] = w[0]
+    out[OUT_W + 1] = w[1]
     for slot in range(N_SLOTS):
         out[OUT_NIS + slot] = math.nan
         out[OUT_ACCEPTED + slot] = 0.0

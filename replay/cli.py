@@ -45,9 +45,10 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                         "if the log starts still, or only from still standing data (default "
                         "for a daemon's MCAP log: as the daemon did)")
     p.add_argument("--timing", choices=("identify", "config"), default=None,
-                   help="the drives' frame latency and timestamp spread: identified from "
-                        "the first --identify-s of the log (default for CAN logs), or as "
-                        "configured (default for daemon MCAP logs: reproduces the daemon)")
+                   help="the drives' frame latency and timestamp spread: as configured "
+                        "(default; the spread is then estimated online, as the daemon "
+                        "does), or identified from the first --identify-s of the log "
+                        "first (on short or slow logs the fit can be far off)")
     p.add_argument("--identify-s", type=float, default=20.0, metavar="S",
                    help="seconds of log the timing is identified on (default 20)")
     p.add_argument("--compare", metavar="OTHER",
@@ -102,7 +103,10 @@ def run(args: argparse.Namespace) -> int:
               f"{info.begin_seq}, start '{start}'"
               + (f" (left the stand after frame {info.start_after_seq})"
                  if info.start_after_seq is not None else ""), file=sys.stderr)
-    timing = args.timing or ("config" if stats.format.startswith("mcap") else "identify")
+    # identification is opt-in: in the real-bus Monte Carlo (bench/bench_real_bus.py) a fit
+    # on 4 s of a flying start put a spread at its floor and gated 58% of an encoder's
+    # updates, where the configured timing with the online spread estimate gated < 1%
+    timing = args.timing or "config"
     if timing == "identify":
         from replay.timing import identify_timing, with_timing
 

@@ -58,6 +58,7 @@ _PDO_QUANTITY = {Pdo.POSITION: "position", Pdo.VELOCITY: "velocity", Pdo.CURRENT
 class DaemonOptions:
     sim: bool = False  # the virtual Krang in a child process, on a socket-pair bus
     listen: bool = False  # receive only: no start-up, nothing sent, commands refused
+    bus: Any = None  # with listen: an open python-can bus to listen on instead of [bus]'s
     duration_s: float | None = None  # wall seconds, None: until a signal
     log_dir: str | None = None  # overrides [log] dir
     zenoh: bool = True
@@ -462,7 +463,8 @@ class Daemon:
             dt = cfg.drivetrain()
             c = DriveConstants(dt.k_p, dt.switching_frequency_hz, dt.k_i)
             self.pipe.begin({Side.LEFT: c, Side.RIGHT: c}, "flying")
-            self.listener = BusListener(cfg.open_bus(), self.pipe.frame).start()
+            bus = self.opt.bus if self.opt.bus is not None else cfg.open_bus()
+            self.listener = BusListener(bus, self.pipe.frame).start()
             return
         bus = self._open_bus()
         self.driver = KrangDriver(bus, cfg.protocol_config(), on_frame=self.pipe.frame,

@@ -32,6 +32,7 @@ for that device (``encoder_latency_s`` per drive, ``imu_latency_s``).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,6 +47,13 @@ from krang_hw.protocol import CurrentCommandSeen, Event, Side, WheelFeedback
 
 START_MODES = ("stand", "auto", "flying")
 MOVING_WHEEL_RATE = 0.05  # rad/s relative to the body: above it the wheels turn
+# a drive's position stamped closer than this after its previous one was not stamped when it
+# arrived: a drive sending every millisecond cannot (queueing on the bus moves a frame by at
+# most a few hundred µs); a host that stalled stamps the frames it then reads together. Such
+# a position's time is unknown, so it is not used (counted as ``bunched``): dated with the
+# burst's stamp it would pull the filter back, and the next, newer positions would then look
+# like a spinning wheel. (The DMU's signals change too slowly for a late stamp to matter.)
+MIN_SAMPLE_SPACING_S = 2e-4
 
 __all__ = ["Estimate", "EstimatorFeed"]
 
@@ -90,7 +98,9 @@ class EstimatorFeed:
         self._zero: dict[Side, float] = {}
         self._current = [0.0, 0.0]
         self.counts = {"imu_updates": 0, "position_updates": 0, "currents": 0,
-                       "commands": 0, "late_dropped": 0, "before_init": 0, "other": 0}
+                       "commands": 0, "late_dropped": 0, "before_init": 0, "other": 0,
+                       "bunched": 0}
+        self._last_stamp = {Side.LEFT: -math.inf, Side.RIGHT: -math.inf}
 
     @property
     def initialized(self) -> bool:
@@ -180,6 +190,15 @@ class EstimatorFeed:
         self.counts["other"] += 1
         return False
 
+    def _bunched(self, key: Side, t: float) -> bool:
+        """The position's stamp is too close to its predecessor's (MIN_SAMPLE_SPACING_S)."""
+        last = self._last_stamp[key]
+        self._last_stamp[key] = t
+        if t - last < MIN_SAMPLE_SPACING_S:
+            self.counts["bunched"] += 1
+            return True
+        return False
+
     def _imu(self, ev: ImuSample) -> bool:
         t = ev.t - self._lat_imu
         if not self.initialized:
@@ -192,6 +211,8 @@ class EstimatorFeed:
 
     def _position_update(self, ev: WheelFeedback) -> bool:
         assert ev.value is not None
+        if self._bunched(ev.side, ev.t):
+            return False
         t = ev.t - self._lat_enc[ev.side]
         self._position[ev.side] = ev.value
         if not self.initialized:

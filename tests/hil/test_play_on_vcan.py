@@ -3,8 +3,9 @@ them: a recorded drive played onto vcan0 reaches the listening daemon frame for 
 order; the daemon sends nothing; its estimates are what `krang replay` of its own log gives,
 bit for bit.
 
-The guest may run Python 20-40x slower than the host: the log is played ``hil_scale`` times
-slower than recorded, so the frame rate stays near what the guest carries."""
+The guest may run Python 20-40x slower than the host: the log is played 4 x ``hil_scale``
+times slower than recorded (about 250 frames/s under TCG), or the daemon falls behind and
+the kernel drops frames from its full socket buffer (at 1,000 frames/s it got half)."""
 
 from __future__ import annotations
 
@@ -29,7 +30,7 @@ pytestmark = pytest.mark.hil
 
 def test_a_played_log_feeds_the_listening_daemon(vcan_channel: str, tmp_path: Path,
                                                  hil_scale: float) -> None:
-    lines, _ = record(1.2, DRIVE_AND_TURN, seed=7)
+    lines, _ = record(0.8, DRIVE_AND_TURN, seed=7)
     log = write_log(tmp_path / "drive.log", lines[len(lines) // 2:])  # moving, mid-stream
     want = [(lf.frame.can_id, lf.frame.data.hex()) for lf in read_log(log)]
     logs = tmp_path / "logs"
@@ -42,7 +43,7 @@ def test_a_played_log_feeds_the_listening_daemon(vcan_channel: str, tmp_path: Pa
                  60 * hil_scale, "the listening daemon's log")
         time.sleep(0.5 * hil_scale)
         play = subprocess.run([sys.executable, "-m", "krang_hw.cli", "play", str(log),
-                               "--channel", vcan_channel, "--speed", f"{1.0 / hil_scale}"],
+                               "--channel", vcan_channel, "--speed", f"{0.25 / hil_scale}"],
                               capture_output=True, text=True, timeout=120 * hil_scale)
         assert play.returncode == 0, play.stderr
         time.sleep(0.5 * hil_scale)
@@ -63,7 +64,10 @@ def test_a_played_log_feeds_the_listening_daemon(vcan_channel: str, tmp_path: Pa
             elif ch.topic == "/state":
                 states.append(json.loads(m.data))
     assert sent == 0
-    assert got == want  # every frame, in order, nothing else on the bus
+    first_diff = next((i for i, (a, b) in enumerate(zip(got, want, strict=False)) if a != b),
+                      min(len(got), len(want)))
+    # every frame, in order, nothing else on the bus
+    assert got == want, f"{len(got)} of {len(want)} frames; first difference at {first_diff}"
     info = daemon_log_info(f)
     assert info is not None and info.config_toml is not None
     rep = Replay(KrangConfig.loads(info.config_toml), start=str(info.start_mode),

@@ -25,6 +25,7 @@ def moving_ekf(seed: int = 0) -> KrangEkf:
     ekf.x[:6] = [0.3, 0.2, rng.normal(0, 0.1), 0.8, 0.5, -0.4]
     ekf.x[6:12] = rng.normal(0, 0.01, 6)
     ekf.x[12:18] = [0.95, 0.4, 12.0, -0.02, 0.03, -0.04]
+    ekf.x[18:20] = [3e-4, -2e-4]  # latency errors, s
     ekf.tau = np.array([10.0, -4.0])
     ekf._linearize()
     return ekf
@@ -255,15 +256,17 @@ def test_batched_update_equals_the_textbook_joseph_update() -> None:
 
 def test_one_wheel_at_a_time_equals_both_together() -> None:
     """Each drive's position comes in its own frame: two one-wheel updates at the same time
-    give what one two-wheel update gives (the encoders' model is linear)."""
+    give what one two-wheel update gives, up to the relinearization between them (the
+    encoders' model is linear but for the latency term ω δ, bilinear: measured 2e-9 m/s
+    on ẋ, 4e-7 of δ)."""
     a, b = moving_ekf(4), moving_ekf(4)
     a.t = b.t = 0.0
     z = a.measurement_model("encoders")[0] + np.array([4e-5, -3e-5])
     a.update(0.0, encoders=z)
     b.update(0.0, encoder_left=z[0])
     b.update(0.0, encoder_right=float(z[1]))
-    np.testing.assert_allclose(b.x, a.x, rtol=1e-9, atol=1e-13)
-    np.testing.assert_allclose(b.P, a.P, rtol=1e-6, atol=1e-15)
+    np.testing.assert_allclose(b.x, a.x, rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(b.P, a.P, rtol=1e-4, atol=1e-15)
     assert b.sensor_counts == {"encoder_left": {"updates": 1, "gated": 0},
                                "encoder_right": {"updates": 1, "gated": 0}}
 
