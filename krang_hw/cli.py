@@ -42,7 +42,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         print("krang run: --listen and --sim exclude each other (the simulator needs "
               "the daemon's commands)", file=sys.stderr)
         return 2
-    opts = DaemonOptions(sim=args.sim, listen=args.listen, duration_s=args.duration,
+    opts = DaemonOptions(sim=args.sim, listen=args.listen, foxglove_port=args.foxglove,
+                         duration_s=args.duration,
                          log_dir=args.log_dir,
                          zenoh=not args.no_zenoh, status_line=not args.quiet,
                          sim_kwargs={"pushes": tuple(args.sim_push)} if args.sim_push else {})
@@ -154,6 +155,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="receive only: no start-up, nothing ever sent, torque commands "
                             "refused; the estimator starts in motion from the frames it "
                             "sees (beside another controller, or on a log from `krang play`)")
+        p.add_argument("--foxglove", nargs="?", type=int, const=8765, default=None,
+                       metavar="PORT", help="serve state, sensors and health live to the "
+                       "Foxglove app over its WebSocket protocol (default port 8765; open "
+                       "ws://localhost:PORT in Foxglove)")
         p.add_argument("--no-log", action="store_true", help="no MCAP log")
         p.add_argument("--no-zenoh", action="store_true", help="no zenoh session (log only)")
         p.add_argument("-q", "--quiet", action="store_true", help="no live status line")

@@ -59,6 +59,7 @@ class DaemonOptions:
     sim: bool = False  # the virtual Krang in a child process, on a socket-pair bus
     listen: bool = False  # receive only: no start-up, nothing sent, commands refused
     bus: Any = None  # with listen: an open python-can bus to listen on instead of [bus]'s
+    foxglove_port: int | None = None  # serve the live channels to Foxglove on this port
     duration_s: float | None = None  # wall seconds, None: until a signal
     log_dir: str | None = None  # overrides [log] dir
     zenoh: bool = True
@@ -222,6 +223,7 @@ class Daemon:
         self.sim: Any = None
         self.log: McapLog | None = None
         self.link: Any = None
+        self.live: Any = None  # FoxgloveLive with --foxglove
         self.pipe: Pipeline | None = None
         self.started_at = time.monotonic()
         self.budget_percent = 0.0  # the configured bus load, checked at open
@@ -413,9 +415,13 @@ class Daemon:
             h["sim"] = {"t": self._truth[0] if self._truth else None,
                         "running": self.sim.poll() is None}
         h["ok"] = bool(ok)
+        if self.live is not None:
+            h["foxglove"] = dict(self.live.counts)
         data = messages.encode(h)
         if self.link is not None:
             self.link.put("health", data)
+        if self.live is not None:
+            self.live.put("health", data)
         if self.log is not None:
             self.log.write("health", time.time_ns(), data)
         return h
@@ -445,6 +451,17 @@ class Daemon:
 
             self.link = ZenohLink(zt, self.on_command)
             publish = self.link.put
+        if self.opt.foxglove_port is not None:
+            from krang_hw.app.foxglove_live import FoxgloveLive
+
+            live = self.live = FoxgloveLive(port=self.opt.foxglove_port)
+            zput = publish
+
+            def publish(name: str, payload: bytes, frame_t: float | None = None) -> None:
+                live.put(name, payload)
+                if zput is not None:
+                    zput(name, payload, frame_t)
+
         self.pipe = Pipeline(cfg, self.log, publish,
                              sensors_every=int(cfg.tables["daemon"]["sensors_every"]))
         self.pipe.on_state = self.opt.on_state
@@ -550,6 +567,8 @@ class Daemon:
             print("krang run: the zenoh session did not close within 2 s; exiting anyway",
                   file=sys.stderr)
         self.shutdown_times["zenoh_s"] = time.monotonic() - t2
+        if self.live is not None:
+            self.live.close()
         for sig, prev in self._prev_handlers.items():
             signal.signal(sig, prev)
         self._prev_handlers.clear()

@@ -1,5 +1,6 @@
-"""`krang run --listen` on a recorded drive put onto a bus by `krang play`: the daemon, which
-sends nothing and starts in motion, estimates what `krang replay` of the same log does.
+"""`krang run --listen --foxglove` on a recorded drive put onto a bus by `krang play`: the
+daemon, which sends nothing and starts in motion, estimates what `krang replay` of the same
+log does, and a Foxglove WebSocket client sees its state live, as the log has it.
 The player runs in a process of its own on a socket-pair bus, as it would beside a daemon
 on the robot; the frames reach the daemon stamped anew (by the player, when it sends
 them), so the two agree within that timing's effect, not bit for bit. (In one process the
@@ -11,6 +12,7 @@ import json
 import math
 import multiprocessing as mp
 import socket
+import struct
 import threading
 import time
 from pathlib import Path
@@ -26,6 +28,42 @@ from replay.engine import Replay
 from replay.logs import read_log
 from replay.play import play
 from tests.unit.drive_log import DRIVE_AND_TURN, record, write_log
+
+
+class _Viewer:
+    """A Foxglove WebSocket client (the protocol's JSON ops and binary message frames):
+    subscribes to every channel advertised and keeps what arrives, per topic."""
+
+    def __init__(self, port: int) -> None:
+        from websockets.sync.client import connect
+
+        self._conn = connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"])
+        self.ws = self._conn.__enter__()  # left in close()
+        self.channels: dict[str, dict] = {}
+        self.by_sub: dict[int, str] = {}
+        self.got: dict[str, list[bytes]] = {}
+        while len(self.channels) < 4:
+            op = json.loads(self.ws.recv(timeout=5))
+            for c in op.get("channels", []) if op["op"] == "advertise" else []:
+                self.channels[c["topic"]] = c
+        subs = [{"id": i, "channelId": c["id"]} for i, c in enumerate(self.channels.values())]
+        self.by_sub = {i: t for i, t in enumerate(self.channels)}
+        self.ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            for m in self.ws:
+                if isinstance(m, bytes) and m[:1] == b"\x01":  # message data
+                    (sub,) = struct.unpack_from("<I", m, 1)
+                    self.got.setdefault(self.by_sub[sub], []).append(m[13:])
+        except Exception:  # closed
+            pass
+
+    def close(self) -> None:
+        self._conn.__exit__(None, None, None)
+        self._thread.join(5)
 
 
 def _play(sock: socket.socket, log: Path, done: mp.Queue) -> None:
@@ -45,8 +83,10 @@ def played(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Daemon
         sk.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 22)
         sk.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
     daemon = Daemon(KrangConfig.default(), DaemonOptions(
-        listen=True, zenoh=False, log_dir=str(d / "logs"), bus=PairBus(ours, "listen")))
+        listen=True, zenoh=False, log_dir=str(d / "logs"), bus=PairBus(ours, "listen"),
+        foxglove_port=0))
     daemon.open()
+    viewer = _Viewer(daemon.live.port)
     loop = threading.Thread(target=daemon._loop)
     loop.start()
     ctx = mp.get_context("spawn")
@@ -57,6 +97,7 @@ def played(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Daemon
     player.join(10)
     theirs.close()
     time.sleep(0.3)
+    viewer.close()
     # a torque command to a listening daemon: refused, never on the bus
     daemon.on_command("cmd/torque", json.dumps({"seq": 1, "tau_l": 1.0, "tau_r": 1.0}).encode())
     daemon.stop_requested.set()
@@ -64,6 +105,7 @@ def played(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Daemon
     daemon.close()
     assert counts["sent"] == len(lines) - len(lines) // 3
     assert daemon.log is not None
+    daemon.viewer = viewer  # type: ignore[attr-defined]
     return log, daemon.log.files[0], daemon
 
 
@@ -130,3 +172,20 @@ def test_replaying_the_listening_daemons_log_reproduces_it(played: tuple[Path, P
         assert [st[k] for k in ("x", "psi", "phi", "xdot", "psidot", "phidot")] == \
             row.state.tolist()
 
+
+
+def test_foxglove_sees_the_state_live_as_the_log_has_it(played: tuple[Path, Path, Daemon]
+                                                        ) -> None:
+    _, mcap, daemon = played
+    viewer = daemon.viewer  # type: ignore[attr-defined]
+    for topic, c in viewer.channels.items():
+        assert c["encoding"] == "json" and c["schemaEncoding"] == "jsonschema", topic
+        assert json.loads(c["schema"])["title"].startswith("krang."), topic
+    assert set(viewer.channels) == {"/state", "/sensors/wheels", "/sensors/imu", "/health"}
+    with mcap.open("rb") as fh:
+        logged = [bytes(m.data) for _, _, m in
+                  make_reader(fh).iter_messages(topics=["/state"], log_time_order=False)]
+    live = viewer.got.get("/state", [])
+    assert len(live) > 0.95 * len(logged)
+    assert set(live) <= set(logged)  # the very messages the log has
+    assert viewer.got.get("/health") and viewer.got.get("/sensors/imu")
