@@ -83,7 +83,8 @@ class Pipeline:
         self.seq = 0
         self.est: FrameEstimator | None = None
         self.bus = BusMonitor(float(config.tables["bus"]["bitrate"]))
-        self.latency = Latency()
+        self.latency = Latency()  # frame's stamp → state out
+        self.processing = Latency()  # frame's reception here → state out
         self.start_requested = False
         self.on_state: Callable[[dict[str, Any]], None] | None = None
         self.on_start: Callable[[], None] | None = None
@@ -108,6 +109,7 @@ class Pipeline:
 
     def frame(self, f: Frame, direction: str) -> None:
         """From the driver (any thread): one frame received ("rx") or sent ("tx")."""
+        arrived = time.time()
         with self.lock:
             seq = self.seq
             self.seq += 1
@@ -120,11 +122,11 @@ class Pipeline:
             if est is None:
                 return
             try:
-                self._estimate(est, f, seq)
+                self._estimate(est, f, seq, arrived)
             except Exception:  # never let the estimator take the CAN path down
                 self.counts["estimator_errors"] += 1
 
-    def _estimate(self, est: FrameEstimator, f: Frame, seq: int) -> None:
+    def _estimate(self, est: FrameEstimator, f: Frame, seq: int, arrived: float) -> None:
         step = est.frame(f)
         for ev in step.events:
             if isinstance(ev, WheelFeedback):
@@ -139,7 +141,7 @@ class Pipeline:
                 self._sensor("sensors/imu", ev.t, data, self._n_imu)
                 self.counts["imu_msgs"] += 1
         if step.imu_update:
-            self._state(est, f.timestamp)
+            self._state(est, f.timestamp, arrived)
         if self.start_requested and not est.feed.initialized and est.feed.ready:
             e = est.start()
             if e is not None:
@@ -157,7 +159,7 @@ class Pipeline:
         if self.publish is not None and n % self.sensors_every == 0:
             self.publish(topic, data)
 
-    def _state(self, est: FrameEstimator, frame_t: float) -> None:
+    def _state(self, est: FrameEstimator, frame_t: float, arrived: float) -> None:
         e = est.estimate()
         if e is None:
             return
@@ -167,6 +169,7 @@ class Pipeline:
             self.publish("state", data, frame_t)  # latency measured when it is out
         else:
             self.latency.add(time.time() - frame_t)
+        self.processing.add(time.time() - arrived)
         if self.log is not None:
             self.log.write("state", int(e.t * 1e9), data)
         self.counts["states"] += 1
@@ -405,6 +408,7 @@ class Daemon:
         h["gc"] = self.gc.stats()
         h["cpu"] = self.cpu.snapshot()
         h["latency_s"] = pipe.latency.percentiles()
+        h["processing_s"] = pipe.processing.percentiles()
         if self.log is not None:
             st = self.log.status()
             h["log"] = st
