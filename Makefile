@@ -48,6 +48,7 @@ bench: $(STAMP)
 	$(PY) bench/bench_model.py
 	$(PY) bench/bench_can.py
 	$(PY) bench/bench_ekf_speed.py
+	$(PY) bench/bench_messages.py
 	$(PY) bench/bench_daemon.py
 
 bench-accuracy: $(STAMP)

@@ -20,11 +20,11 @@ receive stamp), ``stamp_ns`` the host's wall clock when the message was made.
 
 from __future__ import annotations
 
-import json
 import math
 from typing import Any
 
 import numpy as np
+import orjson
 
 __all__ = ["SCHEMAS", "STATE_FIELDS", "can_frame", "encode", "imu", "state", "wheel"]
 
@@ -111,41 +111,34 @@ def can_frame(t: float, can_id: int, data: bytes, seq: int) -> dict[str, Any]:
     return {"t": t, "id": can_id, "data": data.hex(), "seq": seq}
 
 
-# --- the hot path: the per-frame messages written directly as JSON text. Floats use repr,
-# as json.dumps does (so they read back to the same double); non-finite ones become null.
-# About 4x faster than json.dumps of the dict, at 8,000 frames/s that is 5% of a core.
-
-def _num(v: float | None) -> str:
-    return repr(v) if v is not None and math.isfinite(v) else "null"
+# --- encoding: orjson (bench/bench_messages.py: 0.38 µs a CAN frame, 0.50 µs an IMU sample,
+# 1.8 µs a state, dict included, against 0.64 / 1.65 / 5.6 µs for hand-written JSON text,
+# 0.32 / 0.73 / 1.9 µs for msgspec and 3.0 / 4.2 / 6.9 µs for json.dumps). Floats are written in their shortest round-trip form, so they read back to
+# the same double (a replay compares them bit for bit); NaN and inf become null.
+_OPTS = orjson.OPT_NON_STR_KEYS | orjson.OPT_SERIALIZE_NUMPY
 
 
 def encode_can_frame(t: float, can_id: int, data: bytes, seq: int) -> bytes:
-    """``encode(can_frame(...))``, fast."""
-    return f'{{"t":{t!r},"id":{can_id},"data":"{data.hex()}","seq":{seq}}}'.encode()
+    """``encode(can_frame(...))``."""
+    return orjson.dumps({"t": t, "id": can_id, "data": data.hex(), "seq": seq}, option=_OPTS)
 
 
 def encode_wheel(t: float, side: str, quantity: str, value: float | None,
                  statusword: int) -> bytes:
-    """``encode(wheel(...))``, fast."""
-    return (f'{{"t":{t!r},"side":"{side}","quantity":"{quantity}","value":{_num(value)},'
-            f'"statusword":{statusword}}}').encode()
+    """``encode(wheel(...))``."""
+    return orjson.dumps({"t": t, "side": side, "quantity": quantity, "value": value,
+                         "statusword": statusword}, option=_OPTS)
 
 
 def encode_imu(t: float, seq: int, gyro: tuple[float, float, float],
                accel: tuple[float, float, float]) -> bytes:
-    """``encode(imu(...))``, fast."""
-    g, a = gyro, accel
-    return (f'{{"t":{t!r},"seq":{seq},"gyro":[{_num(g[0])},{_num(g[1])},{_num(g[2])}],'
-            f'"accel":[{_num(a[0])},{_num(a[1])},{_num(a[2])}]}}').encode()
+    """``encode(imu(...))``."""
+    return orjson.dumps({"t": t, "seq": seq, "gyro": gyro, "accel": accel}, option=_OPTS)
 
 
 def encode_state(msg: dict[str, Any]) -> bytes:
-    """``encode(msg)`` for a ``state`` message, fast."""
-    parts = [f'"t":{msg["t"]!r},"stamp_ns":{msg["stamp_ns"]}']
-    parts += [f'"{n}":{_num(msg[n])}' for n in STATE_FIELDS + SIGMA_FIELDS]
-    parts.append(f'"torque_source":"{msg["torque_source"]}","ok":'
-                 f'{"true" if msg["ok"] else "false"}')
-    return ("{" + ",".join(parts) + "}").encode()
+    """``encode(msg)`` for a ``state`` message."""
+    return orjson.dumps(msg, option=_OPTS)
 
 
 def _finite(v: Any) -> Any:
@@ -164,9 +157,10 @@ def _finite(v: Any) -> Any:
 
 
 def encode(msg: dict[str, Any]) -> bytes:
-    """Compact JSON. Floats are written with ``repr`` (they read back to the same double:
-    a replay compares them bit for bit); non-finite numbers become null."""
+    """Compact JSON (orjson, above): floats that read back to the same double, non-finite
+    numbers as null, numpy values as plain ones; anything else JSON has no type for as its
+    ``str``."""
     try:
-        return json.dumps(msg, separators=(",", ":"), allow_nan=False).encode()
-    except (ValueError, TypeError):
-        return json.dumps(_finite(msg), separators=(",", ":"), allow_nan=False).encode()
+        return orjson.dumps(msg, option=_OPTS)
+    except TypeError:
+        return orjson.dumps(_finite(msg), option=_OPTS, default=str)

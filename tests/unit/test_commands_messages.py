@@ -84,12 +84,19 @@ finite = st.floats(allow_nan=False, allow_infinity=False)
 maybe = st.one_of(finite, st.just(math.nan), st.just(math.inf))
 
 
+def _reference(msg: dict) -> object:
+    """What the message must read back as: the standard library's JSON of it, non-finite
+    numbers as null, every float the same double."""
+    return json.loads(json.dumps(messages._finite(msg), allow_nan=False))
+
+
 @settings(deadline=None)
 @given(finite, st.integers(0, 0x7FF), st.binary(max_size=8), st.integers(0, 2**40))
 def test_fast_can_frame_encoding_is_the_schema_encoding(t: float, cid: int, data: bytes,
                                                         seq: int) -> None:
     fast = messages.encode_can_frame(t, cid, data, seq)
     assert fast == messages.encode(messages.can_frame(t, cid, data, seq))
+    assert json.loads(fast) == _reference(messages.can_frame(t, cid, data, seq))
     assert json.loads(fast)["t"] == t  # the same double back
 
 
@@ -98,15 +105,18 @@ def test_fast_can_frame_encoding_is_the_schema_encoding(t: float, cid: int, data
        st.integers(0, 0xFFFF))
 def test_fast_wheel_encoding_is_the_schema_encoding(t: float, side: str, v: float | None,
                                                     sw: int) -> None:
-    assert messages.encode_wheel(t, side, "position", v, sw) == messages.encode(
-        messages.wheel(t, side, "position", v, sw))
+    fast = messages.encode_wheel(t, side, "position", v, sw)
+    assert fast == messages.encode(messages.wheel(t, side, "position", v, sw))
+    assert json.loads(fast) == _reference(messages.wheel(t, side, "position", v, sw))
 
 
 @settings(deadline=None)
 @given(finite, st.integers(0, 255), st.tuples(maybe, maybe, maybe),
        st.tuples(maybe, maybe, maybe))
 def test_fast_imu_encoding_is_the_schema_encoding(t: float, seq: int, g: tuple, a: tuple) -> None:
-    assert messages.encode_imu(t, seq, g, a) == messages.encode(messages.imu(t, seq, g, a))
+    fast = messages.encode_imu(t, seq, g, a)
+    assert fast == messages.encode(messages.imu(t, seq, g, a))
+    assert json.loads(fast) == _reference(messages.imu(t, seq, g, a))
 
 
 @settings(deadline=None)
@@ -116,6 +126,7 @@ def test_fast_state_encoding_is_the_schema_encoding(t: float, x: list, s: list, 
     msg = messages.state(t, np.array(x), np.array(s), "commanded", ok, 123)
     fast = messages.encode_state(msg)
     assert fast == messages.encode(msg)
+    assert json.loads(fast) == _reference(msg)
     back = json.loads(fast)
     assert all(back[k] == v or (v != v and back[k] is None) or (math.isinf(v) and back[k]
                is None) for k, v in msg.items())
