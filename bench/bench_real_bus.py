@@ -16,7 +16,9 @@ Scenarios (random per run, seeded):
 - ``slip``        the ``quiet`` drive with one wheel slipping (its encoder 20–50% fast for
                   0.2–0.5 s at 4–8 s);
 
-each with the DMU at 1 kHz and at 200 Hz (``@200``). Per scenario: φ, ẋ, x RMSE (after the
+and the closed-loop library's five (``krang_hw.sim.scenarios``: balance_push, accel_brake,
+spin, circle, recover_tilt) as they are, now with the real bus's timing; each with the DMU
+at 1 kHz and at 200 Hz (``@200``). Per scenario: φ, ẋ, x RMSE (after the
 first 0.5 s of the replay; x relative to where the filter started), the mean 6-state NEES,
 per sensor the mean NIS and the fraction of gated updates, recoveries, push alarms and
 slips; for shoves x and ẋ errors 0.5 s after the shove ends (the x error the shove added);
@@ -44,13 +46,14 @@ sys.path.insert(0, str(ROOT))
 from krang_hw.app.bus_recorder import T0, BusTiming, Slip, record, truth_at, write_log  # noqa: E402
 from krang_hw.app.config import KrangConfig  # noqa: E402
 from krang_hw.sim.plant import Push  # noqa: E402
+from krang_hw.sim.scenarios import SCENARIOS as LIBRARY  # noqa: E402
 from krang_hw.sim.scenarios import Profile  # noqa: E402
 from replay.engine import Replay  # noqa: E402
 from replay.logs import read_log  # noqa: E402
 from replay.timing import identify_timing, with_timing  # noqa: E402
 
 DEG = math.pi / 180.0
-SCENARIOS = ("quiet", "shove", "turn", "flying", "slip")
+SCENARIOS = ("quiet", "shove", "turn", "flying", "slip", *LIBRARY)
 RATES = (1000.0, 200.0)
 DURATION = 12.0
 SENSORS = ("gyro", "accel", "encoder_left", "encoder_right")
@@ -66,7 +69,12 @@ def _drive(rng: np.random.Generator, v_max: float, r_max: float, r_min: float = 
 
 def plan(scen: str, seed: int) -> dict:
     rng = np.random.default_rng([seed, SCENARIOS.index(scen)])
-    p: dict = {"pushes": (), "slip": None, "cut": 0.0, "duration": DURATION}
+    p: dict = {"pushes": (), "slip": None, "cut": 0.0, "duration": DURATION, "phi0": 0.0}
+    if scen in LIBRARY:  # the closed-loop library's, unchanged (its noise seeds differ)
+        sc = LIBRARY[scen]
+        p.update(profile=sc.profile, pushes=sc.pushes, duration=sc.duration, phi0=sc.phi0,
+                 v=0.0, r=0.0)
+        return p
     if scen in ("quiet", "shove", "slip"):
         p["profile"], p["v"], p["r"] = _drive(rng, 1.5, 1.2)
     elif scen == "turn":
@@ -132,7 +140,8 @@ def one_run(job: tuple[str, float, int, dict, bool]) -> dict:
     scen, rate, seed, overrides, identify = job
     p = plan(scen, seed)
     rec = record(p["duration"], p["profile"], p["pushes"], seed=seed, imu_rate_hz=rate,
-                 timing=BusTiming(ready_spread_s=2e-4), slip=p["slip"])
+                 timing=BusTiming(ready_spread_s=2e-4), slip=p["slip"],
+                 initial_pitch=p["phi0"])
     cfg = KrangConfig.default()
     cfg.tables["estimator"].update(overrides)
     identified, fit = None, None

@@ -76,10 +76,12 @@ class Recording(NamedTuple):
 
 def record(seconds: float, profile: Profile, pushes: tuple[Push, ...] = (), seed: int = 1,
            imu_rate_hz: float = 1000.0, timing: BusTiming | None = None,
-           slip: Slip | None = None, plant_robot: RobotParams | None = None) -> Recording:
+           slip: Slip | None = None, plant_robot: RobotParams | None = None,
+           initial_pitch: float = 0.0) -> Recording:
     """``seconds`` of driving ``profile`` with ``pushes`` (times s from the log's start);
     ``plant_robot`` the simulated robot when it differs from the reference (the controller
-    and every reader assume the reference)."""
+    and every reader assume the reference); ``initial_pitch`` rad: the robot's tilt when
+    the log starts (set after the drives' start-up, which the log does not show)."""
     timing = timing or BusTiming()
     rng = np.random.default_rng(seed)
     robot, drive = RobotParams.reference(), DriveTrain.reference()
@@ -103,6 +105,8 @@ def record(seconds: float, profile: Profile, pushes: tuple[Push, ...] = (), seed
         deliver(proto.poll(vk.t)[1])
     lines: list[tuple[float, str]] = []
     truth: list[tuple[float, ...]] = []
+    if initial_pitch:
+        vk.plant.set_pitch(initial_pitch)
     t_start = vk.t
     vk.plant.pushes = [replace(p, t_start=p.t_start + t_start) for p in pushes]  # log time
     x_ref = psi_ref = 0.0

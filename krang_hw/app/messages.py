@@ -113,8 +113,9 @@ def can_frame(t: float, can_id: int, data: bytes, seq: int) -> dict[str, Any]:
 
 # --- encoding: orjson (bench/bench_messages.py: 0.38 µs a CAN frame, 0.50 µs an IMU sample,
 # 1.8 µs a state, dict included, against 0.64 / 1.65 / 5.6 µs for hand-written JSON text,
-# 0.32 / 0.73 / 1.9 µs for msgspec and 3.0 / 4.2 / 6.9 µs for json.dumps). Floats are written in their shortest round-trip form, so they read back to
-# the same double (a replay compares them bit for bit); NaN and inf become null.
+# 0.32 / 0.73 / 1.9 µs for msgspec and 3.0 / 4.2 / 6.9 µs for json.dumps). Floats are
+# written in their shortest round-trip form, so they read back to the same double (a
+# replay compares them bit for bit); NaN and inf become null.
 _OPTS = orjson.OPT_NON_STR_KEYS | orjson.OPT_SERIALIZE_NUMPY
 
 
