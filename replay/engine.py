@@ -37,6 +37,7 @@ STATE_COLUMNS = ("t", "x", "psi", "phi", "xdot", "psidot", "phidot", "sigma_x", 
                  "sigma_phi", "sigma_xdot", "sigma_psidot", "sigma_phidot")
 CSV_COLUMNS = (*STATE_COLUMNS, "ok")
 BIN_S = 0.1  # s, the report's time bins at first
+_BITS = tuple(frame_bits_worst(n) for n in range(9))  # bit times of a frame by data length
 MAX_BINS = 4_000  # bins kept per statistic: beyond, neighbours merge and the width doubles
 MAX_SERIES = 20_000  # rows kept for the report's state plots
 
@@ -46,15 +47,22 @@ class TimeBins:
     a new bin would make one more, pairs of neighbours merge and the width doubles, so a
     statistic's memory is bounded for any log length and its bins still span the log."""
 
-    __slots__ = ("bins", "n", "width")
+    __slots__ = ("_last", "_last_k", "bins", "n", "width")
 
     def __init__(self, n: int) -> None:
         self.n = n  # values summed per bin
         self.width = BIN_S
         self.bins: dict[int, list[float]] = {}
+        self._last_k: int | None = None  # the bin of the last add, and its sums
+        self._last: list[float] = []
 
     def add(self, t: float, *values: float) -> None:
         k = int(t // self.width)
+        if k == self._last_k:  # most adds land in the bin of the one before
+            b = self._last
+            for i, v in enumerate(values):
+                b[i] += v
+            return
         b = self.bins.get(k)
         if b is None:
             if len(self.bins) >= MAX_BINS:
@@ -63,6 +71,7 @@ class TimeBins:
                 b = self.bins.get(k)
             if b is None:
                 b = self.bins[k] = [0.0] * self.n
+        self._last_k, self._last = k, b
         for i, v in enumerate(values):
             b[i] += v
 
@@ -74,6 +83,7 @@ class TimeBins:
                 m[i] += v
         self.bins = merged
         self.width *= 2.0
+        self._last_k = None
 
     def series(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(bin start times s (N,), sums (N, n)) in time order."""
@@ -147,7 +157,8 @@ class IdStats:
     max_gap: float = 0.0
     bits: int = 0
 
-    def add(self, t: float, n_data: int) -> None:
+    def add(self, t: float, bits: int) -> None:
+        """A frame at ``t`` s of ``bits`` bit times (``frame_bits_worst``)."""
         if self.count:
             dt = t - self.last
             self.dt_sum += dt
@@ -157,7 +168,7 @@ class IdStats:
             self.first = t
         self.count += 1
         self.last = t
-        self.bits += frame_bits_worst(min(n_data, 8))
+        self.bits += bits
 
     @property
     def rate_hz(self) -> float:
@@ -226,8 +237,9 @@ class Replay:
         st = self.ids.get(f.can_id)
         if st is None:
             st = self.ids[f.can_id] = IdStats()
-        st.add(t_rel, len(f.data))
-        self.bins_bits.add(t_rel, frame_bits_worst(min(len(f.data), 8)))
+        bits = _BITS[min(len(f.data), 8)]
+        st.add(t_rel, bits)
+        self.bins_bits.add(t_rel, bits)
         if self.begin_seq is not None and (lf.seq is None or lf.seq < self.begin_seq):
             return None
         step = self.est.frame(f)
