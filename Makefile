@@ -50,9 +50,10 @@ bench: $(STAMP)
 	$(PY) bench/bench_ekf_speed.py
 	$(PY) bench/bench_messages.py
 	$(PY) bench/bench_daemon.py
+	$(PY) bench/bench_replay.py --out bench-out
 
 bench-accuracy: $(STAMP)
 	$(PY) bench/bench_estimators.py --runs 50 --out bench-out
 
 clean:
-	rm -rf $(VENV) demo-out .pytest_cache
+	rm -rf $(VENV) demo-out bench-out .pytest_cache
