@@ -77,8 +77,7 @@ def live(seconds: float, out: Path) -> Path:
     print(f"  daemon CPU            {np.median(cpu):5.1f}% of one core (median of 10 Hz "
           f"samples; p90 {np.percentile(cpu, 90):.1f}%)")
     print(f"  frame → zenoh put     p50 {lat['p50'] * 1e3:.2f} ms  p99 {lat['p99'] * 1e3:.2f} ms"
-          f"  max {lat['max'] * 1e3:.2f} ms  ({lat['n']} states; from the frame's stamp: the "
-          "simulator's scheduled sampling + 0.4 ms)")
+          f"  max {lat['max'] * 1e3:.2f} ms  ({lat['n']} states; from the frame's stamp)")
     pr = last["processing_s"]
     print(f"  reception → put       p50 {pr['p50'] * 1e3:.2f} ms  p99 {pr['p99'] * 1e3:.2f} ms"
           f"  max {pr['max'] * 1e3:.2f} ms  (from the daemon's receive thread taking the frame)")

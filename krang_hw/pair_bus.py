@@ -1,9 +1,7 @@
 """A python-can bus over one end of a Unix SOCK_SEQPACKET socket pair: what one end sends,
 the other receives, stamped with the sender's host clock at send (as SocketCAN stamps a
-frame) unless the message carries a stamp of its own (the virtual Krang's: its frames'
-scheduled instants, so a busy host's late loop does not make late stamps). It joins the
-daemon and the virtual Krang in a child process (``krang run --sim``) on machines without
-CAN: in one process their Python threads would share one GIL, and
+frame). It joins the daemon and the virtual Krang in a child process (``krang run --sim``)
+on machines without CAN: in one process their Python threads would share one GIL, and
 together they need more than one core (measured: 110% of a core, frames 5 ms late).
 
 Datagrams: a CAN frame is ``b"F"`` + f64 timestamp + u16 id + u8 length + 8 data bytes;
@@ -35,11 +33,9 @@ class PairBus(can.BusABC):
         super().__init__(channel=channel, **kwargs)  # type: ignore[arg-type]
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        """The frame with the message's own timestamp if it has one (s since the epoch),
-        else the time of sending."""
         data = bytes(msg.data)
-        self._send(_FRAME.pack(b"F", msg.timestamp or time.time(), msg.arbitration_id,
-                               len(data), data.ljust(8, b"\0")))
+        self._send(_FRAME.pack(b"F", time.time(), msg.arbitration_id, len(data),
+                               data.ljust(8, b"\0")))
 
     def send_record(self, record: bytes) -> None:
         """An out-of-band datagram (first byte not ``F``)."""

@@ -20,10 +20,6 @@ import time
 import numpy as np
 
 TRUTH = struct.Struct("<cdd6d")
-# the simulated bus delivers each frame this long after its sampling instant: the
-# reference configuration's frame latency (it is a property of the robot's bus, which the
-# estimator's [estimator] encoder_latency_s / imu_latency_s describe)
-SIM_FRAME_LATENCY_S = 4e-4
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -52,8 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     vk = VirtualKrang(bus, robot=cfg.robot(), drivetrain=cfg.drivetrain(), imu=cfg.imu(),
                       imu_rate_hz=float(cfg.tables["imu"]["rate_hz"]), pushes=pushes,
                       left_node=int(cfg.tables["drives"]["left_node_id"]),
-                      right_node=int(cfg.tables["drives"]["right_node_id"]), seed=args.seed,
-                      frame_stamp_latency_s=SIM_FRAME_LATENCY_S)
+                      right_node=int(cfg.tables["drives"]["right_node_id"]), seed=args.seed)
     holder["vk"] = vk
     vk.on_stand = args.on_stand
 

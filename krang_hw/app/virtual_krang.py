@@ -34,15 +34,9 @@ class VirtualKrang:
                  time_scale: float = 1.0, imu_rate_hz: float = 1000.0, seed: int = 0,
                  dmu_streaming: bool = False, pushes: Sequence[Push] = (),
                  left_node: int = 0x20, right_node: int = 0x21, dt: float = 1e-3,
-                 initial_pitch: float = 0.0, owns_bus: bool = False,
-                 frame_stamp_latency_s: float | None = None) -> None:
-        """``frame_stamp_latency_s``: give each frame sent by the real-time loop the stamp of
-        its step's scheduled instant plus this latency, as a bus whose frames arrive that
-        long after their sampling would (for a bus that keeps the sender's stamp, the
-        socket-pair bus of ``krang run --sim``); None: the bus stamps them, when sent."""
+                 initial_pitch: float = 0.0, owns_bus: bool = False) -> None:
         if time_scale <= 0:
             raise ValueError("time_scale must be > 0 (1 = real time, 10 = ten times slower)")
-        self.frame_stamp_latency_s = frame_stamp_latency_s
         self.bus = bus
         self.owns_bus = owns_bus
         robot = robot or RobotParams.reference()
@@ -132,18 +126,10 @@ class VirtualKrang:
     def _sim_loop(self) -> None:
         wall_dt = self.plant.dt * self.time_scale
         next_t = time.monotonic()
-        to_wall = time.time() - next_t
-        lat = self.frame_stamp_latency_s
         while not self._stop.is_set():
-            # the step's sampling instant is its scheduled one: a late loop (a busy host)
-            # sends late, but what it sends was sampled on schedule, as a drive's would be
-            stamp = None if lat is None else next_t + to_wall + lat
             for f in self.step():
-                msg = to_message(f)
-                if stamp is not None:
-                    msg.timestamp = stamp
                 try:
-                    self.bus.send(msg)
+                    self.bus.send(to_message(f))
                     self.counters["tx"] += 1
                 except (can.CanError, OSError):
                     self.counters["tx_errors"] += 1
