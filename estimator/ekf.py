@@ -401,7 +401,7 @@ _SINGLE_ENC = (SENSORS.index("encoder_left"), SENSORS.index("encoder_right"))
 # wheel slip (KrangEkf._slip_detector): gated updates in a row, while the other encoder was
 # accepted within SLIP_OTHER_RECENT_S; the slip ends when the encoder's innovation changes
 # by less than SLIP_RATE_END rad/s over SLIP_SETTLE_S, or after SLIP_MAX_S
-SLIP_STREAK = 3
+SLIP_STREAK = 10  # 10 ms at 1 kHz: 3 let stamp jitter start phantom slips
 SLIP_OTHER_RECENT_S = 0.005
 SLIP_SETTLE_S = 0.03
 SLIP_RATE_END = 0.05
