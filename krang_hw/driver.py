@@ -4,7 +4,7 @@ One I/O thread owns reading the bus and the protocol's timers (start-up retries,
 toggle, liveness, the torque watchdog); ``command`` may be called from any thread. Every
 frame in and out can be tapped (``on_frame``) for logging; events go to ``on_event``.
 
-A bus that stops working (interface down, unplugged) is reported (``bus_down``, counted)
+A bus that stops working (interface down, unplugged) is reported (``link.down``, counted)
 and retried, and the loop resumes when it works again.
 
 Safety: ``close`` always sends zero current and the Shutdown controlword, and is called on
@@ -28,13 +28,12 @@ import can
 
 from krang_hw.frames import Frame, StartupError
 from krang_hw.imu_stream import ImuSample
+from krang_hw.link import LinkHealth
 from krang_hw.protocol import Event, KrangProtocol, ProtocolConfig, Side
 
 __all__ = ["KrangDriver", "WheelState"]
 
 POLL_INTERVAL_S = 0.002  # protocol timers run at least every 2 ms (the watchdog is 50 ms)
-BUS_DOWN_AFTER_ERRORS = 5  # consecutive receive errors: the interface is down
-BUS_DOWN_RETRY_S = 0.01  # while down, try again this often (the protocol timers still run)
 
 
 @dataclass(frozen=True)
@@ -76,9 +75,7 @@ class KrangDriver:
         self.owns_bus = owns_bus
         self.io = {"rx": 0, "tx": 0, "tx_errors": 0, "rx_errors": 0, "not_modelled": 0,
                    "callback_errors": 0, "bus_down": 0, "bus_recoveries": 0}
-        self.bus_down = False  # the interface stopped working (ip link set down, unplugged)
-        self.bus_error: str | None = None  # the last error, while down
-        self._tx_errors_in_row = 0
+        self.link = LinkHealth(self.io)  # the interface's up/down, from receives and sends
         self.last_imu: ImuSample | None = None
         self.error: BaseException | None = None
         self._lock = threading.RLock()
@@ -192,18 +189,11 @@ class KrangDriver:
             try:
                 self.bus.send(to_message(f))
                 self.io["tx"] += 1
-                self._tx_errors_in_row = 0
+                self.link.sent()
                 if self.on_frame is not None:
                     self._tap(Frame(f.can_id, f.data, time.time()), "tx")
             except (can.CanError, OSError) as exc:
-                # a SocketCAN interface that is down fails sends (ENETDOWN) while its
-                # receive just stays silent: the sends are what tell
-                self.io["tx_errors"] += 1
-                self._tx_errors_in_row += 1
-                if self._tx_errors_in_row >= BUS_DOWN_AFTER_ERRORS and not self.bus_down:
-                    self.bus_down = True
-                    self.io["bus_down"] += 1
-                    self.bus_error = f"send: {type(exc).__name__}: {exc}"
+                self.link.send_failed(exc)
 
     def _tap(self, frame: Frame, direction: str) -> None:
         try:
@@ -224,26 +214,15 @@ class KrangDriver:
 
     def _run(self) -> None:
         next_poll = self.clock()
-        errors = 0
         try:
             while not self._stop.is_set():
                 try:
                     msg = self.bus.recv(timeout=POLL_INTERVAL_S)
-                    errors = 0
-                    if self.bus_down and msg is not None:  # it works again: resume
-                        self.bus_down = False
-                        self.bus_error = None
-                        self.io["bus_recoveries"] += 1
+                    self.link.received(msg is not None)
                 except (can.CanError, OSError) as exc:
                     # down (ENETDOWN) or broken: report it and keep trying; the protocol's
                     # timers below still run, so lost drives trip the torque path as usual
-                    self.io["rx_errors"] += 1
-                    errors += 1
-                    if errors >= BUS_DOWN_AFTER_ERRORS and not self.bus_down:
-                        self.bus_down = True
-                        self.io["bus_down"] += 1
-                    self.bus_error = f"{type(exc).__name__}: {exc}"
-                    time.sleep(BUS_DOWN_RETRY_S if self.bus_down else POLL_INTERVAL_S)
+                    time.sleep(self.link.receive_failed(exc, POLL_INTERVAL_S))
                     msg = None
                 now = self.clock()
                 if msg is not None:

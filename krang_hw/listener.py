@@ -2,7 +2,7 @@
 and nothing ever sent. For a daemon that estimates beside another controller (the robot's
 own software drives the motors) or on a recorded drive played onto a bus (`krang play`).
 
-The interface going down and up again is reported (``bus_down``, counted) and survived, as
+The interface going down and up again is reported (``link.down``, counted) and survived, as
 in ``KrangDriver``'s I/O thread; a failing callback is counted, never fatal.
 """
 
@@ -14,8 +14,9 @@ from collections.abc import Callable
 
 import can
 
-from krang_hw.driver import BUS_DOWN_AFTER_ERRORS, BUS_DOWN_RETRY_S, from_message
+from krang_hw.driver import from_message
 from krang_hw.frames import Frame
+from krang_hw.link import LinkHealth
 
 __all__ = ["BusListener"]
 
@@ -30,8 +31,7 @@ class BusListener:
         self.owns_bus = owns_bus
         self.counts = {"rx": 0, "not_modelled": 0, "rx_errors": 0, "callback_errors": 0,
                        "bus_down": 0, "bus_recoveries": 0}
-        self.bus_down = False
-        self.bus_error: str | None = None
+        self.link = LinkHealth(self.counts)
         self.error: BaseException | None = None  # the thread died of this (a bug)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="krang-listen", daemon=True)
@@ -48,27 +48,16 @@ class BusListener:
             self.bus.shutdown()
 
     def _run(self) -> None:
-        errors = 0
         try:
             while not self._stop.is_set():
                 try:
                     msg = self.bus.recv(timeout=RECV_TIMEOUT_S)
                 except (can.CanError, OSError) as exc:
-                    self.counts["rx_errors"] += 1
-                    errors += 1
-                    if errors >= BUS_DOWN_AFTER_ERRORS and not self.bus_down:
-                        self.bus_down = True
-                        self.counts["bus_down"] += 1
-                    self.bus_error = f"{type(exc).__name__}: {exc}"
-                    time.sleep(BUS_DOWN_RETRY_S)
+                    time.sleep(self.link.receive_failed(exc))
                     continue
-                errors = 0
+                self.link.received(msg is not None)
                 if msg is None:
                     continue
-                if self.bus_down:  # frames again: resumed
-                    self.bus_down = False
-                    self.bus_error = None
-                    self.counts["bus_recoveries"] += 1
                 frame = from_message(msg)
                 if frame is None:
                     self.counts["not_modelled"] += 1

@@ -10,6 +10,8 @@ handed to ``on_record`` and not returned by ``recv``."""
 
 from __future__ import annotations
 
+import math
+import select
 import socket
 import struct
 import time
@@ -26,7 +28,9 @@ class PairBus(can.BusABC):
     def __init__(self, sock: socket.socket, channel: str = "pair",
                  on_record: Callable[[bytes], None] | None = None, **kwargs: object) -> None:
         self.sock = sock
-        self._timeout: float | None = -1.0  # the socket's current timeout (none set yet)
+        sock.settimeout(None)  # blocking: recv is non-blocking per call (MSG_DONTWAIT)
+        self._poll = select.poll()
+        self._poll.register(sock, select.POLLIN)
         self.on_record = on_record
         self.channel_info = f"socket pair '{channel}'"
         self.closed_by_peer = False
@@ -52,17 +56,19 @@ class PairBus(can.BusABC):
             raise can.CanOperationError(f"pair bus send failed: {exc}") from exc
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        # one poll + recv in the socket's own timeout (no exception while frames flow)
+        # While frames flow, one non-blocking recv each (no timeout to set, no poll); only
+        # an empty socket waits, in one poll bounded by what is left of ``timeout``.
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
-            left = None if deadline is None else max(0.0, deadline - time.monotonic())
-            if left != self._timeout:
-                self.sock.settimeout(left)
-                self._timeout = left
             try:
-                d = self.sock.recv(256)
-            except (TimeoutError, BlockingIOError):
-                return None, False
+                d = self.sock.recv(256, socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0.0:
+                    return None, False
+                if not self._poll.poll(None if left is None else max(1, math.ceil(left * 1e3))):
+                    return None, False
+                continue
             except OSError as exc:
                 raise can.CanOperationError(f"pair bus receive failed: {exc}") from exc
             if not d:

@@ -377,15 +377,15 @@ class Daemon:
             tp = proto.torque
             h.update({"drives": drives, "protocol": c,
                       "imu": proto.imu.state.value,
-                      "link": {"down": drv.bus_down, "error": drv.bus_error},
+                      "link": {"down": drv.link.down, "error": drv.link.error},
                       "torque": {"tripped": tp.tripped.name if tp and tp.tripped else None,
                                  "latched": bool(tp and tp.latched)}})
-            ok &= proto.imu.state.value == "streaming" and not drv.bus_down
+            ok &= proto.imu.state.value == "streaming" and not drv.link.down
         if self.listener is not None:
             lc = self.listener.counts
-            h["listen"] = {**lc, "down": self.listener.bus_down,
-                           "error": self.listener.bus_error}
-            ok &= not self.listener.bus_down
+            h["listen"] = {**lc, "down": self.listener.link.down,
+                           "error": self.listener.link.error}
+            ok &= not self.listener.link.down
         est = pipe.est
         if est is not None:
             ekf = est.feed.ekf

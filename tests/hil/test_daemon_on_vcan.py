@@ -165,12 +165,12 @@ def test_can_interface_down_and_up_is_detected_and_resumed(
     wait_for(lambda: daemon.pipe.counts["frames"] > 50, 5 * hil_scale, "frames")
     try:
         _ip(vcan_channel, "down")
-        wait_for(lambda: daemon.driver.bus_down, 3 * hil_scale, "the bus down report")
+        wait_for(lambda: daemon.driver.link.down, 3 * hil_scale, "the bus down report")
         h = daemon.health()
         assert h["link"]["down"] and h["link"]["error"] and not h["ok"]
     finally:
         _ip(vcan_channel, "up")
-    wait_for(lambda: not daemon.driver.bus_down, 3 * hil_scale, "the bus to come back")
+    wait_for(lambda: not daemon.driver.link.down, 3 * hil_scale, "the bus to come back")
     n = daemon.pipe.counts["frames"]
     wait_for(lambda: daemon.pipe.counts["frames"] > n + 50, 5 * hil_scale,
              "frames to flow again")
