@@ -3,7 +3,7 @@ beside a straightforward filterpy EKF with finite-difference Jacobians in the sa
 
     python bench/bench_ekf_speed.py
 
-Both filters have the same 20 states, noise and measurement models and call the same
+Both filters have the same 21 states, noise and measurement models and call the same
 compiled model code for f(x) and h(x); the baseline uses filterpy's own ``update`` (inverse
 of S, no Joseph form) three times per cycle and central finite differences for F and every
 H, where ours uses the analytic Jacobians, one batched Joseph update and the compiled cycle.

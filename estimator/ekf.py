@@ -1,7 +1,7 @@
 """Extended Kalman filter on the Kane model: fuses wheel encoders, gyro and accelerometer
 into x, ψ, φ and their rates, with gyro and accelerometer biases.
 
-State (20,), SI units::
+State (21,), SI units::
 
     0 x     forward distance, m        3 ẋ   m/s      6-8   gyro bias, rad/s (sensor axes)
     1 ψ     heading, rad               4 ψ̇   rad/s    9-11  accel bias, m/s² (sensor axes)
@@ -11,6 +11,7 @@ State (20,), SI units::
                                                        15 c encoders' zero, rad
                                                        16-17 d_L, d_R torque disturbance, N·m
                                                        18-19 δ_L, δ_R latency error, s
+                                                       20 ζ encoders' zero difference, rad
 
 Process model: the Kane dynamics (``WipModel``) driven by the wheel torques
 τ_i = η τ_cmd,i - b (θ̇_i + φ̇) + d_i, with the efficiency η (torque constant × gearbox)
@@ -29,12 +30,17 @@ could not follow a push.
 The drives' frames reach the host a latency after their sampling instant; the feed dates
 each the configured latency before its timestamp, and δ_L, δ_R are how much longer each
 drive's true latency is (a random constant, prior spread latency_sigma_s): the encoder
-reads θ - ω δ, ω its rate relative to the body. Unmodelled, a latency off by δ moves x and ψ
-by r ω δ while the filter, which trusts the encoders most, is sure of both (the real-bus
-Monte Carlo: ψ errors 20-50 σ); as states they carry that uncertainty, and are learned
-while the wheels accelerate.
+reads θ - (ω - ω₀) δ, ω its rate relative to the body and ω₀ the rate where its zero was
+read (0 on the stand). Unmodelled, a latency off by δ moves x and ψ by r ω δ while the
+filter, which trusts the encoders most, is sure of both (the real-bus Monte Carlo: ψ
+errors 20-50 σ); as states they carry that uncertainty, and are learned while the wheels
+accelerate.
 
-The encoders measure θ + φ + c, with c = -φ at their start-up zero. c is a state because
+The encoders measure θ + φ + c (and the heading as ψ + ζ), with c = -φ at their start-up
+zero. ζ is 0 after a standing start; a flying start takes the zero from angles read while
+the wheels turn, off by each one's noise and timing spread at its rate, and the difference
+of the two is a heading offset no sensor can see: ζ carries it (prior from the zero's
+spread, constant), so ψ's covariance does not shrink below it. c is a state because
 that φ is itself only estimated: c starts perfectly anti-correlated with the initial pitch
 error, so what the dynamics later learn about φ corrects x too.
 
@@ -76,7 +82,7 @@ __all__ = ["N_STATE", "SENSORS", "EkfTuning", "FlyingInit", "KrangEkf", "Standin
            "UpdateResult", "UpdateResults"]
 
 Vec = NDArray[np.float64]
-N_STATE = 20
+N_STATE = 21
 MAX_PENDING_TORQUES = 256  # torque commands held ahead of the filter's time
 DEG = math.pi / 180.0
 
@@ -313,6 +319,17 @@ class FlyingInit:
             out[i] = float(tc @ (a - a.mean()) / (tc @ tc))
         return out
 
+    def angle_variances(self, t: float, sample_var: Vec) -> Vec:
+        """Variances (rad²) of ``angles_at(t)``: a newest sample of variance
+        ``sample_var`` (2,) plus the window's rate (its least-squares slope) over the
+        extrapolation."""
+        out = np.zeros(2)
+        for i, w in enumerate(self._wheels):
+            ts = np.array([p[0] for p in w])
+            tc = ts - ts.mean()
+            out[i] = sample_var[i] * (1.0 + (t - ts[-1]) ** 2 / float(tc @ tc))
+        return out
+
     def angles_at(self, t: float) -> Vec:
         """Both wheels' angles extrapolated from their newest samples to ``t`` s at the
         window's rates, rad."""
@@ -322,11 +339,12 @@ class FlyingInit:
 
 
 def _initial_P(tn: EkfTuning) -> Vec:
-    """The initial covariance: init_sigma² on the diagonal, latency_sigma_s² for δ_L, δ_R."""
-    if len(tn.init_sigma) != N_STATE - 2:
-        raise ValueError(f"init_sigma needs {N_STATE - 2} values (states 0-17), "
+    """The initial covariance: init_sigma² on the diagonal, latency_sigma_s² for δ_L, δ_R,
+    0 for ζ (a standing start's zero is exact)."""
+    if len(tn.init_sigma) != N_STATE - 3:
+        raise ValueError(f"init_sigma needs {N_STATE - 3} values (states 0-17), "
                          f"got {len(tn.init_sigma)}")
-    return np.diag(np.square([*tn.init_sigma, tn.latency_sigma_s, tn.latency_sigma_s]))
+    return np.diag(np.square([*tn.init_sigma, tn.latency_sigma_s, tn.latency_sigma_s, 0.0]))
 
 
 def _tie_encoder_zero(P: Vec) -> Vec:
@@ -396,7 +414,8 @@ _RECOVER_STATES = (_ENC_STATES, _ENC_STATES, np.array([4, 5, 6, 7, 8]),
 # above): repeated recoveries must not grow P without bound (a sensor that disagrees for
 # seconds would otherwise overflow it to inf and NaN)
 _RECOVER_MAX_SIGMA = np.array([100.0, 2 * math.pi, 0.5, 5.0, 5.0, 5.0, 0.2, 0.2, 0.2,
-                               2.0, 2.0, 2.0, 1.0, 2.0, 1000.0, 1.0, 50.0, 50.0, 1e-3, 1e-3])
+                               2.0, 2.0, 2.0, 1.0, 2.0, 1000.0, 1.0, 50.0, 50.0, 1e-3, 1e-3,
+                               0.1])
 _SINGLE_ENC = (SENSORS.index("encoder_left"), SENSORS.index("encoder_right"))
 # wheel slip (KrangEkf._slip_detector): gated updates in a row, while the other encoder was
 # accepted within SLIP_OTHER_RECENT_S; the slip ends when the encoder's innovation changes
@@ -545,6 +564,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         if cov is not None:
             P[np.ix_(_INIT_IX, _INIT_IX)] = cov
         self.P = _tie_encoder_zero(P)
+        self._tc[kern.ZERO_RATE:kern.ZERO_RATE + 2] = 0.0  # the zero taken at rest
         self.F = self._F = np.eye(N_STATE)
         self._linearize()
 
@@ -576,6 +596,9 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         phi = self.robot.phi_from_q_imu(math.atan2(f1[2], f1[1]))
         self.initialize(t, phi, np.zeros(3))
         self.x[3], self.x[4], self.x[5] = xd, psid, phid
+        # the feed extrapolates the encoders' zero to t at these rates, with the configured
+        # latency: a drive's latency error δ leaves the zero off by -ω₀ δ (the model's term)
+        self._tc[kern.ZERO_RATE], self._tc[kern.ZERO_RATE + 1] = rl, rr
         for _ in range(4):  # Gauss-Newton on φ, the other states held
             self.x[15] = -self.x[2]
             self._linearize()
@@ -594,7 +617,18 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         sig[5] = 1.5 * gb + math.radians(imu.gyro_noise_dps)  # the gyro's unknown bias
         sig[6:9] = gb
         sig[9:12] = imu.accel_bias_g * G0
-        self.P = _tie_encoder_zero(np.diag(np.square(sig)))
+        P = np.diag(np.square(sig))
+        # x and ψ: 0 by definition, but the encoders' zero (their angles extrapolated to t)
+        # is off by each newest angle's noise and timing spread (σ_t at the wheel's rate):
+        # an offset of both readings that x and ψ carry from now on (unobservable)
+        tc = self._tc
+        var_z = init.angle_variances(t, tc[kern.VAR_ENC] + np.array(
+            (rl * rl * tc[kern.VAR_ENC_TIME], rr * rr * tc[kern.VAR_ENC_TIME + 1])))
+        # the common part is x's; the difference ζ's (ψ's own prior stays: ψ is 0 here)
+        P[0, 0] += 0.25 * (var_z[0] + var_z[1]) / mc[kern.BR] ** 2
+        P[20, 20] = 0.25 * (var_z[0] + var_z[1]) / mc[kern.BL] ** 2
+        P[0, 20] = P[20, 0] = 0.25 * (var_z[1] - var_z[0]) / (mc[kern.BR] * mc[kern.BL])
+        self.P = _tie_encoder_zero(P)
         self._linearize()
 
     @property

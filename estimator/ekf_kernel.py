@@ -27,7 +27,7 @@ __all__ = ["LIN_SIZE", "N_SENSOR_ROWS", "OUT_SIZE", "SENSORS", "SENSOR_DIMS",
            "sensor_model"]
 
 Vec = NDArray[np.float64]
-N = 20  # state dimension (estimator.ekf.N_STATE)
+N = 21  # state dimension (estimator.ekf.N_STATE)
 PARAM_COLS = (12, 13, 14, 16, 17)  # η, b, push, torque disturbances: enter through qdd
 
 # measurement slots: both wheels' angles, both wheels' rates, gyro, accelerometer, and each
@@ -69,6 +69,7 @@ VAR_ACC = _tc.field()  # (m/s²)²
 Q_RATE = _tc.field(N)  # process noise per second of each state (diagonal)
 GATES = _tc.field(13)  # χ² gate by measurement dimension 0..12
 VAR_ENC_TIME = _tc.field(2)  # s², left/right timestamp spread of the drives' frames
+ZERO_RATE = _tc.field(2)  # rad/s, left/right wheel rate (to the body) where the zero was taken
 TC_SIZE = _tc.size
 
 # the linearization buffer ``lin`` (LIN_SIZE,): J = ∂qdd/∂state (3,20), qdd (3,),
@@ -288,13 +289,19 @@ def _wheel_row(mc: Vec, tc: Vec, x: Vec, row: int, base: int, sign: float, h: Ve
     if base == 0:
         H[row, 15] = 1.0
         h[row] += x[15]
+        # the zero's difference between the wheels (state 20, as a heading): the encoders
+        # see ψ + ζ
+        H[row, 20] = sign * mc[BL]
+        h[row] += H[row, 20] * x[20]
         side = 0 if sign < 0.0 else 1
         rate = wheel_rates(mc, x[3], x[4], x[5])[side]
         # the drive's latency is δ (state 18 + side) longer than the configured one the
-        # feed dated the frame with: the angle read is the one of δ earlier, θ - ω δ
+        # feed dated the frame with: the angle read is the one of δ earlier, θ - ω δ; the
+        # zero, read the same way at the wheel rate ω₀ (a flying start), carries -ω₀ δ
         dl = x[18 + side]
-        h[row] -= rate * dl
-        H[row, 18 + side] = -rate
+        dw = rate - tc[ZERO_RATE + side]
+        h[row] -= dw * dl
+        H[row, 18 + side] = -dw
         H[row, 3] = -dl * mc[BR]
         H[row, 4] = -dl * sign * mc[BL]
         H[row, 5] = -dl
