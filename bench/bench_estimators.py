@@ -4,7 +4,10 @@ reference LQR on the plant through every scenario of the library.
     python bench/bench_estimators.py [--runs 50] [--out bench-out] [--jobs 2]
 
 Per run: new sensor noise and biases (seed), the initial pitch perturbed by N(0, 0.5°),
-1 s of standing data for initialization. Reports per estimator and scenario the RMSE of
+1 s of standing data for initialization, and the drives' frame timing
+(``krang_hw.sim.sensors.FrameTiming.drawn``: each drive's latency error N(0, 0.2 ms), each
+frame's timestamp jitter 120 µs, the spreads the estimator assumes; ``--exact-frames``:
+none, as before 2026-12-14). Reports per estimator and scenario the RMSE of
 φ, φ̇, ẋ, ψ̇ and the end drift of x and ψ; for the EKF the NEES averaged over the runs
 against the two-sided 95% χ² band and the mean NIS per sensor; the same for the EKF with
 the plant's body mass and centre-of-mass distance 5% off the filter's; per state the mean
@@ -40,6 +43,7 @@ from estimator.baselines import (
 from estimator.online import EkfStateSource
 from estimator.params import DriveTrain, ImuParams, RobotParams
 from krang_hw.sim.scenarios import SCENARIOS, run_closed_loop
+from krang_hw.sim.sensors import FrameTiming
 
 ESTIMATORS = ["EKF", "EKF 5% mismatch", "original 2-state KF", "complementary", "madgwick",
               "mahony"]
@@ -58,9 +62,11 @@ def make_source(name: str):
     return BaselineStateSource(pf, robot, imu)
 
 
-def one_run(job: tuple[str, str, int]) -> dict:
-    name, scen, seed = job
+def one_run(job: tuple[str, str, int, bool]) -> dict:
+    name, scen, seed, exact_frames = job
     rng = np.random.default_rng(10_000 + seed)
+    # the same drives for every estimator of a seed
+    timing = None if exact_frames else FrameTiming.drawn(np.random.default_rng(20_000 + seed))
     sc = SCENARIOS[scen]
     from dataclasses import replace
 
@@ -69,7 +75,7 @@ def one_run(job: tuple[str, str, int]) -> dict:
     plant_robot = robot.scaled(mass=1.05, com=1.05) if "mismatch" in name else robot
     src = make_source(name)
     log = run_closed_loop(sc, robot=robot, plant_robot=plant_robot, seed=seed,
-                          estimator=src, init_s=1.0).arrays()
+                          estimator=src, init_s=1.0, encoder_timing=timing).arrays()
     tr, est = log["truth"], log["est"]
     err = est - tr
     fell = bool(np.abs(tr[:, 2]).max() > FELL_RAD or not np.all(np.isfinite(est)))
@@ -132,6 +138,8 @@ def main() -> None:
     ap.add_argument("--out", default="bench-out")
     ap.add_argument("--estimators", default=",".join(ESTIMATORS))
     ap.add_argument("--scenarios", default=",".join(SCENARIOS))
+    ap.add_argument("--exact-frames", action="store_true",
+                    help="encoders without frame latency error and jitter")
     ap.add_argument("--report-only", action="store_true",
                     help="only tabulate the runs already in <out>/runs")
     args = ap.parse_args()
@@ -140,21 +148,25 @@ def main() -> None:
     names = args.estimators.split(",")
     scens = args.scenarios.split(",")
     # seeds outermost: an interrupted run still has every estimator and scenario
-    jobs = [(n, s, k) for k in range(args.runs) for s in scens for n in names]
+    jobs = [(n, s, k, args.exact_frames) for k in range(args.runs) for s in scens
+            for n in names]
     cache = out / "runs"
     cache.mkdir(exist_ok=True)
     t0 = time.time()
     from tqdm import tqdm
 
-    def path_of(job: tuple[str, str, int]) -> Path:
-        return cache / f"{job[0].replace(' ', '_').replace('%', 'pct')}-{job[1]}-{job[2]}.pkl"
+    def path_of(job: tuple[str, str, int, bool]) -> Path:
+        exact = "-exact" if job[3] else ""
+        return cache / (f"{job[0].replace(' ', '_').replace('%', 'pct')}-{job[1]}-{job[2]}"
+                        f"{exact}.pkl")
 
     todo = [] if args.report_only else [j for j in jobs if not path_of(j).exists()]
     with Pool(args.jobs) as pool:
         for res in tqdm(pool.imap_unordered(one_run, todo, chunksize=1), total=len(todo),
                         desc="Monte Carlo runs", mininterval=5.0):
             res.pop("trace_keep", None)
-            path_of((res["name"], res["scenario"], res["seed"])).write_bytes(pickle.dumps(res))
+            path_of((res["name"], res["scenario"], res["seed"], args.exact_frames)
+                    ).write_bytes(pickle.dumps(res))
     results = [pickle.loads(path_of(j).read_bytes()) for j in jobs if path_of(j).exists()]
     wall = time.time() - t0
     n_runs = min(sum(1 for r in results if r["name"] == n and r["scenario"] == s)

@@ -20,7 +20,7 @@ from estimator.params import DriveTrain, ImuParams, RobotParams, TorqueDisturban
 from estimator.readings import EncoderReading, ImuReading
 from krang_hw.sim.control import LqrController, Reference
 from krang_hw.sim.plant import Plant, Push
-from krang_hw.sim.sensors import EncoderModel, ImuModel
+from krang_hw.sim.sensors import EncoderModel, FrameTiming, ImuModel
 
 __all__ = ["SCENARIOS", "Scenario", "SimLog", "StateSource", "run_closed_loop"]
 
@@ -149,14 +149,15 @@ def run_closed_loop(scenario: Scenario, *, robot: RobotParams | None = None,
                     seed: int = 0, dt: float = 1e-3, estimator: StateSource | None = None,
                     duration: float | None = None, init_s: float = 0.0,
                     progress: Callable[[Iterable[int]], Iterable[int]] | None = None,
-                    disturbance: TorqueDisturbance | Literal["reference"] | None = "reference"
-                    ) -> SimLog:
+                    disturbance: TorqueDisturbance | Literal["reference"] | None = "reference",
+                    encoder_timing: FrameTiming | None = None) -> SimLog:
     """Simulate ``scenario`` under the reference LQR.
 
     ``robot`` is what the controller (and estimator) assume; ``plant_robot`` the simulated
     robot (default: the same; pass a perturbed one for mismatch studies). With an
     ``estimator``, ``init_s`` seconds of standing data come first: the robot is held still
     at its initial pose (on its stand) while the sensors stream, times t < 0.
+    ``encoder_timing``: the drives' frames' latency error and jitter (none: exact).
     """
     robot = robot or RobotParams.reference()
     plant_robot = plant_robot or robot
@@ -169,7 +170,7 @@ def run_closed_loop(scenario: Scenario, *, robot: RobotParams | None = None,
                   disturbance=disturbance, rng=np.random.default_rng([seed, 1]))
     plant.set_pitch(scenario.phi0)
     ctrl = LqrController(WipModel(robot), drivetrain)
-    enc = EncoderModel(drivetrain)
+    enc = EncoderModel(drivetrain, timing=encoder_timing, rng=np.random.default_rng([seed, 2]))
     imu_model = ImuModel(imu, plant_robot, rng)
     log = SimLog()
     steps = round((duration or scenario.duration) / dt)

@@ -19,18 +19,42 @@ from estimator.params import DriveTrain, ImuParams, RobotParams
 from estimator.readings import G0, EncoderReading, ImuReading
 from krang_hw.sim.plant import IX, Plant
 
-__all__ = ["G0", "EncoderModel", "EncoderReading", "ImuModel", "ImuReading"]
+__all__ = ["G0", "EncoderModel", "EncoderReading", "FrameTiming", "ImuModel", "ImuReading"]
 
 Vec = NDArray[np.float64]
 DEG = math.pi / 180.0
 
 
+@dataclass(frozen=True)
+class FrameTiming:
+    """When a drive's position frame says its angle was sampled, against when it was: the
+    host dates each frame its configured latency before its timestamp, so what is left is
+    each drive's error of that latency (a constant, s) and the frame's timestamp jitter
+    (white, σ s). A reading dated t is the wheel's angle at t - error - jitter."""
+
+    latency_error_s: tuple[float, float] = (0.0, 0.0)  # left, right
+    jitter_s: float = 0.0
+
+    @classmethod
+    def drawn(cls, rng: np.random.Generator, latency_sigma_s: float = 2e-4,
+              jitter_s: float = 1.2e-4) -> FrameTiming:
+        """Each drive's latency error drawn N(0, latency_sigma_s²); the defaults are the
+        spreads the estimator's tuning assumes (``latency_sigma_s``,
+        ``encoder_time_sigma_s``)."""
+        e = rng.normal(0.0, latency_sigma_s, 2)
+        return cls((float(e[0]), float(e[1])), jitter_s)
+
+
 @dataclass
 class EncoderModel:
-    """Body-mounted incremental encoders: quantized to counts, zero at start-up."""
+    """Body-mounted incremental encoders: quantized to counts, zero at start-up; with a
+    ``timing`` (and the ``rng`` its jitter draws from), each angle is the one of its frame's
+    true sampling instant (to first order in the timing error: θ - ω e)."""
 
     drivetrain: DriveTrain
     zero: tuple[float, float] | None = None
+    timing: FrameTiming | None = None
+    rng: np.random.Generator | None = None
 
     @property
     def rad_per_count(self) -> float:
@@ -39,12 +63,18 @@ class EncoderModel:
 
     def read(self, plant: Plant) -> EncoderReading:
         rel = plant.wheel_angles_rel_body()
-        if self.zero is None:
-            self.zero = rel
-        k = self.rad_per_count
-        ang = tuple(round((a - z) / k) * k for a, z in zip(rel, self.zero, strict=True))
         xd, psid, phid = (float(v) for v in plant.state[IX.XD:])
         rate = plant.model.wheel_rates(xd, psid, phid)
+        tm = self.timing
+        if tm is not None:
+            jit = (self.rng.normal(0.0, tm.jitter_s, 2) if self.rng is not None
+                   and tm.jitter_s > 0.0 else np.zeros(2))
+            rel = tuple(a - w * (e + j) for a, w, e, j
+                        in zip(rel, rate, tm.latency_error_s, jit, strict=True))
+        if self.zero is None:
+            self.zero = (rel[0], rel[1])
+        k = self.rad_per_count
+        ang = tuple(round((a - z) / k) * k for a, z in zip(rel, self.zero, strict=True))
         return EncoderReading(plant.t, (ang[0], ang[1]), rate)
 
 

@@ -14,7 +14,7 @@ from estimator.imu_kinematics import body_rate, point_acceleration, specific_for
 from estimator.params import DriveTrain, ImuParams, RobotParams
 from estimator.readings import G0
 from krang_hw.sim.plant import IX, Plant
-from krang_hw.sim.sensors import EncoderModel, ImuModel
+from krang_hw.sim.sensors import EncoderModel, FrameTiming, ImuModel
 
 REF = RobotParams.reference()
 IMU = ImuParams.reference()
@@ -116,6 +116,28 @@ def test_encoders_measure_the_wheel_relative_to_the_body() -> None:
     assert r.angle[0] == pytest.approx(0.1, abs=k) and r.angle[1] == pytest.approx(0.1, abs=k)
     assert k == pytest.approx(2 * math.pi / 60000)
     assert r.angle[0] / k == pytest.approx(round(r.angle[0] / k))
+
+
+def test_frame_timing_reads_each_wheel_where_its_frame_was_sampled() -> None:
+    """A drive whose frames are dated 0.3 ms too late reads its wheel 0.3 ms behind (θ − ω e),
+    its jitter spreads the reading by ω σ_t; at rest timing changes nothing."""
+    drive = DriveTrain.reference()
+    plant = Plant(REF, drive)
+    timing = FrameTiming((3e-4, 0.0), jitter_s=1e-4)
+    enc = EncoderModel(drive, timing=timing, rng=np.random.default_rng(1))
+    exact = EncoderModel(drive)
+    assert enc.read(plant).angle == exact.read(plant).angle == (0.0, 0.0)  # still: no effect
+    plant.state[IX.XD] = 1.0  # driving straight at 1 m/s
+    w = plant.model.wheel_rates(1.0, 0.0, 0.0)
+    err = np.array([np.subtract(enc.read(plant).angle, exact.read(plant).angle)
+                    for _ in range(4000)])
+    k = enc.rad_per_count
+    assert np.mean(err[:, 0]) == pytest.approx(-w[0] * 3e-4, abs=0.05 * abs(w[0]) * 3e-4 + k)
+    assert abs(np.mean(err[:, 1])) < 3 * abs(w[1]) * 1e-4 / math.sqrt(4000) + k
+    sd = np.sqrt(abs(w[1] * 1e-4) ** 2 + k * k / 6)  # jitter and two quantizations
+    assert np.std(err[:, 1]) == pytest.approx(sd, rel=0.1)
+    a = FrameTiming.drawn(np.random.default_rng(7))
+    assert a == FrameTiming.drawn(np.random.default_rng(7)) and a.jitter_s == 1.2e-4
 
 
 def test_specific_force_partials_match_finite_differences() -> None:
