@@ -620,7 +620,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         P = np.diag(np.square(sig))
         # x and ψ: 0 by definition, but the encoders' zero (their angles extrapolated to t)
         # is off by each newest angle's noise and timing spread (σ_t at the wheel's rate):
-        # an offset of both readings that x and ψ carry from now on (unobservable)
+        # an offset of both readings from now on (unobservable)
         tc = self._tc
         var_z = init.angle_variances(t, tc[kern.VAR_ENC] + np.array(
             (rl * rl * tc[kern.VAR_ENC_TIME], rr * rr * tc[kern.VAR_ENC_TIME + 1])))
@@ -720,7 +720,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
 
     # --- measurement models ---
     def measurement_model(self, sensor: str) -> tuple[Vec, Vec, Vec]:
-        """(h, H, R) of ``sensor`` at the current state: prediction (m,), Jacobian (m, 18)
+        """(h, H, R) of ``sensor`` at the current state: prediction (m,), Jacobian (m, 21)
         and noise covariance (m, m); ``sensor`` is one of SENSORS."""
         if sensor not in SENSORS:
             raise ValueError(f"unknown measurement '{sensor}'; known: {list(SENSORS)}")

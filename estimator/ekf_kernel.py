@@ -72,7 +72,7 @@ VAR_ENC_TIME = _tc.field(2)  # s², left/right timestamp spread of the drives' f
 ZERO_RATE = _tc.field(2)  # rad/s, left/right wheel rate (to the body) where the zero was taken
 TC_SIZE = _tc.size
 
-# the linearization buffer ``lin`` (LIN_SIZE,): J = ∂qdd/∂state (3,20), qdd (3,),
+# the linearization buffer ``lin`` (LIN_SIZE,): J = ∂qdd/∂state (3,21), qdd (3,),
 # dtau = ∂qdd/∂τ (3,2), A⁻¹ (3,3), and the point (x, τ) it was taken at
 _lin = _Layout()
 LIN_J = _lin.field(3 * N)
@@ -110,7 +110,7 @@ STATS_SIZE = _st.size
 
 @njit(cache=True)
 def linearize(mc: Vec, tc: Vec, x: Vec, tau: Vec, lin: Vec) -> None:
-    """qdd and J = ∂qdd/∂state (3,20) at the state x with the commanded torques tau, into
+    """qdd and J = ∂qdd/∂state (3,21) at the state x with the commanded torques tau, into
     ``lin`` (layout above), with the point they were taken at.
 
     Wheel torques τ_i = η τ_cmd,i - b (θ̇_i + φ̇) + d_i and a push F along x0 at the push
@@ -180,7 +180,7 @@ def _torque_var(mc: Vec, tc: Vec, x: Vec, tau: Vec) -> tuple[float, float]:
 
 @njit(cache=True)
 def _transition(J: Vec, dt: float, decay: float, a_d: float, F: Vec) -> None:
-    """F_d = I + F dt + the dt²/2 terms of the positions, from J = ∂qdd/∂state (3,20); F
+    """F_d = I + F dt + the dt²/2 terms of the positions, from J = ∂qdd/∂state (3,21); F
     must be the identity outside the entries written here."""
     half = 0.5 * dt * dt
     for i in range(3):
@@ -314,7 +314,7 @@ def _wheel_row(mc: Vec, tc: Vec, x: Vec, row: int, base: int, sign: float, h: Ve
 @njit(cache=True)
 def sensor_model(mc: Vec, tc: Vec, slot: int, x: Vec, tau: Vec, lin: Vec, h: Vec, H: Vec,
                  R: Vec) -> int:
-    """Prediction h, Jacobian H (rows, 20) and noise R of sensor ``slot`` (index into
+    """Prediction h, Jacobian H (rows, 21) and noise R of sensor ``slot`` (index into
     SENSORS) at the state x; returns its dimension. Rows of h, H and R beyond it are left."""
     m = SENSOR_DIMS[slot]
     for i in range(m):

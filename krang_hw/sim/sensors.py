@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from estimator.ekf import EkfTuning
 from estimator.imu_kinematics import body_rate, sensor_matrix, specific_force
 from estimator.params import DriveTrain, ImuParams, RobotParams
 from estimator.readings import G0, EncoderReading, ImuReading
@@ -36,13 +37,16 @@ class FrameTiming:
     jitter_s: float = 0.0
 
     @classmethod
-    def drawn(cls, rng: np.random.Generator, latency_sigma_s: float = 2e-4,
-              jitter_s: float = 1.2e-4) -> FrameTiming:
-        """Each drive's latency error drawn N(0, latency_sigma_s²); the defaults are the
-        spreads the estimator's tuning assumes (``latency_sigma_s``,
+    def drawn(cls, rng: np.random.Generator, latency_sigma_s: float | None = None,
+              jitter_s: float | None = None) -> FrameTiming:
+        """Each drive's latency error drawn N(0, latency_sigma_s²); by default the spreads
+        the estimator's tuning assumes (``EkfTuning.latency_sigma_s``, the mean of
         ``encoder_time_sigma_s``)."""
-        e = rng.normal(0.0, latency_sigma_s, 2)
-        return cls((float(e[0]), float(e[1])), jitter_s)
+        tn = EkfTuning()
+        sigma = tn.latency_sigma_s if latency_sigma_s is None else latency_sigma_s
+        jit = float(np.mean(tn.encoder_time_sigma_s)) if jitter_s is None else jitter_s
+        e = rng.normal(0.0, sigma, 2)
+        return cls((float(e[0]), float(e[1])), jit)
 
 
 @dataclass
@@ -56,6 +60,10 @@ class EncoderModel:
     timing: FrameTiming | None = None
     rng: np.random.Generator | None = None
 
+    def __post_init__(self) -> None:
+        if self.timing is not None and self.timing.jitter_s > 0.0 and self.rng is None:
+            raise ValueError("EncoderModel: a timing with jitter needs an rng to draw it from")
+
     @property
     def rad_per_count(self) -> float:
         d = self.drivetrain
@@ -68,7 +76,7 @@ class EncoderModel:
         tm = self.timing
         if tm is not None:
             jit = (self.rng.normal(0.0, tm.jitter_s, 2) if self.rng is not None
-                   and tm.jitter_s > 0.0 else np.zeros(2))
+                   else np.zeros(2))
             rel = tuple(a - w * (e + j) for a, w, e, j
                         in zip(rel, rate, tm.latency_error_s, jit, strict=True))
         if self.zero is None:
