@@ -71,6 +71,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
+from estimator import ekf_cycle as cyc
 from estimator import ekf_kernel as kern
 from estimator.ekf_kernel import N_SENSOR_ROWS, SENSOR_DIMS, SENSOR_OFFSETS, SENSORS
 from estimator.imu_kinematics import sensor_matrix
@@ -83,7 +84,6 @@ __all__ = ["N_STATE", "SENSORS", "EkfTuning", "FlyingInit", "KrangEkf", "Standin
 
 Vec = NDArray[np.float64]
 N_STATE = 21
-MAX_PENDING_TORQUES = 256  # torque commands held ahead of the filter's time
 DEG = math.pi / 180.0
 
 
@@ -417,17 +417,8 @@ _RECOVER_MAX_SIGMA = np.array([100.0, 2 * math.pi, 0.5, 5.0, 5.0, 5.0, 0.2, 0.2,
                                2.0, 2.0, 2.0, 1.0, 2.0, 1000.0, 1.0, 50.0, 50.0, 1e-3, 1e-3,
                                0.1])
 _SINGLE_ENC = (SENSORS.index("encoder_left"), SENSORS.index("encoder_right"))
-# wheel slip (KrangEkf._slip_detector): gated updates in a row, while the other encoder was
-# accepted within SLIP_OTHER_RECENT_S; the slip ends when the encoder's innovation changes
-# by less than SLIP_RATE_END rad/s over SLIP_SETTLE_S, or after SLIP_MAX_S
-SLIP_STREAK = 10  # 10 ms at 1 kHz: 3 let stamp jitter start phantom slips
-SLIP_OTHER_RECENT_S = 0.005
-SLIP_SETTLE_S = 0.03
-SLIP_RATE_END = 0.05
-SLIP_MAX_S = 1.0
-_ACCEL_SLOT = SENSORS.index("accel")
-_GYRO_SLOT = SENSORS.index("gyro")
-_PUSH = 14
+_SLOT = {n: i for i, n in enumerate(SENSORS)}
+_BIT = {n: 1 << i for i, n in enumerate(SENSORS)}
 
 
 class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
@@ -453,48 +444,23 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         self.x = np.zeros(N_STATE)
         self.x[12] = 1.0
         self.P = _initial_P(tn)
-        self.t: float | None = None
         self.tau = np.zeros(2)
-        self._torque_pending: deque[tuple[float, Vec]] = deque()
-        # constants and work buffers of the compiled kernels (estimator.ekf_kernel)
+        # constants and work buffers of the compiled kernels (estimator.ekf_kernel), and the
+        # bookkeeping's state (estimator.ekf_cycle: time, held torques, recovery, push alarm,
+        # slips), all in arrays the compiled update works on
         self._mc = self.model.consts
         self._tc = self._kernel_constants(tn)
+        self._cc = cyc.constants(tn, _RECOVER_STATES, _RECOVER_MAX_SIGMA)
         self._lin = np.zeros(kern.LIN_SIZE)
         self.F = self._F = np.eye(N_STATE)
         self.Q = self._Q = np.zeros((N_STATE, N_STATE))
         self._K = np.zeros((N_STATE, N_SENSOR_ROWS))
         self._stats = np.zeros(kern.STATS_SIZE, dtype=np.int64)
         self._last_t = np.full(kern.N_SLOTS, np.nan)
-
-        self._last_out: list[tuple[float, Vec] | None] = [None] * kern.N_SLOTS
-        self.counts = {"predicts": 0, "late_dropped": 0, "late_applied": 0,
-                       "push_alarms": 0}
-        # lockout recovery: start of each slot's current run of gated updates, its last NIS
-        self._gated_since = np.full(kern.N_SLOTS, np.nan)
-        self._last_nis = np.zeros(kern.N_SLOTS)
-        self.recoveries = dict.fromkeys(SENSORS, 0)
-        self._last_recovery_t = -math.inf
-        # shove detection: smoothed IMU NIS, and the push noise it switches
-        self._push_q = float(self._tc[kern.Q_RATE + _PUSH])
-        self._imu_nis_avg = 0.0
-        self._imu_t: float | None = None
-        self.push_alarm = False
-        # wheel slip: per single-encoder slot (left, right) the run of gated updates while
-        # the other wheel agrees, the slip's start (NaN: none), the innovations seen during
-        # it, and the offset each encoder carries after slips (rad)
-        self._slip_seen: list[deque[tuple[float, float]]] = [deque(maxlen=256),
-                                                             deque(maxlen=256)]
-        self.slips = {"encoder_left": 0, "encoder_right": 0}
-        self._reset_slips()
+        self._fs, self._is, self._pend, self._seen, self._outs = cyc.new_state()
+        self._fs[cyc.FS_PUSH_Q] = self._tc[kern.Q_RATE + cyc.PUSH]
+        self._z = np.zeros(N_SENSOR_ROWS)
         self._warm_up()
-
-    def _reset_slips(self) -> None:
-        """No slip under way, no encoder offset: the encoders' zero is the new start's."""
-        self._slip_streak = [0, 0]
-        self._slip_since = [math.nan, math.nan]
-        self.encoder_offset = [0.0, 0.0]
-        for seen in self._slip_seen:
-            seen.clear()
 
     def _warm_up(self) -> None:
         """Run every kernel once on scratch copies: numba loads (or, the first time on a
@@ -514,6 +480,15 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
                      _EMPTY, _EMPTY, 0.0,
                      np.empty(kern.OUT_SIZE), np.zeros_like(self._K),
                      np.zeros_like(self._stats), np.full(kern.N_SLOTS, np.nan))
+        fs, ist, pend, seen, outs = cyc.new_state()
+        cyc.reset(fs, ist, 0.0)
+        fs[cyc.FS_PUSH_Q] = self._tc[kern.Q_RATE + cyc.PUSH]
+        tc = self._tc.copy()
+        cyc.set_torque(self._mc, tc, self._cc, x, P, tau, lin, F, Q, fs, ist, pend, 1e-3,
+                       0.0, 0.0)
+        cyc.update(self._mc, tc, self._cc, x, P, tau, lin, F, Q, np.zeros_like(self._K),
+                   np.zeros_like(self._stats), np.full(kern.N_SLOTS, np.nan), fs, ist, pend,
+                   seen, outs, np.zeros(N_SENSOR_ROWS), 0, 2e-3, np.empty(kern.OUT_SIZE))
 
     def _kernel_constants(self, tn: EkfTuning) -> Vec:
         tc = np.zeros(kern.TC_SIZE)
@@ -550,9 +525,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         zero is taken to be this pose. ``cov`` (7,7) is the covariance of (φ, gyro bias,
         accel bias), as ``StandingInit.covariance`` gives it; without it the tuning's
         ``init_sigma`` is used."""
-        self.t = t
-        self._torque_pending.clear()
-        self._reset_slips()
+        cyc.reset(self._fs, self._is, t)
         self.x = np.zeros(N_STATE)
         self.x[2] = phi
         self.x[12] = 1.0  # efficiency: the model's
@@ -652,6 +625,15 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
             self.tau = tau = np.ascontiguousarray(tau, dtype=np.float64).reshape(2)
         return x, P, tau
 
+    def kernel_arrays(self) -> tuple[Any, ...]:
+        """Every array the compiled cycle works on, in ``ekf_cycle``'s argument order
+        (mc, tc, cc, x, P, tau, lin, F, Q, K, stats, last_t, fs, ist, pend, seen, outs):
+        what a compiled caller (replay's batched loop) passes on."""
+        x, P, tau = self._arrays()
+        return (self._mc, self._tc, self._cc, x, P, tau, self._lin, self._F, self._Q, self._K,
+                self._stats, self._last_t, self._fs, self._is, self._pend, self._seen,
+                self._outs)
+
     # --- process model ---
     def _linearize(self) -> None:
         """Accelerations and their Jacobians at the current state (the one model evaluation
@@ -660,63 +642,51 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         kern.linearize(self._mc, self._tc, x, tau, self._lin)
 
     def _predict_step(self, dt: float, n: int = 1) -> None:
-        """``n`` steps of ``dt`` s (the kernel's ``predict``)."""
+        """``n`` steps of ``dt`` s (the kernel's ``predict``); the filter's time stays."""
         x, P, tau = self._arrays()
         kern.predict(self._mc, self._tc, x, P, tau, dt, n, self._F, self._Q, self._lin)
         self.F, self.Q = self._F, self._Q
-        self.counts["predicts"] += n
+        self._is[cyc.IS_PREDICTS] += n
 
     def predict_to(self, t: float) -> bool:
-        """Propagate to time ``t`` (s). Returns False for a sample too old to use."""
+        """Propagate to time ``t`` (s), applying the torques held ahead whose time has come
+        on the way. Returns False for a sample too old to use (older than max_late_s)."""
         if self.t is None:
             raise RuntimeError("KrangEkf.initialize must come first")
-        dt = t - self.t
-        tn = self.tuning
-        if dt < -tn.max_late_s:
-            self.counts["late_dropped"] += 1
-            return False
-        if dt < 0:
-            self.counts["late_applied"] += 1
-            return True
-        pending = self._torque_pending
-        while pending and pending[0][0] <= t:
-            t_cmd, tau = pending.popleft()
-            self._advance(t_cmd)
-            self.tau = tau
-        self._advance(t)
-        return True
+        x, P, tau = self._arrays()
+        return bool(cyc.predict_to(self._mc, self._tc, self._cc, x, P, tau, self._lin,
+                                   self._F, self._Q, self._fs, self._is, self._pend, t))
 
-    def _advance(self, t: float) -> None:
-        dt = t - self.t
-        if dt < self.tuning.min_predict_s:
-            return
-        n = max(1, math.ceil(dt / self.tuning.max_step_s - 1e-9))
-        self._predict_step(dt / n, n)
-        self.t = t
+    @property
+    def t(self) -> float | None:
+        """The filter's time, s; None before initialization."""
+        t = float(self._fs[cyc.FS_T])
+        return None if math.isnan(t) else t
+
+    @t.setter
+    def t(self, t: float | None) -> None:
+        self._fs[cyc.FS_T] = math.nan if t is None else t
 
     @property
     def tau_latest(self) -> Vec:
         """The newest torque given (N·m per wheel), whether acting or still held ahead."""
-        return self._torque_pending[-1][1] if self._torque_pending else self.tau
+        n = int(self._is[cyc.IS_PEND_LEN])
+        if not n:
+            return self.tau
+        k = (int(self._is[cyc.IS_PEND_HEAD]) + n - 1) % cyc.PEND_CAP
+        return self._pend[k, 1:3].copy()
 
     def set_torque(self, t: float, tau: tuple[float, float] | Vec) -> None:
         """Wheel torques (N·m) applied from time ``t`` on (zero-order hold). A command
         newer than the filter is held until the filter's time reaches it: measurements
         taken before it (still on their way, as on a bus where the host's own command is
         stamped when sent and the drives' older feedback is read after it) are then
-        predicted with the torque that was acting when they were taken."""
-        tau_v = np.array((float(tau[0]), float(tau[1])))
-        if self.t is None or t <= self.t:
-            self.tau = tau_v
-            return
-        pending = self._torque_pending
-        if pending and t < pending[-1][0]:  # out of order: apply at the newest time
-            t = pending[-1][0]
-        pending.append((t, tau_v))
-        if len(pending) > MAX_PENDING_TORQUES:  # no measurements for a while
-            t_cmd, tau_old = pending.popleft()
-            self._advance(t_cmd)
-            self.tau = tau_old
+        predicted with the torque that was acting when they were taken. At most
+        ``ekf_cycle.MAX_PENDING_TORQUES`` are held: beyond, the oldest is applied."""
+        x, P, tau_a = self._arrays()
+        cyc.set_torque(self._mc, self._tc, self._cc, x, P, tau_a, self._lin, self._F,
+                       self._Q, self._fs, self._is, self._pend, float(t), float(tau[0]),
+                       float(tau[1]))
 
     # --- measurement models ---
     def measurement_model(self, sensor: str) -> tuple[Vec, Vec, Vec]:
@@ -744,144 +714,63 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         in its own frame). Each sensor is gated on its own NIS (its block of S); the
         accepted ones update together (Joseph form). Returns the per-sensor results, or None
         when ``t`` is older than ``max_late_s``."""
-        if encoder_left is not None:
-            encoder_left = encoder_left - self.encoder_offset[0]
-        if encoder_right is not None:
-            encoder_right = encoder_right - self.encoder_offset[1]
-        zs = [_as_measurement("encoders", encoders, 2),
-              _as_measurement("encoder_rates", encoder_rates, 2),
-              _as_measurement("gyro", gyro, 3), _as_measurement("accel", accel, 3),
-              _as_measurement("encoder_left", encoder_left, 1),
-              _as_measurement("encoder_right", encoder_right, 1)]
-        if not self.predict_to(t):
-            return None
-        for i, slot in enumerate(_SINGLE_ENC):
-            if zs[slot].size and not math.isnan(self._slip_since[i]):
-                self._slipping(t, i, float(zs[slot][0]))
-                zs[slot] = _EMPTY  # de-weighted completely while the wheel slips
-        for slot in range(kern.N_SLOTS):
-            since = self._gated_since[slot]
-            if (zs[slot].size and not math.isnan(since)
-                    and t - since >= self.tuning.recover_after_s):
-                self._recover(t, slot)
+        z, present = self._z, 0
+        for name, value, m in (("encoders", encoders, 2), ("encoder_rates", encoder_rates, 2),
+                               ("gyro", gyro, 3), ("accel", accel, 3),
+                               ("encoder_left", encoder_left, 1),
+                               ("encoder_right", encoder_right, 1)):
+            if value is not None:
+                off = SENSOR_OFFSETS[_SLOT[name]]
+                z[off:off + m] = _as_measurement(name, value, m)
+                present |= _BIT[name]
+        if self.t is None:
+            raise RuntimeError("KrangEkf.initialize must come first")
         x, P, tau = self._arrays()
         out = np.empty(kern.OUT_SIZE)
-        m = kern.measure(self._mc, self._tc, x, P, tau, self._lin, *zs, t, out, self._K,
-                         self._stats, self._last_t)
-        last = (t, out)
-        for slot in range(kern.N_SLOTS):
-            if zs[slot].size:
-                self._last_out[slot] = last
-                nis = out[kern.OUT_NIS + slot]
-                self._last_nis[slot] = nis
-                if out[kern.OUT_ACCEPTED + slot]:
-                    self._gated_since[slot] = np.nan
-                elif math.isnan(self._gated_since[slot]):
-                    self._gated_since[slot] = t
-        if zs[_ACCEL_SLOT].size or zs[_GYRO_SLOT].size:
-            nis = max(out[kern.OUT_NIS + _ACCEL_SLOT] if zs[_ACCEL_SLOT].size else 0.0,
-                      out[kern.OUT_NIS + _GYRO_SLOT] if zs[_GYRO_SLOT].size else 0.0)
-            self._push_detector(t, float(nis))
-        for i, slot in enumerate(_SINGLE_ENC):
-            if zs[slot].size:
-                # ahead: the encoder read more than the model in the wheel's own direction
-                ahead = out[kern.OUT_Y + SENSOR_OFFSETS[slot]] * out[kern.OUT_W + i] > 0.0
-                self._slip_detector(t, i, bool(out[kern.OUT_ACCEPTED + slot]), bool(ahead))
+        m = cyc.update(self._mc, self._tc, self._cc, x, P, tau, self._lin, self._F, self._Q,
+                       self._K, self._stats, self._last_t, self._fs, self._is, self._pend,
+                       self._seen, self._outs, z, present, float(t), out)
+        if m == cyc.LATE:
+            return None
         if m:
             self.K = self._K[:, :m]
         return UpdateResults(t, out)
 
-    def _recover(self, t: float, slot: int) -> None:
-        """Lockout recovery: ``slot`` has been gated for recover_after_s. Scale the
-        covariance of the states it sees (P := D P D, D = √λ on them, so P stays positive
-        definite and keeps its correlations) by λ ≈ its last NIS over its dimension, which
-        makes that innovation about one σ: the sensor is trusted again and pulls the states
-        back instead of being rejected for good."""
-        m = SENSOR_DIMS[slot]
-        nis = self._last_nis[slot]
-        lam = min(1e6, max(4.0, nis / m if math.isfinite(nis) else 1e6))
-        ix = _RECOVER_STATES[slot]
-        var = np.diag(self.P)[ix]
-        cap = _RECOVER_MAX_SIGMA[ix] ** 2
-        # λ, but no state beyond its cap (and never shrunk: d ≥ 1)
-        scale = np.maximum(1.0, np.minimum(lam, cap / np.maximum(var, 1e-300)))
-        d = np.ones(N_STATE)
-        d[ix] = np.sqrt(scale)
-        self.P = self.P * np.outer(d, d)
-        self.recoveries[SENSORS[slot]] += 1
-        self._last_recovery_t = t
-        self._gated_since[slot] = np.nan
+    # --- the bookkeeping's state (estimator.ekf_cycle), as Python values ---
+    @property
+    def counts(self) -> dict[str, int]:
+        """predicts (steps), late_dropped, late_applied samples, push_alarms raised."""
+        st = self._is
+        return {"predicts": int(st[cyc.IS_PREDICTS]),
+                "late_dropped": int(st[cyc.IS_LATE_DROPPED]),
+                "late_applied": int(st[cyc.IS_LATE_APPLIED]),
+                "push_alarms": int(st[cyc.IS_PUSH_ALARMS])}
 
-    def _slip_detector(self, t: float, i: int, accepted: bool, ahead: bool) -> None:
-        """A wheel slips (loses traction: its encoder runs fast) when its encoder is gated
-        ``SLIP_STREAK`` times in a row, each time ``ahead`` of the model (it read more than
-        the model in the wheel's own direction: a frame stamped late reads behind, a
-        spinning wheel ahead), while the other wheel's is accepted and the IMU agrees with
-        the model (no shove). From then on that encoder is left out (``_slipping``),
-        and the lockout recovery, which would pull x and ψ to the slipping wheel, is not
-        run for it."""
-        other = _SINGLE_ENC[1 - i]
-        last = self._last_out[other]
-        other_ok = (last is not None and t - last[0] < SLIP_OTHER_RECENT_S
-                    and bool(last[1][kern.OUT_ACCEPTED + other]))
-        if accepted or not ahead or not other_ok or self.push_alarm:
-            self._slip_streak[i] = 0
-            return
-        self._slip_streak[i] += 1
-        if self._slip_streak[i] >= SLIP_STREAK:
-            self._slip_streak[i] = 0
-            self._slip_since[i] = t
-            self._slip_seen[i].clear()
-            self._gated_since[_SINGLE_ENC[i]] = np.nan
-            self.slips[SENSORS[_SINGLE_ENC[i]]] += 1
+    @property
+    def recoveries(self) -> dict[str, int]:
+        """Lockout recoveries per sensor (``ekf_cycle._recover``)."""
+        return {n: int(self._is[cyc.IS_RECOVERIES + i]) for i, n in enumerate(SENSORS)}
 
-    def _slipping(self, t: float, i: int, z: float) -> None:
-        """During a slip: watch the encoder's innovation against the model's wheel angle.
-        The slip is over when that innovation stops changing (the encoder's rate agrees
-        with the model's again, over ``SLIP_SETTLE_S``); the angle it gained is then that
-        encoder's offset, so it rejoins without a jump. After ``SLIP_MAX_S`` it rejoins in
-        any case (the other sensors may be the ones that are wrong)."""
-        h, _, _ = self.measurement_model(SENSORS[_SINGLE_ENC[i]])
-        y = z - float(h[0])
-        seen = self._slip_seen[i]
-        seen.append((t, y))
-        while seen and t - seen[0][0] > SLIP_SETTLE_S:
-            seen.popleft()
-        settled = (len(seen) >= 3 and t - self._slip_since[i] >= SLIP_SETTLE_S
-                   and seen[-1][0] - seen[0][0] >= 0.8 * SLIP_SETTLE_S
-                   and abs(seen[-1][1] - seen[0][1]) / (seen[-1][0] - seen[0][0])
-                   < SLIP_RATE_END)
-        if settled or t - self._slip_since[i] > SLIP_MAX_S:
-            self.encoder_offset[i] += y
-            self._slip_since[i] = math.nan
-            seen.clear()
+    @property
+    def slips(self) -> dict[str, int]:
+        """Wheel slips detected per single encoder (``ekf_cycle._slip_detector``)."""
+        return {SENSORS[s]: int(self._is[cyc.IS_SLIPS + i]) for i, s in enumerate(_SINGLE_ENC)}
+
+    @property
+    def push_alarm(self) -> bool:
+        """The push alarm is raised (``ekf_cycle._push_detector``)."""
+        return bool(self._is[cyc.IS_PUSH_ALARM])
+
+    @property
+    def encoder_offset(self) -> list[float]:
+        """rad, each encoder's offset gained in slips (left, right)."""
+        return [float(v) for v in self._fs[cyc.FS_ENC_OFFSET:cyc.FS_ENC_OFFSET + 2]]
 
     @property
     def slipping(self) -> list[str]:
         """The encoders left out now because their wheel slips."""
-        return [SENSORS[_SINGLE_ENC[i]] for i in range(2) if not math.isnan(self._slip_since[i])]
-
-    def _push_detector(self, t: float, nis: float) -> None:
-        """Raise the push force's process noise, and the spread of the wheel-torque
-        disturbances (a shove from the side turns the robot: a yaw moment the push state,
-        along x0, cannot carry), while the IMU disagrees with the model, and only then: the
-        larger of the accelerometer's and the gyro's NIS, smoothed over push_alarm_s,
-        against push_alarm_nis."""
-        tn = self.tuning
-        dt = tn.push_alarm_s if self._imu_t is None else max(0.0, t - self._imu_t)
-        self._imu_t = t
-        a = min(1.0, dt / tn.push_alarm_s)
-        nis = min(nis, 1e4) if math.isfinite(nis) else 1e4
-        self._imu_nis_avg += a * (nis - self._imu_nis_avg)
-        alarm = self._imu_nis_avg > tn.push_alarm_nis
-        if alarm and not self.push_alarm:
-            self.counts["push_alarms"] += 1
-        if alarm != self.push_alarm:
-            self.push_alarm = alarm
-            gain = tn.push_alarm_gain if alarm else 1.0
-            self._tc[kern.Q_RATE + _PUSH] = self._push_q * gain
-            self._tc[kern.TORQUE_ABS] = tn.torque_abs_sigma * (
-                tn.push_alarm_torque_gain if alarm else 1.0)
+        since = self._fs[cyc.FS_SLIP_SINCE:cyc.FS_SLIP_SINCE + 2]
+        return [SENSORS[_SINGLE_ENC[i]] for i in range(2) if not math.isnan(since[i])]
 
     def update_encoders(self, t: float, angles: Sequence[float] | Vec) -> UpdateResult | None:
         """Wheel angles relative to the body (θ + φ, from the start-up zero), rad."""
@@ -927,24 +816,26 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
     @property
     def last_results(self) -> dict[str, UpdateResult]:
         """Per sensor seen so far: the result of its last update."""
-        return {n: UpdateResults(*last)[n] for n, last in zip(SENSORS, self._last_out,
-                                                               strict=True)
-                if last is not None}
+        t_out = self._fs[cyc.FS_LAST_OUT_T:cyc.FS_LAST_OUT_T + kern.N_SLOTS]
+        return {n: UpdateResults(float(t_out[i]), self._outs[i].copy())[n]
+                for i, n in enumerate(SENSORS) if not math.isnan(t_out[i])}
+
+    def health_bits(self, now: float) -> int:
+        """The health flags at ``now`` s as ``ekf_cycle.health_bits`` packs them (0: ok)."""
+        x, P, _ = self._arrays()
+        return int(cyc.health_bits(x, P, self._stats, self._last_t, float(now),
+                                   self.tuning.stale_s))
 
     def health(self, now: float) -> dict[str, object]:
         """Flags: ``stale`` sensors (silent for stale_s), sensors ``gated_often`` (> 20% of
         the last 200 updates), ``diverging`` (covariance of φ above (2°)², a negative
         variance, or anything not finite)."""
-        stale = sorted(k for k, t in self.last_update.items()
-                       if now - t > self.tuning.stale_s)
-        st = self._stats
-        often = sorted(n for i, n in enumerate(SENSORS)
-                       if st[kern.ST_FILL + i] >= 50
-                       and st[kern.ST_SUM + i] > 0.2 * st[kern.ST_FILL + i])
-        diverging = (not np.all(np.isfinite(self.x)) or not np.all(np.isfinite(self.P))
-                     or bool(np.any(np.diag(self.P) < 0.0)) or self.P[2, 2] > (2 * DEG) ** 2)
+        bits = self.health_bits(now)
+        stale = sorted(n for i, n in enumerate(SENSORS) if bits >> (cyc.HEALTH_STALE + i) & 1)
+        often = sorted(n for i, n in enumerate(SENSORS) if bits >> (cyc.HEALTH_OFTEN + i) & 1)
+        diverging = bool(bits >> cyc.HEALTH_DIVERGING & 1)
         return {"stale": stale, "gated_often": often, "diverging": bool(diverging),
-                "recovering": now - self._last_recovery_t < 1.0,
+                "recovering": bool(now - self._fs[cyc.FS_LAST_RECOVERY_T] < 1.0),
                 "push_alarm": self.push_alarm, "slipping": self.slipping,
                 "ok": not (stale or often or diverging)}
 

@@ -4,9 +4,12 @@ applied over the step just ended, and returns (x, ψ, φ, ẋ, ψ̇, φ̇)."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
+from estimator import ekf_cycle as cyc
 from estimator.ekf import EkfTuning, KrangEkf, StandingInit
 from estimator.params import DriveTrain, ImuParams, RobotParams
 from estimator.readings import EncoderReading, ImuReading
@@ -73,28 +76,49 @@ class TorqueInput:
     def __init__(self, ekf: KrangEkf, torque_per_amp: float,
                  command_timeout_s: float = 0.1) -> None:
         self.ekf = ekf
-        self.torque_per_amp = torque_per_amp  # N·m per A, the model's drive train
-        self.command_timeout_s = command_timeout_s
-        self.last_command_t: float | None = None
-        self.source = "none"  # what the EKF's torque came from last: commanded / measured
-        self.counts = {"commanded": 0, "measured": 0, "measured_ignored": 0}
+        # the state the compiled rules (ekf_cycle.torque_commanded / torque_measured) keep
+        self.ts = np.zeros(cyc.TS_SIZE)
+        self.ts[cyc.TS_LAST_COMMAND_T] = math.nan
+        self.ts[cyc.TS_PER_AMP] = torque_per_amp
+        self.ts[cyc.TS_TIMEOUT] = command_timeout_s
+        self.ti = np.zeros(cyc.TI_SIZE, dtype=np.int64)
+
+    @property
+    def torque_per_amp(self) -> float:
+        """N·m per A, the model's drive train."""
+        return float(self.ts[cyc.TS_PER_AMP])
+
+    @property
+    def command_timeout_s(self) -> float:
+        return float(self.ts[cyc.TS_TIMEOUT])
+
+    @property
+    def last_command_t(self) -> float | None:
+        t = float(self.ts[cyc.TS_LAST_COMMAND_T])
+        return None if math.isnan(t) else t
+
+    @property
+    def source(self) -> str:
+        """What the EKF's torque came from last: none / commanded / measured."""
+        return cyc.SOURCES[int(self.ti[cyc.TI_SOURCE])]
+
+    @property
+    def counts(self) -> dict[str, int]:
+        ti = self.ti
+        return {"commanded": int(ti[cyc.TI_COMMANDED]), "measured": int(ti[cyc.TI_MEASURED]),
+                "measured_ignored": int(ti[cyc.TI_MEASURED_IGNORED])}
+
+    def _set_arrays(self) -> tuple[object, ...]:
+        """The EKF's arrays ``ekf_cycle.set_torque`` takes."""
+        e = self.ekf.kernel_arrays()
+        return e[:9] + e[12:15]
 
     def commanded(self, t: float, tau: tuple[float, float] | Vec) -> None:
         """A torque command (N·m per wheel) sent at ``t`` s."""
-        self.ekf.set_torque(t, tau)
-        self.last_command_t = t
-        self.source = "commanded"
-        self.counts["commanded"] += 1
+        cyc.torque_commanded(*self._set_arrays(), self.ts, self.ti, float(t), float(tau[0]),
+                             float(tau[1]))
 
     def measured(self, t: float, currents: tuple[float, float] | Vec) -> bool:
         """The drives' measured currents (A) at ``t`` s; True when the EKF now uses them."""
-        fresh = (self.last_command_t is not None
-                 and t - self.last_command_t <= self.command_timeout_s)
-        if fresh:
-            self.counts["measured_ignored"] += 1
-            return False
-        k = self.torque_per_amp
-        self.ekf.set_torque(t, (float(currents[0]) * k, float(currents[1]) * k))
-        self.source = "measured"
-        self.counts["measured"] += 1
-        return True
+        return bool(cyc.torque_measured(*self._set_arrays(), self.ts, self.ti, float(t),
+                                        float(currents[0]), float(currents[1])))

@@ -10,12 +10,13 @@ EKF updates on the frames' own timestamps. Nothing here reads a clock.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 from estimator.ekf import UpdateResults
+from krang_hw.app import feed_kernel as fk
 from krang_hw.app.config import KrangConfig
 from krang_hw.app.feed import Estimate, EstimatorFeed
+from krang_hw.app.feed_kernel import OK_EVERY_S
 from krang_hw.frames import Frame
 from krang_hw.imu_stream import ImuSample
 from krang_hw.protocol import Event, KrangProtocol, Side
@@ -23,7 +24,6 @@ from krang_hw.startup import DriveConstants
 
 __all__ = ["OK_EVERY_S", "FrameEstimator", "Step"]
 
-OK_EVERY_S = 0.01
 
 
 @dataclass(frozen=True, slots=True)
@@ -54,8 +54,6 @@ class FrameEstimator:
             self.proto.assume_constants_for(side, c)
         self.feed: EstimatorFeed = config.estimator_feed(start=start)
         self.frames = 0
-        self._ok_bucket: int | None = None
-        self._ok = False
 
     def frame(self, f: Frame) -> Step:
         self.frames += 1
@@ -84,15 +82,6 @@ class FrameEstimator:
         return self.feed.estimate()
 
     def ok(self) -> bool:
-        """The filter's health flag (``KrangEkf.health``), evaluated once per
-        ``OK_EVERY_S`` of the frames' time and held in between: it costs about 40 µs, a
-        state goes out every millisecond, and the flags it sums up change over tens of ms.
-        A function of the frames alone, so the daemon and replay agree."""
-        ekf = self.feed.ekf
-        if ekf.t is None:
-            return False
-        bucket = math.floor(ekf.t / OK_EVERY_S)
-        if bucket != self._ok_bucket:
-            self._ok_bucket = bucket
-            self._ok = bool(ekf.health(ekf.t)["ok"])
-        return self._ok
+        """The filter's health flag, held per ``OK_EVERY_S`` of the frames' time
+        (``feed_kernel.ok_flag``)."""
+        return bool(fk.ok_flag(self.feed.ekf.kernel_arrays(), self.feed.ff))

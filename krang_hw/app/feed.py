@@ -38,10 +38,12 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from estimator import ekf_kernel as kern
 from estimator.ekf import EkfTuning, FlyingInit, KrangEkf, StandingInit, UpdateResults
 from estimator.online import TorqueInput
 from estimator.params import DriveTrain, ImuParams, RobotParams
 from krang_hw.amc_codec import Pdo
+from krang_hw.app import feed_kernel as fk
 from krang_hw.imu_stream import ImuSample
 from krang_hw.protocol import CurrentCommandSeen, Event, Side, WheelFeedback
 
@@ -56,6 +58,7 @@ MOVING_WHEEL_RATE = 0.05  # rad/s relative to the body: above it the wheels turn
 MIN_SAMPLE_SPACING_S = 2e-4
 
 __all__ = ["Estimate", "EstimatorFeed"]
+_IDX = {Side.LEFT: 0, Side.RIGHT: 1}
 
 Vec = NDArray[np.float64]
 
@@ -85,22 +88,29 @@ class EstimatorFeed:
         self.start_kind: str | None = None  # "standing" or "flying" once started
         self.imu_params = imu
         self.ekf = KrangEkf(robot, imu, tuning)
-        lat = self.ekf.tuning.encoder_latency_s
-        self._lat_enc = {Side.LEFT: float(lat[0]), Side.RIGHT: float(lat[1])}
-        self._lat_imu = self.ekf.tuning.imu_latency_s
+        tn = self.ekf.tuning
         self.init = StandingInit(imu, robot, duration_s=init_s)
         self.flying = FlyingInit(window_s=flying_window_s)
-        self._commanded = [0.0, 0.0]  # A per wheel, from CurrentCommandSeen
         self.last_update: UpdateResults | None = None  # of the newest on_event that updated
         self.torque = TorqueInput(self.ekf, drivetrain.wheel_torque_per_amp(),
                                   command_timeout_s)
-        self._position: dict[Side, float | None] = {Side.LEFT: None, Side.RIGHT: None}
-        self._zero: dict[Side, float] = {}
-        self._current = [0.0, 0.0]
-        self.counts = {"imu_updates": 0, "position_updates": 0, "currents": 0,
-                       "commands": 0, "late_dropped": 0, "before_init": 0, "other": 0,
-                       "bunched": 0}
-        self._last_stamp = {Side.LEFT: -math.inf, Side.RIGHT: -math.inf}
+        # the state the compiled rules (feed_kernel.feed_event) keep: latencies, the
+        # encoders' zero, the last positions, currents and commands, counts
+        self.ff, self.fc = fk.new_state(
+            (float(tn.encoder_latency_s[0]), float(tn.encoder_latency_s[1])),
+            tn.imu_latency_s, MIN_SAMPLE_SPACING_S, tn.stale_s)
+        self._v = np.zeros(6)
+        self._out = np.empty(kern.OUT_SIZE)
+        fk.warm_up(self.ekf.kernel_arrays(), self.torque.ts, self.torque.ti, self.ff, self.fc)
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Events by what became of them (feed_kernel.COUNTS)."""
+        return {n: int(c) for n, c in zip(fk.COUNTS, self.fc, strict=True)}
+
+    def _position(self, side: Side) -> float | None:
+        v = float(self.ff[fk.FF_POSITION + _IDX[side]])
+        return None if math.isnan(v) else v
 
     @property
     def initialized(self) -> bool:
@@ -110,8 +120,8 @@ class EstimatorFeed:
     def ready(self) -> bool:
         """Standing data complete (``init_s`` of still IMU samples, both wheels' positions):
         ``start()`` may be called."""
-        return (self._position[Side.LEFT] is not None and self._position[Side.RIGHT] is not None
-                and self.init.ready)
+        return (self._position(Side.LEFT) is not None
+                and self._position(Side.RIGHT) is not None and self.init.ready)
 
     def start(self, t: float | None = None) -> Estimate:
         """The robot leaves its stand at ``t`` s (default: the last standing sample's time,
@@ -123,10 +133,10 @@ class EstimatorFeed:
                 f"EstimatorFeed.start: standing data incomplete (need {self.init.duration_s} s "
                 f"of still IMU samples and both wheels' positions; have "
                 f"{self.init.span_s():.2f} s, restarts for motion: {self.init.restarts})")
-        left, right = self._position[Side.LEFT], self._position[Side.RIGHT]
+        left, right = self._position(Side.LEFT), self._position(Side.RIGHT)
         assert left is not None and right is not None
         self.ekf.initialize_standing(self.init.last_t() if t is None else t, self.init)
-        self._zero = {Side.LEFT: left, Side.RIGHT: right}
+        self.ff[fk.FF_ZERO], self.ff[fk.FF_ZERO + 1] = left, right
         self.start_kind = "standing"
         est = self.estimate()
         assert est is not None
@@ -144,7 +154,7 @@ class EstimatorFeed:
         t = self.flying.last_t()
         self.ekf.initialize_flying(t, self.flying, self.imu_params)
         zero = self.flying.angles_at(t)
-        self._zero = {Side.LEFT: float(zero[0]), Side.RIGHT: float(zero[1])}
+        self.ff[fk.FF_ZERO], self.ff[fk.FF_ZERO + 1] = float(zero[0]), float(zero[1])
         self.start_kind = "flying"
         est = self.estimate()
         assert est is not None
@@ -168,72 +178,74 @@ class EstimatorFeed:
 
     def command(self, t: float, tau_l: float, tau_r: float) -> None:
         """A torque command (N·m per wheel) sent at ``t`` s."""
-        self.counts["commands"] += 1
+        self.fc[fk.C_COMMANDS] += 1
         self.torque.commanded(t, (tau_l, tau_r))
 
     def on_event(self, ev: Event) -> bool:
+        """One protocol event; True when it updated the filter (``last_update``)."""
+        v = self._v
         if isinstance(ev, ImuSample):
-            return self._imu(ev)
+            v[0], v[1], v[2] = ev.gyro
+            v[3], v[4], v[5] = ev.accel
+            code = self._compiled(fk.EV_IMU, 0, ev.t)
+            if code == fk.PRE_INIT:
+                return self._imu_before_init(ev)
+            if code == fk.UPDATED:
+                self.last_update = UpdateResults(ev.t - self.ff[fk.FF_LAT_IMU], self._out)
+            return code == fk.UPDATED
+        kind, side = fk.EV_OTHER, 0
         if isinstance(ev, WheelFeedback) and ev.value is not None:
             if ev.pdo == Pdo.POSITION:
-                return self._position_update(ev)
-            if ev.pdo == Pdo.CURRENT:
-                self.counts["currents"] += 1
-                self._current[0 if ev.side == Side.LEFT else 1] = ev.value
-                self.torque.measured(ev.t - self._lat_enc[ev.side], self._current)
-                return False
-        if isinstance(ev, CurrentCommandSeen):
-            self._commanded[0 if ev.side == Side.LEFT else 1] = ev.current
-            k = self.torque.torque_per_amp
-            self.command(ev.t, self._commanded[0] * k, self._commanded[1] * k)
-            return False
-        self.counts["other"] += 1
-        return False
+                kind = fk.EV_POSITION
+            elif ev.pdo == Pdo.CURRENT:
+                kind = fk.EV_CURRENT
+            side, v[0] = _IDX[ev.side], ev.value
+        elif isinstance(ev, CurrentCommandSeen):
+            kind, side, v[0] = fk.EV_COMMAND, _IDX[ev.side], ev.current
+        t = ev.t if kind != fk.EV_OTHER else 0.0
+        code = self._compiled(kind, side, t)
+        if code == fk.PRE_INIT:
+            assert isinstance(ev, WheelFeedback)
+            return self._position_before_init(ev)
+        if code == fk.UPDATED:
+            self.last_update = UpdateResults(t - self.ff[fk.FF_LAT_ENC + side], self._out)
+        return code == fk.UPDATED
 
-    def _bunched(self, key: Side, t: float) -> bool:
+    def _compiled(self, kind: int, side: int, t: float) -> int:
+        self._out = np.empty(kern.OUT_SIZE)
+        return int(fk.feed_event(self.ekf.kernel_arrays(), self.torque.ts, self.torque.ti,
+                                 self.ff, self.fc, kind, side, t, self._v, self._out))
+
+    def _bunched(self, side: int, t: float) -> bool:
         """The position's stamp is too close to its predecessor's (MIN_SAMPLE_SPACING_S)."""
-        last = self._last_stamp[key]
-        self._last_stamp[key] = t
+        ff = self.ff
+        last = ff[fk.FF_LAST_STAMP + side]
+        ff[fk.FF_LAST_STAMP + side] = t
         if t - last < MIN_SAMPLE_SPACING_S:
-            self.counts["bunched"] += 1
+            self.fc[fk.C_BUNCHED] += 1
             return True
         return False
 
-    def _imu(self, ev: ImuSample) -> bool:
-        t = ev.t - self._lat_imu
-        if not self.initialized:
-            self.init.add(t, ev.gyro, ev.accel)
-            self.flying.add_imu(t, ev.gyro, ev.accel)
-            self.counts["before_init"] += 1
-            self._maybe_start(t)
-            return False
-        return self._applied(self.ekf.update(t, gyro=ev.gyro, accel=ev.accel), "imu_updates")
+    def _imu_before_init(self, ev: ImuSample) -> bool:
+        t = ev.t - self.ff[fk.FF_LAT_IMU]
+        self.init.add(t, ev.gyro, ev.accel)
+        self.flying.add_imu(t, ev.gyro, ev.accel)
+        self.fc[fk.C_BEFORE_INIT] += 1
+        self._maybe_start(t)
+        return False
 
-    def _position_update(self, ev: WheelFeedback) -> bool:
+    def _position_before_init(self, ev: WheelFeedback) -> bool:
         assert ev.value is not None
-        if self._bunched(ev.side, ev.t):
+        side = _IDX[ev.side]
+        if self._bunched(side, ev.t):
             return False
-        t = ev.t - self._lat_enc[ev.side]
-        self._position[ev.side] = ev.value
-        if not self.initialized:
-            self.flying.add_wheel(0 if ev.side == Side.LEFT else 1, t, ev.value)
-            self.counts["before_init"] += 1
-            if self.start_mode != "stand":
-                self._maybe_start(t)
-            return False
-        angle = ev.value - self._zero[ev.side]
-        r = (self.ekf.update(t, encoder_left=angle) if ev.side == Side.LEFT
-             else self.ekf.update(t, encoder_right=angle))
-        return self._applied(r, "position_updates")
-
-    def _applied(self, r: UpdateResults | None, counter: str) -> bool:
-        """Count an update (None: too late, dropped by the EKF) and keep its results."""
-        if r is None:
-            self.counts["late_dropped"] += 1
-            return False
-        self.last_update = r
-        self.counts[counter] += 1
-        return True
+        t = ev.t - self.ff[fk.FF_LAT_ENC + side]
+        self.ff[fk.FF_POSITION + side] = ev.value
+        self.flying.add_wheel(side, t, ev.value)
+        self.fc[fk.C_BEFORE_INIT] += 1
+        if self.start_mode != "stand":
+            self._maybe_start(t)
+        return False
 
     def estimate(self) -> Estimate | None:
         """The current estimate, or None before initialization."""

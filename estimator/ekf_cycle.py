@@ -1,0 +1,458 @@
+"""The EKF's bookkeeping around the numerical kernels, compiled (numba): time keeping and
+the torque commands held ahead of the filter, late samples, lockout recovery, the push
+alarm and the wheel-slip detector, i.e. everything one ``KrangEkf.update`` does.
+
+``estimator.ekf.KrangEkf`` keeps its state in the arrays laid out here and calls
+``update`` once per measurement; replay's batched loop calls the very same functions from
+compiled code, once per event, so the two cannot drift apart: the same frames give the same
+bits online and offline. Each rule's reasons are on its function below.
+
+Arrays (all C-contiguous):
+
+- ``cc`` (CC_SIZE,) float64: the tuning's constants this module uses (``constants``);
+- ``fs`` (FS_SIZE,) float64: the filter's mutable scalars (time, NaN before
+  initialization; the push alarm's average; per sensor slot the start of its current run of
+  gated updates and its last NIS; slips; the time of each slot's last result);
+- ``ist`` (IS_SIZE,) int64: counters and ring positions;
+- ``pend`` (PEND_CAP, 3): torque commands held ahead of the filter's time (t, τ_L, τ_R), a ring;
+- ``seen`` (2, SEEN_CAP, 2): per wheel, the (t, innovation) seen during a slip, a ring;
+- ``outs`` (N_SLOTS, OUT_SIZE): each sensor slot's last update output.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from estimator import ekf_kernel as kern
+from estimator.ekf_kernel import N_SLOTS, OUT_SIZE, SENSOR_DIMS, SENSOR_OFFSETS, N, _Layout
+
+Vec = NDArray[np.float64]
+
+MAX_PENDING_TORQUES = 256  # torque commands held ahead of the filter's time
+PEND_CAP = MAX_PENDING_TORQUES + 1
+SEEN_CAP = 256  # innovations kept per wheel during a slip
+# wheel slip: gated updates in a row, while the other encoder was accepted within
+# SLIP_OTHER_RECENT_S; the slip ends when the encoder's innovation changes by less than
+# SLIP_RATE_END rad/s over SLIP_SETTLE_S, or after SLIP_MAX_S
+SLIP_STREAK = 10  # 10 ms at 1 kHz: 3 let stamp jitter start phantom slips
+SLIP_OTHER_RECENT_S = 0.005
+SLIP_SETTLE_S = 0.03
+SLIP_RATE_END = 0.05
+SLIP_MAX_S = 1.0
+ENC_L, ENC_R = 4, 5  # the single-encoder slots (SENSORS)
+GYRO, ACCEL = 2, 3
+PUSH = 14  # the push force's state
+
+_cc = _Layout()
+CC_MAX_LATE = _cc.field()  # s
+CC_MIN_PREDICT = _cc.field()  # s
+CC_MAX_STEP = _cc.field()  # s
+CC_RECOVER_AFTER = _cc.field()  # s
+CC_PUSH_ALARM_S = _cc.field()  # s
+CC_PUSH_ALARM_NIS = _cc.field()
+CC_PUSH_ALARM_GAIN = _cc.field()
+CC_PUSH_ALARM_TORQUE_GAIN = _cc.field()
+CC_TORQUE_ABS = _cc.field()  # N·m, the tuning's torque_abs_sigma
+CC_RECOVER_MAX_SIGMA = _cc.field(N)  # SI per state
+CC_RECOVER_MASK = _cc.field(N_SLOTS * N)  # 1: a recovery of that slot inflates the state
+CC_SIZE = _cc.size
+
+_fs = _Layout()
+FS_T = _fs.field()  # s, the filter's time; NaN before initialization
+FS_IMU_T = _fs.field()  # s, the last IMU update (push alarm); NaN: none yet
+FS_NIS_AVG = _fs.field()  # the push alarm's smoothed IMU NIS
+FS_PUSH_Q = _fs.field()  # N²/s, the push force's own process noise
+FS_LAST_RECOVERY_T = _fs.field()  # s
+FS_GATED_SINCE = _fs.field(N_SLOTS)  # s; NaN: the last update was accepted
+FS_LAST_NIS = _fs.field(N_SLOTS)
+FS_SLIP_SINCE = _fs.field(2)  # s; NaN: no slip under way
+FS_ENC_OFFSET = _fs.field(2)  # rad, each encoder's offset after slips
+FS_LAST_OUT_T = _fs.field(N_SLOTS)  # s; NaN: never updated
+FS_SIZE = _fs.size
+
+_is = _Layout()
+IS_PREDICTS = _is.field()
+IS_LATE_DROPPED = _is.field()
+IS_LATE_APPLIED = _is.field()
+IS_PUSH_ALARMS = _is.field()
+IS_PUSH_ALARM = _is.field()  # 1 while the alarm is raised
+IS_RECOVERIES = _is.field(N_SLOTS)
+IS_SLIPS = _is.field(2)
+IS_SLIP_STREAK = _is.field(2)
+IS_PEND_HEAD = _is.field()
+IS_PEND_LEN = _is.field()
+IS_SEEN_HEAD = _is.field(2)
+IS_SEEN_LEN = _is.field(2)
+IS_SIZE = _is.size
+
+# update() results besides ``m``: the sample was older than max_late_s (nothing done)
+LATE = -1
+
+
+def new_state() -> tuple[Vec, NDArray[np.int64], Vec, Vec, Vec]:
+    """Fresh (fs, ist, pend, seen, outs): not initialized, nothing seen."""
+    fs = np.zeros(FS_SIZE)
+    fs[FS_T] = math.nan
+    fs[FS_IMU_T] = math.nan
+    fs[FS_LAST_RECOVERY_T] = -math.inf
+    fs[FS_GATED_SINCE:FS_GATED_SINCE + N_SLOTS] = math.nan
+    fs[FS_SLIP_SINCE:FS_SLIP_SINCE + 2] = math.nan
+    fs[FS_LAST_OUT_T:FS_LAST_OUT_T + N_SLOTS] = math.nan
+    return (fs, np.zeros(IS_SIZE, dtype=np.int64), np.zeros((PEND_CAP, 3)),
+            np.zeros((2, SEEN_CAP, 2)), np.zeros((N_SLOTS, OUT_SIZE)))
+
+
+def constants(tuning: object, recover_states: tuple[NDArray[np.int64], ...],
+              recover_max_sigma: Vec) -> Vec:
+    """``cc`` from an ``EkfTuning`` and the recovery's states per slot and caps."""
+    cc = np.zeros(CC_SIZE)
+    cc[CC_MAX_LATE] = tuning.max_late_s  # type: ignore[attr-defined]
+    cc[CC_MIN_PREDICT] = tuning.min_predict_s  # type: ignore[attr-defined]
+    cc[CC_MAX_STEP] = tuning.max_step_s  # type: ignore[attr-defined]
+    cc[CC_RECOVER_AFTER] = tuning.recover_after_s  # type: ignore[attr-defined]
+    cc[CC_PUSH_ALARM_S] = tuning.push_alarm_s  # type: ignore[attr-defined]
+    cc[CC_PUSH_ALARM_NIS] = tuning.push_alarm_nis  # type: ignore[attr-defined]
+    cc[CC_PUSH_ALARM_GAIN] = tuning.push_alarm_gain  # type: ignore[attr-defined]
+    cc[CC_PUSH_ALARM_TORQUE_GAIN] = tuning.push_alarm_torque_gain  # type: ignore[attr-defined]
+    cc[CC_TORQUE_ABS] = tuning.torque_abs_sigma  # type: ignore[attr-defined]
+    cc[CC_RECOVER_MAX_SIGMA:CC_RECOVER_MAX_SIGMA + N] = recover_max_sigma
+    mask = cc[CC_RECOVER_MASK:CC_RECOVER_MASK + N_SLOTS * N].reshape(N_SLOTS, N)
+    for slot, ix in enumerate(recover_states):
+        mask[slot, ix] = 1.0
+    return cc
+
+
+def reset(fs: Vec, ist: NDArray[np.int64], t: float) -> None:
+    """A new start at ``t`` s: no torque held ahead, no slip under way, no encoder offset."""
+    fs[FS_T] = t
+    ist[IS_PEND_HEAD] = ist[IS_PEND_LEN] = 0
+    ist[IS_SLIP_STREAK] = ist[IS_SLIP_STREAK + 1] = 0
+    fs[FS_SLIP_SINCE] = fs[FS_SLIP_SINCE + 1] = math.nan
+    fs[FS_ENC_OFFSET] = fs[FS_ENC_OFFSET + 1] = 0.0
+    ist[IS_SEEN_HEAD:IS_SEEN_HEAD + 2] = 0
+    ist[IS_SEEN_LEN:IS_SEEN_LEN + 2] = 0
+
+
+# --- time ---
+@njit(cache=True)
+def advance(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F: Vec, Q: Vec,
+            fs: Vec, ist: NDArray[np.int64], t: float) -> None:
+    """Predict to ``t`` s, in steps of at most max_step_s; nothing for less than
+    min_predict_s (the filter's time then stays)."""
+    dt = t - fs[FS_T]
+    if dt < cc[CC_MIN_PREDICT]:
+        return
+    n = max(1, math.ceil(dt / cc[CC_MAX_STEP] - 1e-9))
+    kern.predict(mc, tc, x, P, tau, dt / n, n, F, Q, lin)
+    ist[IS_PREDICTS] += n
+    fs[FS_T] = t
+
+
+@njit(cache=True)
+def _apply_oldest(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F: Vec,
+                  Q: Vec, fs: Vec, ist: NDArray[np.int64], pend: Vec) -> None:
+    """Predict to the oldest held torque's time and apply it from there."""
+    k = ist[IS_PEND_HEAD]
+    advance(mc, tc, cc, x, P, tau, lin, F, Q, fs, ist, pend[k, 0])
+    tau[0] = pend[k, 1]
+    tau[1] = pend[k, 2]
+    ist[IS_PEND_HEAD] = (k + 1) % PEND_CAP
+    ist[IS_PEND_LEN] -= 1
+
+
+@njit(cache=True)
+def predict_to(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F: Vec,
+               Q: Vec, fs: Vec, ist: NDArray[np.int64], pend: Vec, t: float) -> bool:
+    """Propagate to ``t`` s, applying the held torques whose time has come on the way.
+    False for a sample older than max_late_s (counted, nothing done)."""
+    dt = t - fs[FS_T]
+    if dt < -cc[CC_MAX_LATE]:
+        ist[IS_LATE_DROPPED] += 1
+        return False
+    if dt < 0.0:
+        ist[IS_LATE_APPLIED] += 1
+        return True
+    while ist[IS_PEND_LEN] > 0 and pend[ist[IS_PEND_HEAD], 0] <= t:
+        _apply_oldest(mc, tc, cc, x, P, tau, lin, F, Q, fs, ist, pend)
+    advance(mc, tc, cc, x, P, tau, lin, F, Q, fs, ist, t)
+    return True
+
+
+@njit(cache=True)
+def set_torque(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F: Vec,
+               Q: Vec, fs: Vec, ist: NDArray[np.int64], pend: Vec, t: float, tau_l: float,
+               tau_r: float) -> None:
+    """Wheel torques (N·m) from ``t`` s on; held while newer than the filter
+    (``KrangEkf.set_torque``)."""
+    if math.isnan(fs[FS_T]) or t <= fs[FS_T]:
+        tau[0] = tau_l
+        tau[1] = tau_r
+        return
+    n = ist[IS_PEND_LEN]
+    if n > 0:
+        t_last = pend[(ist[IS_PEND_HEAD] + n - 1) % PEND_CAP, 0]
+        if t < t_last:  # out of order: apply at the newest time
+            t = t_last
+    k = (ist[IS_PEND_HEAD] + n) % PEND_CAP
+    pend[k, 0] = t
+    pend[k, 1] = tau_l
+    pend[k, 2] = tau_r
+    ist[IS_PEND_LEN] = n + 1
+    if n + 1 > MAX_PENDING_TORQUES:  # no measurements for a while
+        _apply_oldest(mc, tc, cc, x, P, tau, lin, F, Q, fs, ist, pend)
+
+
+# --- the rules around an update ---
+@njit(cache=True)
+def _recover(cc: Vec, P: Vec, fs: Vec, ist: NDArray[np.int64], t: float, slot: int) -> None:
+    """Lockout recovery: ``slot`` has been gated for recover_after_s. Scale the covariance
+    of the states it sees (P := D P D, D = √λ on them, so P stays positive definite and
+    keeps its correlations) by λ ≈ its last NIS over its dimension, which makes that
+    innovation about one σ: the sensor is trusted again and pulls the states back instead of
+    being rejected for good. No state is inflated beyond its cap (CC_RECOVER_MAX_SIGMA) and
+    none is shrunk."""
+    m = SENSOR_DIMS[slot]
+    nis = fs[FS_LAST_NIS + slot]
+    lam = min(1e6, max(4.0, nis / m if math.isfinite(nis) else 1e6))
+    d = np.ones(N)
+    for i in range(N):
+        if cc[CC_RECOVER_MASK + slot * N + i] != 0.0:
+            s = cc[CC_RECOVER_MAX_SIGMA + i]
+            scale = max(1.0, min(lam, (s * s) / max(P[i, i], 1e-300)))
+            d[i] = math.sqrt(scale)
+    for i in range(N):
+        for j in range(N):
+            P[i, j] = P[i, j] * (d[i] * d[j])
+    ist[IS_RECOVERIES + slot] += 1
+    fs[FS_LAST_RECOVERY_T] = t
+    fs[FS_GATED_SINCE + slot] = math.nan
+
+
+@njit(cache=True)
+def _slipping(mc: Vec, tc: Vec, x: Vec, tau: Vec, lin: Vec, fs: Vec, ist: NDArray[np.int64],
+              seen: Vec, t: float, i: int, z: float) -> None:
+    """During a slip of wheel ``i``: watch the encoder's innovation against the model's
+    wheel angle. The slip is over when that innovation stops changing (the encoder's rate
+    agrees with the model's again, over SLIP_SETTLE_S); the angle it gained is then that
+    encoder's offset, so it rejoins without a jump. After SLIP_MAX_S it rejoins in any
+    case (the other sensors may be the ones that are wrong)."""
+    h = np.zeros(3)
+    H = np.zeros((3, N))
+    R = np.zeros((3, 3))
+    kern.sensor_model(mc, tc, ENC_L + i, x, tau, lin, h, H, R)
+    y = z - h[0]
+    head, n = ist[IS_SEEN_HEAD + i], ist[IS_SEEN_LEN + i]
+    if n == SEEN_CAP:  # full: the oldest goes
+        head = (head + 1) % SEEN_CAP
+        n -= 1
+    k = (head + n) % SEEN_CAP
+    seen[i, k, 0] = t
+    seen[i, k, 1] = y
+    n += 1
+    while n > 0 and t - seen[i, head, 0] > SLIP_SETTLE_S:
+        head = (head + 1) % SEEN_CAP
+        n -= 1
+    since = fs[FS_SLIP_SINCE + i]
+    settled = False
+    if n >= 3 and t - since >= SLIP_SETTLE_S:
+        last = (head + n - 1) % SEEN_CAP
+        span = seen[i, last, 0] - seen[i, head, 0]
+        settled = (span >= 0.8 * SLIP_SETTLE_S
+                   and abs(seen[i, last, 1] - seen[i, head, 1]) / span < SLIP_RATE_END)
+    if settled or t - since > SLIP_MAX_S:
+        fs[FS_ENC_OFFSET + i] += y
+        fs[FS_SLIP_SINCE + i] = math.nan
+        head, n = 0, 0
+    ist[IS_SEEN_HEAD + i] = head
+    ist[IS_SEEN_LEN + i] = n
+
+
+@njit(cache=True)
+def _slip_detector(fs: Vec, ist: NDArray[np.int64], outs: Vec, t: float, i: int,
+                   accepted: bool, ahead: bool) -> None:
+    """A wheel slips (loses traction: its encoder runs fast) when its encoder is gated
+    SLIP_STREAK times in a row, each time ``ahead`` of the model (it read more than the
+    model in the wheel's own direction: a frame stamped late reads behind, a spinning wheel
+    ahead), while the other wheel's is accepted and the IMU agrees with the model (no
+    shove). From then on that encoder is left out (``_slipping``), and the lockout
+    recovery, which would pull x and ψ to the slipping wheel, is not run for it."""
+    other = ENC_L + 1 - i
+    t_other = fs[FS_LAST_OUT_T + other]
+    other_ok = (not math.isnan(t_other) and t - t_other < SLIP_OTHER_RECENT_S
+                and outs[other, kern.OUT_ACCEPTED + other] != 0.0)
+    if accepted or not ahead or not other_ok or ist[IS_PUSH_ALARM] != 0:
+        ist[IS_SLIP_STREAK + i] = 0
+        return
+    ist[IS_SLIP_STREAK + i] += 1
+    if ist[IS_SLIP_STREAK + i] >= SLIP_STREAK:
+        ist[IS_SLIP_STREAK + i] = 0
+        fs[FS_SLIP_SINCE + i] = t
+        ist[IS_SEEN_HEAD + i] = 0
+        ist[IS_SEEN_LEN + i] = 0
+        fs[FS_GATED_SINCE + ENC_L + i] = math.nan
+        ist[IS_SLIPS + i] += 1
+
+
+@njit(cache=True)
+def _push_detector(tc: Vec, cc: Vec, fs: Vec, ist: NDArray[np.int64], t: float,
+                   nis: float) -> None:
+    """Raise the push force's process noise, and the spread of the wheel-torque
+    disturbances (a shove from the side turns the robot: a yaw moment the push state, along
+    x0, cannot carry), while the IMU disagrees with the model, and only then: ``nis``, the
+    larger of the accelerometer's and the gyro's NIS, smoothed over push_alarm_s, against
+    push_alarm_nis. Writes both into ``tc``."""
+    alarm_s = cc[CC_PUSH_ALARM_S]
+    dt = alarm_s if math.isnan(fs[FS_IMU_T]) else max(0.0, t - fs[FS_IMU_T])
+    fs[FS_IMU_T] = t
+    a = min(1.0, dt / alarm_s)
+    nis = min(nis, 1e4) if math.isfinite(nis) else 1e4
+    fs[FS_NIS_AVG] += a * (nis - fs[FS_NIS_AVG])
+    alarm = fs[FS_NIS_AVG] > cc[CC_PUSH_ALARM_NIS]
+    was = ist[IS_PUSH_ALARM] != 0
+    if alarm and not was:
+        ist[IS_PUSH_ALARMS] += 1
+    if alarm != was:
+        ist[IS_PUSH_ALARM] = 1 if alarm else 0
+        gain = cc[CC_PUSH_ALARM_GAIN] if alarm else 1.0
+        tc[kern.Q_RATE + PUSH] = fs[FS_PUSH_Q] * gain
+        tc[kern.TORQUE_ABS] = cc[CC_TORQUE_ABS] * (cc[CC_PUSH_ALARM_TORQUE_GAIN] if alarm
+                                                  else 1.0)
+
+
+@njit(cache=True)
+def _rows(z: Vec, present: int, slot: int) -> Vec:
+    """Sensor ``slot``'s rows of ``z``, or an empty view when it is absent."""
+    if present & (1 << slot):
+        off = SENSOR_OFFSETS[slot]
+        return z[off:off + SENSOR_DIMS[slot]]
+    return z[0:0]
+
+
+@njit(cache=True)
+def update(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F: Vec, Q: Vec,
+           K: Vec, stats: NDArray[np.int64], last_t: Vec, fs: Vec, ist: NDArray[np.int64],
+           pend: Vec, seen: Vec, outs: Vec, z: Vec, present: int, t: float,
+           out: Vec) -> int:
+    """One ``KrangEkf.update`` at ``t`` s with the measurements ``z`` (12,), laid out at
+    SENSOR_OFFSETS, of the slots whose bit is set in ``present`` (bit k: SENSORS[k]); the
+    single encoders' values are before their slip offsets. Returns LATE (the sample is
+    older than max_late_s: nothing done) or m, the rows applied; ``out`` gets the update's
+    results (``kern.measure``)."""
+    zz = z.copy()
+    if present & (1 << ENC_L):
+        zz[SENSOR_OFFSETS[ENC_L]] = z[SENSOR_OFFSETS[ENC_L]] - fs[FS_ENC_OFFSET]
+    if present & (1 << ENC_R):
+        zz[SENSOR_OFFSETS[ENC_R]] = z[SENSOR_OFFSETS[ENC_R]] - fs[FS_ENC_OFFSET + 1]
+    if not predict_to(mc, tc, cc, x, P, tau, lin, F, Q, fs, ist, pend, t):
+        return LATE
+    for i in range(2):
+        slot = ENC_L + i
+        if present & (1 << slot) and not math.isnan(fs[FS_SLIP_SINCE + i]):
+            _slipping(mc, tc, x, tau, lin, fs, ist, seen, t, i, zz[SENSOR_OFFSETS[slot]])
+            present &= ~(1 << slot)  # de-weighted completely while the wheel slips
+    for slot in range(N_SLOTS):
+        since = fs[FS_GATED_SINCE + slot]
+        if present & (1 << slot) and not math.isnan(since) and t - since >= cc[
+                CC_RECOVER_AFTER]:
+            _recover(cc, P, fs, ist, t, slot)
+    m = kern.measure(mc, tc, x, P, tau, lin, _rows(zz, present, 0), _rows(zz, present, 1),
+                     _rows(zz, present, 2), _rows(zz, present, 3), _rows(zz, present, 4),
+                     _rows(zz, present, 5), t, out, K, stats, last_t)
+    for slot in range(N_SLOTS):
+        if present & (1 << slot):
+            fs[FS_LAST_OUT_T + slot] = t
+            outs[slot, :] = out
+            fs[FS_LAST_NIS + slot] = out[kern.OUT_NIS + slot]
+            if out[kern.OUT_ACCEPTED + slot] != 0.0:
+                fs[FS_GATED_SINCE + slot] = math.nan
+            elif math.isnan(fs[FS_GATED_SINCE + slot]):
+                fs[FS_GATED_SINCE + slot] = t
+    imu = present & ((1 << ACCEL) | (1 << GYRO))
+    if imu:
+        nis = max(out[kern.OUT_NIS + ACCEL] if present & (1 << ACCEL) else 0.0,
+                  out[kern.OUT_NIS + GYRO] if present & (1 << GYRO) else 0.0)
+        _push_detector(tc, cc, fs, ist, t, nis)
+    for i in range(2):
+        slot = ENC_L + i
+        if present & (1 << slot):
+            # ahead: the encoder read more than the model in the wheel's own direction
+            ahead = out[kern.OUT_Y + SENSOR_OFFSETS[slot]] * out[kern.OUT_W + i] > 0.0
+            _slip_detector(fs, ist, outs, t, i, out[kern.OUT_ACCEPTED + slot] != 0.0, ahead)
+    return m
+
+
+# --- the torque input (estimator.online.TorqueInput) ---
+_ts = _Layout()
+TS_LAST_COMMAND_T = _ts.field()  # s; NaN: no command yet
+TS_PER_AMP = _ts.field()  # N·m per A at the wheel
+TS_TIMEOUT = _ts.field()  # s: measured currents serve after this long without a command
+TS_SIZE = _ts.size
+_ti = _Layout()
+TI_SOURCE = _ti.field()  # SOURCES index: what the EKF's torque came from last
+TI_COMMANDED = _ti.field()
+TI_MEASURED = _ti.field()
+TI_MEASURED_IGNORED = _ti.field()
+TI_SIZE = _ti.size
+SOURCES = ("none", "commanded", "measured")
+
+
+@njit(cache=True)
+def torque_commanded(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F: Vec,
+                     Q: Vec, fs: Vec, ist: NDArray[np.int64], pend: Vec, ts: Vec,
+                     ti: NDArray[np.int64], t: float, tau_l: float, tau_r: float) -> None:
+    """A torque command (N·m per wheel) sent at ``t`` s: the EKF's input from then on."""
+    set_torque(mc, tc, cc, x, P, tau, lin, F, Q, fs, ist, pend, t, tau_l, tau_r)
+    ts[TS_LAST_COMMAND_T] = t
+    ti[TI_SOURCE] = 1
+    ti[TI_COMMANDED] += 1
+
+
+@njit(cache=True)
+def torque_measured(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F: Vec,
+                    Q: Vec, fs: Vec, ist: NDArray[np.int64], pend: Vec, ts: Vec,
+                    ti: NDArray[np.int64], t: float, i_l: float, i_r: float) -> bool:
+    """The drives' measured currents (A) at ``t`` s; True when the EKF now uses them (no
+    command for the timeout)."""
+    last = ts[TS_LAST_COMMAND_T]
+    if not math.isnan(last) and t - last <= ts[TS_TIMEOUT]:
+        ti[TI_MEASURED_IGNORED] += 1
+        return False
+    k = ts[TS_PER_AMP]
+    set_torque(mc, tc, cc, x, P, tau, lin, F, Q, fs, ist, pend, t, i_l * k, i_r * k)
+    ti[TI_SOURCE] = 2
+    ti[TI_MEASURED] += 1
+    return True
+
+
+# --- health ---
+HEALTH_STALE = 0  # bits 0-5: sensor slot silent for stale_s
+HEALTH_OFTEN = N_SLOTS  # bits 6-11: gated in more than 20 % of its last RING updates
+HEALTH_DIVERGING = 2 * N_SLOTS  # bit 12
+PHI_VAR_MAX = (2 * (math.pi / 180.0)) ** 2  # rad²: φ's variance beyond (2°)² is diverging
+
+
+@njit(cache=True)
+def health_bits(x: Vec, P: Vec, stats: NDArray[np.int64], last_t: Vec, now: float,
+                stale_s: float) -> int:
+    """The filter's health flags at ``now`` s as bits (HEALTH_*); 0 is healthy."""
+    bits = 0
+    for i in range(N_SLOTS):
+        if not math.isnan(last_t[i]) and now - last_t[i] > stale_s:
+            bits |= 1 << (HEALTH_STALE + i)
+        fill = stats[kern.ST_FILL + i]
+        if fill >= 50 and stats[kern.ST_SUM + i] > 0.2 * fill:
+            bits |= 1 << (HEALTH_OFTEN + i)
+    bad = False
+    for i in range(N):
+        if not math.isfinite(x[i]) or P[i, i] < 0.0:
+            bad = True
+        for j in range(N):
+            if not math.isfinite(P[i, j]):
+                bad = True
+    if bad or P[2, 2] > PHI_VAR_MAX:
+        bits |= 1 << HEALTH_DIVERGING
+    return bits

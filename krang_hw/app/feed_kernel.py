@@ -1,0 +1,157 @@
+"""``EstimatorFeed``'s rules once the filter runs, compiled (numba): one protocol event
+(IMU sample, wheel position, wheel current, current command seen) into the EKF, and the
+health flag held per ``OK_EVERY_S``.
+
+The daemon's ``EstimatorFeed.on_event`` calls ``feed_event`` once per event; replay's
+batched loop (``replay.batch``) calls the same function from compiled code, so both give the
+same bits from the same frames. What happens before the filter starts (standing and flying
+initialization) stays in Python: ``feed_event`` returns PRE_INIT and does nothing then.
+
+Events as numbers: ``kind`` (EV_*), ``side`` (0 left, 1 right), ``t`` the frame's
+timestamp (s) and ``v`` (6,): gyro (rad/s) and accelerometer (m/s²) in sensor axes for
+EV_IMU; v[0] the value for the others (rad, A, A).
+
+Arrays: ``e``, the EKF's (``KrangEkf.kernel_arrays``); ``ts``/``ti`` the torque input's
+(``TorqueInput``); ``ff`` (FF_SIZE,) float64 and ``fc`` (len(COUNTS),) int64 the feed's.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+from estimator import ekf_cycle as cyc
+from estimator.ekf_kernel import N_SENSOR_ROWS, SENSOR_OFFSETS, _Layout
+
+Vec = NDArray[np.float64]
+
+EV_IMU, EV_POSITION, EV_CURRENT, EV_COMMAND, EV_OTHER = range(5)
+IGNORED, UPDATED, PRE_INIT = range(3)  # feed_event's results
+OK_EVERY_S = 0.01  # s: the health flag is evaluated once per this much frame time
+
+_ff = _Layout()
+FF_LAT_ENC = _ff.field(2)  # s, per drive: measurement time = frame time - latency
+FF_LAT_IMU = _ff.field()  # s
+FF_ZERO = _ff.field(2)  # rad, the encoders' zero (their angles at initialization)
+FF_POSITION = _ff.field(2)  # rad, the last position per wheel; NaN: none yet
+FF_CURRENT = _ff.field(2)  # A, the last measured current per wheel
+FF_COMMANDED = _ff.field(2)  # A, the last current command seen per wheel
+FF_LAST_STAMP = _ff.field(2)  # s, the previous position's frame time per wheel
+FF_MIN_SPACING = _ff.field()  # s, feed.MIN_SAMPLE_SPACING_S
+FF_OK_BUCKET = _ff.field()  # the OK_EVERY_S bucket the health flag was evaluated in; NaN
+FF_OK = _ff.field()  # 1.0: that flag was ok
+FF_STALE_S = _ff.field()  # s, the tuning's stale_s
+FF_SIZE = _ff.size
+COUNTS = ("imu_updates", "position_updates", "currents", "commands", "late_dropped",
+          "before_init", "other", "bunched")
+C_IMU, C_POSITION, C_CURRENTS, C_COMMANDS, C_LATE, C_BEFORE_INIT, C_OTHER, C_BUNCHED = range(
+    len(COUNTS))
+
+_GYRO_ACCEL = (1 << cyc.GYRO) | (1 << cyc.ACCEL)
+
+
+def new_state(lat_enc: tuple[float, float], lat_imu: float, min_spacing_s: float,
+              stale_s: float) -> tuple[Vec, NDArray[np.int64]]:
+    """(ff, fc) of a feed that has seen nothing."""
+    ff = np.zeros(FF_SIZE)
+    ff[FF_LAT_ENC:FF_LAT_ENC + 2] = lat_enc
+    ff[FF_LAT_IMU] = lat_imu
+    ff[FF_POSITION:FF_POSITION + 2] = math.nan
+    ff[FF_LAST_STAMP:FF_LAST_STAMP + 2] = -math.inf
+    ff[FF_MIN_SPACING] = min_spacing_s
+    ff[FF_OK_BUCKET] = math.nan
+    ff[FF_STALE_S] = stale_s
+    return ff, np.zeros(len(COUNTS), dtype=np.int64)
+
+
+@njit(cache=True)
+def _applied(m: int, fc: NDArray[np.int64], counter: int) -> int:
+    if m == cyc.LATE:  # too old: the EKF dropped it
+        fc[C_LATE] += 1
+        return IGNORED
+    fc[counter] += 1
+    return UPDATED
+
+
+@njit(cache=True)
+def feed_event(e: tuple, ts: Vec, ti: NDArray[np.int64], ff: Vec, fc: NDArray[np.int64],
+               kind: int, side: int, t: float, v: Vec, out: Vec) -> int:
+    """One event (module docstring); UPDATED when it updated the filter (``out`` then
+    holds the update's results), PRE_INIT for an IMU sample or position before the filter
+    runs (nothing done: the caller initializes), IGNORED otherwise."""
+    mc, tc, cc, x, P, tau, lin, F, Q, K, stats, last_t, fs, ist, pend, seen, outs = e
+    if kind in (EV_IMU, EV_POSITION):
+        if math.isnan(fs[cyc.FS_T]):
+            return PRE_INIT
+        z = np.zeros(N_SENSOR_ROWS)
+        if kind == EV_IMU:
+            off_g, off_a = SENSOR_OFFSETS[cyc.GYRO], SENSOR_OFFSETS[cyc.ACCEL]
+            for i in range(3):
+                z[off_g + i] = v[i]
+                z[off_a + i] = v[3 + i]
+            m = cyc.update(mc, tc, cc, x, P, tau, lin, F, Q, K, stats, last_t, fs, ist, pend,
+                           seen, outs, z, _GYRO_ACCEL, t - ff[FF_LAT_IMU], out)
+            return _applied(m, fc, C_IMU)
+        # a position stamped too close after its predecessor was not stamped on arrival
+        last = ff[FF_LAST_STAMP + side]
+        ff[FF_LAST_STAMP + side] = t
+        if t - last < ff[FF_MIN_SPACING]:
+            fc[C_BUNCHED] += 1
+            return IGNORED
+        ff[FF_POSITION + side] = v[0]
+        slot = cyc.ENC_L + side
+        z[SENSOR_OFFSETS[slot]] = v[0] - ff[FF_ZERO + side]
+        m = cyc.update(mc, tc, cc, x, P, tau, lin, F, Q, K, stats, last_t, fs, ist, pend,
+                       seen, outs, z, 1 << slot, t - ff[FF_LAT_ENC + side], out)
+        return _applied(m, fc, C_POSITION)
+    if kind == EV_CURRENT:
+        fc[C_CURRENTS] += 1
+        ff[FF_CURRENT + side] = v[0]
+        cyc.torque_measured(mc, tc, cc, x, P, tau, lin, F, Q, fs, ist, pend, ts, ti,
+                            t - ff[FF_LAT_ENC + side], ff[FF_CURRENT], ff[FF_CURRENT + 1])
+        return IGNORED
+    if kind == EV_COMMAND:
+        ff[FF_COMMANDED + side] = v[0]
+        k = ts[cyc.TS_PER_AMP]
+        fc[C_COMMANDS] += 1
+        cyc.torque_commanded(mc, tc, cc, x, P, tau, lin, F, Q, fs, ist, pend, ts, ti, t,
+                             ff[FF_COMMANDED] * k, ff[FF_COMMANDED + 1] * k)
+        return IGNORED
+    fc[C_OTHER] += 1
+    return IGNORED
+
+
+@njit(cache=True)
+def ok_flag(e: tuple, ff: Vec) -> bool:
+    """The filter's health flag (``KrangEkf.health``'s "ok"), evaluated once per
+    OK_EVERY_S of the filter's time and held in between: it costs a pass over P, a state
+    goes out every millisecond, and the flags it sums up change over tens of ms. A
+    function of the frames alone, so the daemon and replay agree."""
+    x, P, stats, last_t, fs = e[3], e[4], e[10], e[11], e[12]
+    t = fs[cyc.FS_T]
+    if math.isnan(t):
+        return False
+    bucket = math.floor(t / OK_EVERY_S)
+    if bucket != ff[FF_OK_BUCKET]:
+        ff[FF_OK_BUCKET] = bucket
+        ok = cyc.health_bits(x, P, stats, last_t, t, ff[FF_STALE_S]) == 0
+        ff[FF_OK] = 1.0 if ok else 0.0
+    return ff[FF_OK] != 0.0
+
+
+def warm_up(e: tuple, ts: Vec, ti: NDArray[np.int64], ff: Vec, fc: NDArray[np.int64]) -> None:
+    """Call every compiled function the feed uses once, on copies of its arrays: numba loads
+    (or, the first time on a machine, compiles) them here rather than in the first cycle."""
+    e = tuple(a.copy() for a in e)
+    ts, ti, ff, fc = ts.copy(), ti.copy(), ff.copy(), fc.copy()
+    out = np.empty(e[-1].shape[1])
+    feed_event(e, ts, ti, ff, fc, EV_OTHER, 0, 0.0, np.zeros(6), out)
+    ok_flag(e, ff)
+    mc, tc, cc, x, P, tau, lin, F, Q, _, stats, last_t, fs, ist, pend, _, _ = e
+    cyc.torque_commanded(mc, tc, cc, x, P, tau, lin, F, Q, fs, ist, pend, ts, ti, 0.0, 0.0, 0.0)
+    cyc.torque_measured(mc, tc, cc, x, P, tau, lin, F, Q, fs, ist, pend, ts, ti, 0.0, 0.0, 0.0)
+    cyc.predict_to(mc, tc, cc, x, P, tau, lin, F, Q, fs, ist, pend, 0.0)
+    cyc.health_bits(x, P, stats, last_t, 0.0, 1.0)
