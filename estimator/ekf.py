@@ -69,7 +69,7 @@ from typing import Any
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from numpy.typing import NDArray
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 from estimator import ekf_cycle as cyc
 from estimator import ekf_kernel as kern
@@ -79,8 +79,17 @@ from estimator.model import WipModel
 from estimator.params import ImuParams, RobotParams
 from estimator.readings import G0
 
-__all__ = ["N_STATE", "SENSORS", "EkfTuning", "FlyingInit", "KrangEkf", "StandingInit",
-           "UpdateResult", "UpdateResults"]
+__all__ = [
+    "N_STATE",
+    "SENSORS",
+    "EkfTuning",
+    "FlyingInit",
+    "KrangEkf",
+    "StandingInit",
+    "UpdateResult",
+    "UpdateResults",
+    "chi2_quantile",
+]
 
 Vec = NDArray[np.float64]
 N_STATE = 21
@@ -338,6 +347,12 @@ class FlyingInit:
                          for i, w in enumerate(self._wheels)])
 
 
+def chi2_quantile(q: float, dof: float) -> float:
+    """The ``q`` quantile of χ² with ``dof`` degrees of freedom: scipy.stats.chi2.ppf's own
+    formula (the same bits), without importing scipy.stats (0.5 s at every start)."""
+    return float(2.0 * gammaincinv(0.5 * dof, q))
+
+
 def _initial_P(tn: EkfTuning) -> Vec:
     """The initial covariance: init_sigma² on the diagonal, latency_sigma_s² for δ_L, δ_R,
     0 for ζ (a standing start's zero is exact)."""
@@ -515,7 +530,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         q[18:20] = tn.latency_walk**2
         tc[kern.GATES] = math.inf
         for k in range(1, N_SENSOR_ROWS + 1):
-            tc[kern.GATES + k] = float(chi2.ppf(tn.gate_probability, k))
+            tc[kern.GATES + k] = chi2_quantile(tn.gate_probability, k)
         return tc
 
     # --- set-up ---

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from replay.engine import Row
+    from replay.engine import Row, RowBlock
     from replay.logs import LogStats
 
 __all__ = ["add_parser", "run"]
@@ -70,8 +70,20 @@ def _csv_line(row: Row) -> str:
     return ",".join(vals) + "\n"
 
 
+def _csv_lines(block: RowBlock) -> str:
+    """``_csv_line`` of every row of a block, the same text."""
+    import numpy as np
+
+    nums = np.column_stack((block.t, block.state, block.sigma)).tolist()
+    return "".join(",".join(map(repr, r)) + (",1\n" if ok else ",0\n")
+                   for r, ok in zip(nums, block.ok.tolist(), strict=True))
+
+
 def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from krang_hw.app.config import KrangConfig
+    from replay.bulk import read_chunks
     from replay.engine import CSV_COLUMNS, Replay
     from replay.logs import LogError, LogStats, daemon_log_info, read_log
 
@@ -81,8 +93,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"krang replay: bad configuration {args.config}: {e}", file=sys.stderr)
         return 2
     stats = LogStats()
+    # frame by frame when every update's innovation is written (--out); otherwise the
+    # batched compiled loop, which gives the same estimates bit for bit
+    batched = not args.out
     try:
-        frames = read_log(args.log, stats)
+        frames = read_chunks(args.log, stats) if batched else read_log(args.log, stats)
     except LogError as e:
         print(f"krang replay: {e}", file=sys.stderr)
         return 2
@@ -172,8 +187,17 @@ def run(args: argparse.Namespace) -> int:
             out.innovation(t_abs, sensor, y.tolist(), s.tolist(), nis, accepted)
 
         rep.on_update = on_update
+    def on_rows(block: RowBlock) -> None:
+        if args.compare:
+            kept.extend(map(tuple, np.column_stack((block.t, block.state)).tolist()))
+        if csv_fh is not None:
+            csv_fh.write(_csv_lines(block))
+
     try:
-        rep.run(frames, args.t_from, args.t_to, on_row, progress)
+        if batched:
+            rep.run_batched(frames, args.t_from, args.t_to, on_rows, progress)  # type: ignore[arg-type]
+        else:
+            rep.run(frames, args.t_from, args.t_to, on_row, progress)  # type: ignore[arg-type]
     except KeyboardInterrupt:
         print("\nkrang replay: interrupted; writing what was replayed", file=sys.stderr)
     finally:
@@ -243,11 +267,11 @@ def _print_summary(s: dict[str, object], stats: LogStats, wall: float) -> None:
     err = sys.stderr
     dur = float(s["duration_s"])  # type: ignore[arg-type]
     print(f"{stats.path}: {stats.format}, {stats.frames} frames over {dur:.2f} s", file=err)
-    if stats.bad_lines or stats.error_frames:
+    if stats.bad_lines or stats.error_frames or stats.not_classic:
         ex = "; ".join(stats.bad_examples)
         print(f"  skipped: {stats.bad_lines} lines that are not frames, "
-              f"{stats.error_frames} error/remote frames{' (' + ex + ')' if ex else ''}",
-              file=err)
+              f"{stats.error_frames} error/remote frames, {stats.not_classic} 29-bit or "
+              f"CAN FD frames{' (' + ex + ')' if ex else ''}", file=err)
     if s["assumed_constants"]:
         print(f"  no start-up in the log: drive constants from the configuration "
               f"{s['constants']}", file=err)

@@ -17,20 +17,27 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
+from estimator.ekf import chi2_quantile
 from estimator.ekf_kernel import SENSOR_DIMS, SENSORS
 from krang_hw.app.config import KrangConfig
 from krang_hw.app.estimation import FrameEstimator
 from krang_hw.app.feed import EstimatorFeed
 from krang_hw.bus_timing import frame_bits_worst, load_percent
+from krang_hw.frames import Frame
 from krang_hw.protocol import Side
 from krang_hw.startup import DriveConstants
 from replay.logs import LogFrame
 
-__all__ = ["CSV_COLUMNS", "STATE_COLUMNS", "IdStats", "Replay", "Row", "SensorStats", "TimeBins"]
+if TYPE_CHECKING:
+    from replay.bulk import FrameChunk
+
+__all__ = ["CSV_COLUMNS", "STATE_COLUMNS", "IdStats", "Replay", "Row", "RowBlock", "SensorStats",
+           "TimeBins"]
 
 Vec = NDArray[np.float64]
 STATE_COLUMNS = ("t", "x", "psi", "phi", "xdot", "psidot", "phidot", "sigma_x", "sigma_psi",
@@ -75,6 +82,17 @@ class TimeBins:
         for i, v in enumerate(values):
             b[i] += v
 
+    def add_many(self, t: NDArray[np.float64], *values: NDArray[np.float64]) -> None:
+        """``add`` for arrays of times and values: the sums of each bin's share added at
+        once (the report's bins; equal to adding one by one up to rounding)."""
+        if not len(t):
+            return
+        keys = np.floor(t / self.width)
+        uniq, first, inv = np.unique(keys, return_index=True, return_inverse=True)
+        sums = [np.bincount(inv, weights=v, minlength=len(uniq)) for v in values]
+        for j in range(len(uniq)):
+            self.add(float(t[first[j]]), *(float(c[j]) for c in sums))
+
     def _merge(self) -> None:
         merged: dict[int, list[float]] = {}
         for k, vals in self.bins.items():
@@ -103,6 +121,27 @@ class Row:
     ok: bool
     torque_source: str
     t_frame: float = math.nan  # s, the frame clock (absolute, as logged)
+
+
+@dataclass(frozen=True)
+class RowBlock:
+    """Consecutive estimates of the batched replay, as arrays: ``t`` (n,) s from the log's
+    first frame, ``t_frame`` (n,) s the frame clock, ``state`` and ``sigma`` (n, 6) as in
+    ``Row``, ``ok`` (n,) bool and ``torque_source`` (n,) str."""
+
+    t: NDArray[np.float64]
+    t_frame: NDArray[np.float64]
+    state: NDArray[np.float64]
+    sigma: NDArray[np.float64]
+    ok: NDArray[np.bool_]
+    torque_source: NDArray[np.str_]
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def row(self, k: int) -> Row:
+        return Row(float(self.t[k]), self.state[k].copy(), self.sigma[k].copy(),
+                   bool(self.ok[k]), str(self.torque_source[k]), float(self.t_frame[k]))
 
 
 @dataclass
@@ -138,11 +177,10 @@ class SensorStats:
     def nis_band(self, level: float = 0.95) -> tuple[float, float]:
         """The band the mean NIS of ``nis_finite`` independent updates falls in with
         probability ``level`` when the filter is consistent (χ²(N·dof)/N)."""
-        from scipy.stats import chi2
-
         n = max(1, self.nis_finite)
-        lo, hi = chi2.ppf([(1 - level) / 2, (1 + level) / 2], n * self.dof)
-        return float(lo / n), float(hi / n)
+        lo = chi2_quantile((1 - level) / 2, n * self.dof)
+        hi = chi2_quantile((1 + level) / 2, n * self.dof)
+        return lo / n, hi / n
 
 
 @dataclass
@@ -288,6 +326,15 @@ class Replay:
             if progress is not None:
                 progress(t_rel)
 
+    def run_batched(self, chunks: Iterable[FrameChunk], t_from: float | None = None,
+                    t_to: float | None = None, on_rows: Callable[[RowBlock], None] | None = None,
+                    progress: Callable[[float], None] | None = None) -> None:
+        """``run`` on chunks of frames (``replay.bulk.read_chunks``) through the compiled
+        loop of ``replay.batch``: the same estimates bit for bit, the same summary, about
+        ten times faster. Estimates come in blocks (``on_rows``); ``on_update`` is not
+        called (use ``run`` for per-update innovations)."""
+        _Batched(self).run(chunks, t_from, t_to, on_rows, progress)
+
     # --- summary ---
     def bus_load_percent(self) -> float:
         span = self.t_last - (min((s.first for s in self.ids.values()), default=0.0))
@@ -318,3 +365,231 @@ class Replay:
                 "feed": dict(self.feed.counts), "torque": dict(self.feed.torque.counts),
                 "push_alarms": self.feed.ekf.counts["push_alarms"],
                 "directions": dict(self.directions)}
+
+
+ROW_CAP = 4096  # estimates per block of the batched replay
+
+
+class _Batched:
+    """``Replay.run_batched``: the compiled loop's arrays, the frames it hands back to
+    Python, and the statistics written back into the ``Replay``'s objects."""
+
+    def __init__(self, rep: Replay) -> None:
+        from replay import batch as B
+
+        self.B = B
+        self.rep = rep
+        self.ps = B.ProtocolState(rep.proto)
+        self.bits = np.array(_BITS, dtype=np.int64)
+        # per standard ID (a log reader never gives another: Frame holds 11-bit IDs)
+        self.id_i = np.zeros((B.N_IDS, 2), dtype=np.int64)
+        self.id_f = np.zeros((B.N_IDS, 5))
+        for k, st in rep.ids.items():
+            self.id_i[k] = st.count, st.bits
+            self.id_f[k] = st.first, st.last, st.dt_sum, st.dt_sq, st.max_gap
+        d = rep.directions
+        self.dirs = np.array([d["unknown"], d["rx"], d["tx"]], dtype=np.int64)
+        self.ss_i = np.zeros((len(SENSORS), 3), dtype=np.int64)
+        self.ss_f = np.zeros(len(SENSORS))
+        for i, n in enumerate(SENSORS):
+            s = rep.sensors[n]
+            self.ss_i[i] = s.updates, s.gated, s.nis_finite
+            self.ss_f[i] = s.nis_sum
+        self.rs = np.array([math.nan if rep.t0 is None else rep.t0, 0.0, 0.0])
+        self.rows_t = np.empty(ROW_CAP)
+        self.rows_x, self.rows_sig = np.empty((ROW_CAP, 6)), np.empty((ROW_CAP, 6))
+        self.rows_ok = np.empty(ROW_CAP, dtype=np.int64)
+        self.rows_src = np.empty(ROW_CAP, dtype=np.int64)
+        self.ev = np.zeros(12)
+        self.sources = np.array(B.cyc.SOURCES)
+
+    def run(self, chunks: Iterable[FrameChunk], t_from: float | None, t_to: float | None,
+            on_rows: Callable[[RowBlock], None] | None,
+            progress: Callable[[float], None] | None) -> None:
+        rep = self.rep
+        for ch in chunks:
+            if not ch.n:
+                continue
+            if rep.t0 is None:
+                rep.t0 = float(ch.t[0])
+                self.rs[0] = rep.t0
+            t, cid, dlc, data, tx, seq = ch.t, ch.can_id, ch.dlc, ch.data, ch.tx, ch.seq
+            ended = False
+            if t_from is not None or t_to is not None:
+                t_rel = t - rep.t0
+                keep = np.ones(len(t), dtype=bool)
+                if t_to is not None:
+                    over = np.flatnonzero(t_rel > t_to)
+                    if len(over):
+                        keep[over[0]:] = False
+                        ended = True
+                if t_from is not None:
+                    keep &= t_rel >= t_from
+                if not keep.all():
+                    idx = np.flatnonzero(keep)
+                    t, cid, dlc, data, tx, seq = (a[idx] for a in (t, cid, dlc, data, tx, seq))
+            if len(t):
+                self._chunk(t, cid, dlc, data, tx, seq, on_rows)
+                if progress is not None:
+                    progress(float(t[-1]) - rep.t0)
+            if ended:
+                break
+        self._write_back()
+
+    def _chunk(self, t: NDArray[np.float64], cid: NDArray[np.int64], dlc: NDArray[np.int64],
+               data: NDArray[np.uint8], tx: NDArray[np.int64], seq: NDArray[np.int64],
+               on_rows: Callable[[RowBlock], None] | None) -> None:
+        B, rep, n = self.B, self.rep, len(t)
+        # a daemon log's frames before its estimator began count, but are not estimated
+        est_mask = (np.ones(n, dtype=bool) if rep.begin_seq is None
+                    else seq >= max(rep.begin_seq, 0))
+        stop_at = -1
+        if rep.start_after_seq is not None:
+            hit = np.flatnonzero((seq == rep.start_after_seq) & est_mask)
+            stop_at = int(hit[0]) if len(hit) else -1
+        fb_t, fb_bits = np.zeros(n), np.zeros(n, dtype=np.int64)
+        up_t, up_nis = np.empty(2 * n + 4), np.empty(2 * n + 4)
+        up_slot, up_gated = np.empty(2 * n + 4, dtype=np.int64), np.empty(2 * n + 4, dtype=np.int64)
+        feed, ps = rep.feed, self.ps
+        ts, ti = feed.torque.ts, feed.torque.ti
+        i = 0
+        while i < n:
+            e = feed.ekf.kernel_arrays()
+            i, why = B.run_chunk(t, cid, dlc, data, tx, est_mask, i, stop_at, ps.routes,
+                                 ps.scales, ps.pi, ps.pf, B.ST_MASK, B.ST_VALUE, B.FAULT,
+                                 self.bits, e, ts, ti, feed.ff, feed.fc, self.rs, self.id_i,
+                                 self.id_f, self.dirs, self.ss_i, self.ss_f, fb_t, fb_bits,
+                                 up_t, up_slot, up_gated, up_nis, self.rows_t, self.rows_x,
+                                 self.rows_sig, self.rows_ok, self.rows_src, self.ev)
+            self._flush(on_rows, up_t, up_slot, up_gated, up_nis)
+            if why == B.DONE:
+                break
+            if why in (B.PYTHON_FRAME, B.PYTHON_DECODE):
+                self._python_frame(i, t, cid, dlc, data, tx, seq, est_mask, fb_t, fb_bits,
+                                   up_t, up_slot, up_gated, up_nis,
+                                   stats=why == B.PYTHON_FRAME)
+                i += 1
+            elif why == B.PYTHON_EVENT:
+                self._python_event(float(t[i]) - rep.t0)
+                self._maybe_leave_stand(i, stop_at, float(t[i]) - rep.t0)
+                i += 1
+            elif why == B.STOP_AFTER:
+                self._maybe_leave_stand(i - 1, stop_at, float(t[i - 1]) - rep.t0)
+        self._flush(on_rows, up_t, up_slot, up_gated, up_nis)
+        rep.est.frames += n
+        rep.t_last = float(fb_t[n - 1]) if n else rep.t_last
+        rep.bins_bits.add_many(fb_t, fb_bits.astype(float))
+
+    def _maybe_leave_stand(self, i: int, stop_at: int, t_rel: float) -> None:
+        if i == stop_at and self.rep.est.start():
+            self.rep.started_at = t_rel
+
+    def _python_frame(self, i: int, t: NDArray[np.float64], cid: NDArray[np.int64],
+                      dlc: NDArray[np.int64], data: NDArray[np.uint8], tx: NDArray[np.int64],
+                      seq: NDArray[np.int64], est_mask: NDArray[np.bool_],
+                      fb_t: NDArray[np.float64],
+                      fb_bits: NDArray[np.int64], up_t: NDArray[np.float64],
+                      up_slot: NDArray[np.int64], up_gated: NDArray[np.int64],
+                      up_nis: NDArray[np.float64], stats: bool) -> None:
+        """Frame ``i`` through ``FrameEstimator.frame`` (KrangProtocol + EstimatorFeed), the
+        protocol's state copied in and back."""
+        B, rep = self.B, self.rep
+        f = Frame(int(cid[i]), bytes(data[i, :dlc[i]]), float(t[i]))
+        assert rep.t0 is not None
+        t_rel = f.timestamp - rep.t0
+        if stats:
+            fb_t[i] = t_rel
+            fb_bits[i] = B.frame_stats(f.can_id, t_rel, len(f.data), int(tx[i]),
+                                       self.bits, self.id_i, self.id_f, self.dirs)
+            if not est_mask[i]:
+                return
+        self.ps.store()
+        step = rep.est.frame(f)
+        rep.est.frames -= 1  # counted with the chunk
+        self.ps.load()
+        if step.started:
+            rep.started_at = t_rel
+        for r in step.updates:
+            B.record_update(r._out, t_rel, self.ss_i, self.ss_f, up_t, up_slot, up_gated,
+                            up_nis, self.rs)
+        if step.imu_update:
+            feed = rep.feed
+            B.push_row(feed.ekf.kernel_arrays(), feed.ff, feed.torque.ti, self.rs, self.rows_t,
+                       self.rows_x, self.rows_sig, self.rows_ok, self.rows_src)
+        if rep.start_after_seq is not None and int(seq[i]) == rep.start_after_seq:
+            self._maybe_leave_stand(0, 0, t_rel)
+
+    def _python_event(self, t_rel: float) -> None:
+        """The event the compiled loop decoded before the filter runs: to the feed's
+        initialization, as an Event object."""
+        from krang_hw.amc_codec import Pdo
+        from krang_hw.app import feed_kernel as fk
+        from krang_hw.imu_stream import ImuSample
+        from krang_hw.protocol import Side, WheelFeedback
+
+        ev, feed = self.ev, self.rep.feed
+        kind, side, t = int(ev[0]), int(ev[1]), float(ev[2])
+        v = [float(x) for x in ev[3:12]]
+        if kind == fk.EV_IMU:
+            obj: object = ImuSample(t, int(v[6]), (v[0], v[1], v[2]), (v[3], v[4], v[5]),
+                                    int(v[7]), int(v[8]))
+        else:
+            obj = WheelFeedback(Side.LEFT if side == 0 else Side.RIGHT, Pdo.POSITION, t, v[0],
+                                int(v[1]))
+        was = feed.initialized
+        feed.on_event(obj)  # type: ignore[arg-type]
+        if not was and feed.initialized:
+            self.rep.started_at = t_rel
+
+    def _flush(self, on_rows: Callable[[RowBlock], None] | None, up_t: NDArray[np.float64],
+               up_slot: NDArray[np.int64], up_gated: NDArray[np.int64],
+               up_nis: NDArray[np.float64]) -> None:
+        rep, rs = self.rep, self.rs
+        r = int(rs[1])
+        if r:
+            assert rep.t0 is not None
+            t_frame = self.rows_t[:r].copy()
+            block = RowBlock(t_frame - rep.t0, t_frame, self.rows_x[:r].copy(),
+                             self.rows_sig[:r].copy(), self.rows_ok[:r] != 0,
+                             self.sources[self.rows_src[:r]])
+            # every decimate-th row for the report, as Replay._row keeps them
+            k = (-rep.rows) % rep.decimate
+            while k < r:
+                rep.series.append(block.row(k))
+                if len(rep.series) > MAX_SERIES:
+                    rep.series = rep.series[::2]
+                    rep.decimate *= 2
+                k += rep.decimate - (rep.rows + k) % rep.decimate
+            rep.rows += r
+            rs[1] = 0
+            if on_rows is not None:
+                on_rows(block)
+        u = int(rs[2])
+        if u:
+            for slot, name in enumerate(SENSORS):
+                m = up_slot[:u] == slot
+                if m.any():
+                    rep.sensors[name].bins.add_many(up_t[:u][m], np.ones(int(m.sum())),
+                                                    up_gated[:u][m].astype(float),
+                                                    up_nis[:u][m])
+            rs[2] = 0
+
+    def _write_back(self) -> None:
+        """The arrays' statistics into the Replay's objects (its summary reads those)."""
+        rep = self.rep
+        self.ps.store()
+        for k in np.flatnonzero(self.id_i[:, 0]):
+            cid = int(k)
+            st = rep.ids.get(cid)
+            if st is None:
+                st = rep.ids[cid] = IdStats()
+            st.count, st.bits = int(self.id_i[k, 0]), int(self.id_i[k, 1])
+            st.first, st.last, st.dt_sum, st.dt_sq, st.max_gap = (float(v) for v in
+                                                                  self.id_f[k])
+        rep.directions.update(unknown=int(self.dirs[0]), rx=int(self.dirs[1]),
+                              tx=int(self.dirs[2]))
+        for i, n in enumerate(SENSORS):
+            s = rep.sensors[n]
+            s.updates, s.gated, s.nis_finite = (int(v) for v in self.ss_i[i])
+            s.nis_sum = float(self.ss_f[i])
+

@@ -57,6 +57,7 @@ class LogStats:
     frames: int = 0
     bad_lines: int = 0
     error_frames: int = 0  # CAN error frames and remote frames: not data
+    not_classic: int = 0  # 29-bit IDs and CAN FD frames: no Krang device sends them
     warnings: list[str] = field(default_factory=list)
     bad_examples: list[str] = field(default_factory=list)
 
@@ -122,6 +123,9 @@ def _read_candump(p: Path, gz: bool, st: LogStats) -> Iterator[LogFrame]:
                 if lf is _ERROR_FRAME:
                     st.error_frames += 1
                     continue
+                if lf is _NOT_CLASSIC:
+                    st.not_classic += 1
+                    continue
                 st.frames += 1
                 yield lf
         except (EOFError, zlib.error, gzip.BadGzipFile, OSError) as e:
@@ -130,11 +134,13 @@ def _read_candump(p: Path, gz: bool, st: LogStats) -> Iterator[LogFrame]:
 
 
 _ERROR_FRAME = LogFrame(Frame(0, b"", 0.0))
+_NOT_CLASSIC = LogFrame(Frame(0, b"", 0.0))
 
 
 def _parse_candump_line(line: str) -> LogFrame | None:
-    """One candump -l/-L line, or None when it is not one. CAN FD and extended IDs are
-    read too (they are foreign to Krang and counted as such downstream)."""
+    """One candump -l/-L line, or None when it is not one; ``_ERROR_FRAME`` for an error or
+    remote frame, ``_NOT_CLASSIC`` for a frame with a 29-bit ID or a CAN FD frame (no Krang
+    device sends one: skipped and counted)."""
     parts = line.split()
     if len(parts) not in (3, 4) or not (parts[0].startswith("(") and parts[0].endswith(")")):
         return None
@@ -158,6 +164,8 @@ def _parse_candump_line(line: str) -> LogFrame | None:
         payload = bytes.fromhex(data)
     except ValueError:
         return None
+    if can_id > 0x7FF or len(cid) > 3 or len(payload) > 8:
+        return _NOT_CLASSIC
     if len(payload) > 64 or t != t:
         return None
     return LogFrame(Frame(can_id, payload, t), tx)
@@ -191,6 +199,9 @@ def _read_python_can(p: Path, fmt: str, gz: bool, st: LogStats) -> Iterator[LogF
                 break
             if m.is_error_frame or m.is_remote_frame:
                 st.error_frames += 1
+                continue
+            if m.is_extended_id or m.arbitration_id > 0x7FF or len(m.data) > 8:
+                st.not_classic += 1
                 continue
             st.frames += 1
             yield LogFrame(Frame(m.arbitration_id, bytes(m.data), float(m.timestamp)),
