@@ -436,3 +436,30 @@ def run_chunk(ct: F64, cid: I64, cdlc: I64, cdata: NDArray[np.uint8], ctx: I64,
         if rs[RS_ROWS] >= cap:
             return i + 1, ROWS_FULL
     return n, DONE
+
+
+def warm_up() -> None:
+    """Run every compiled function of the batched replay once on a tiny log: numba loads
+    (or, the first time on a machine, compiles) them here (scripts/warm-kernels)."""
+    import tempfile
+    from pathlib import Path
+
+    from replay.bulk import read_chunks
+    from replay.engine import Replay
+
+    lines = ["(1.000000) can0 040#0100020003000000", "(1.000100) can0 050#0100020003000000",
+             "(1.000200) can0 123#01", "(1.000300) can0 2E3#270000000000"]
+    with tempfile.TemporaryDirectory() as d:
+        log = Path(d) / "warm.log"
+        log.write_text("\n".join(lines) + "\n")
+        rep = Replay()
+        rep.run_batched(read_chunks(log))
+    e, ff, ti = rep.feed.ekf.kernel_arrays(), rep.feed.ff.copy(), rep.feed.torque.ti
+    z = np.zeros(8)
+    frame_stats(0, 0.0, 0, -1, np.zeros(9, dtype=np.int64), np.zeros((1, 2), dtype=np.int64),
+                np.zeros((1, 5)), np.zeros(3, dtype=np.int64))
+    record_update(np.zeros(kern.OUT_SIZE), 0.0, np.zeros((6, 3), dtype=np.int64), np.zeros(6),
+                  z, np.zeros(8, dtype=np.int64), np.zeros(8, dtype=np.int64), z,
+                  np.zeros(3))
+    push_row(tuple(a.copy() for a in e), ff, ti, np.zeros(3), z, np.zeros((8, 6)),
+             np.zeros((8, 6)), np.zeros(8, dtype=np.int64), np.zeros(8, dtype=np.int64))
