@@ -55,5 +55,8 @@ bench: $(STAMP)
 bench-accuracy: $(STAMP)
 	$(PY) bench/bench_estimators.py --runs 50 --out bench-out
 
+# numba caches each kernel by its own source file only: a caller's cache outlives an edit
+# of a kernel it calls, so clean removes them all
 clean:
 	rm -rf $(VENV) demo-out bench-out .pytest_cache
+	find estimator krang_hw replay -name '*.nbi' -delete -o -name '*.nbc' -delete
