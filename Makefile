@@ -28,7 +28,11 @@ demo: $(STAMP)
 
 test: test-unit test-hil
 
+# the kernels compiled once first, as for the demo: the daemon's tests start the estimator
+# while the virtual Krang balances, and a first compile there (about a minute on a fresh
+# clone) would leave the robot without estimates
 test-unit: $(STAMP)
+	$(PY) scripts/warm-kernels
 	$(PY) -m pytest -m "not hil" -q --color=no
 
 # HIL kernels are compiled for a generic x86-64 CPU and cached before the suite: a guest's
