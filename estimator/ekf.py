@@ -475,6 +475,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         self._fs, self._is, self._pend, self._seen, self._outs = cyc.new_state()
         self._fs[cyc.FS_PUSH_Q] = self._tc[kern.Q_RATE + cyc.PUSH]
         self._z = np.zeros(N_SENSOR_ROWS)
+        self._kernel_arrays: tuple[Any, ...] | None = None
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -644,10 +645,14 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         """Every array the compiled cycle works on, in ``ekf_cycle``'s argument order
         (mc, tc, cc, x, P, tau, lin, F, Q, K, stats, last_t, fs, ist, pend, seen, outs):
         what a compiled caller (replay's batched loop) passes on."""
+        e = self._kernel_arrays
+        if e is not None and e[3] is self.x and e[4] is self.P and e[5] is self.tau:
+            return e  # the same arrays as last time (they are mended when replaced)
         x, P, tau = self._arrays()
-        return (self._mc, self._tc, self._cc, x, P, tau, self._lin, self._F, self._Q, self._K,
-                self._stats, self._last_t, self._fs, self._is, self._pend, self._seen,
-                self._outs)
+        self._kernel_arrays = e = (
+            self._mc, self._tc, self._cc, x, P, tau, self._lin, self._F, self._Q, self._K,
+            self._stats, self._last_t, self._fs, self._is, self._pend, self._seen, self._outs)
+        return e
 
     # --- process model ---
     def _linearize(self) -> None:

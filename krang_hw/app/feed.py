@@ -202,7 +202,10 @@ class EstimatorFeed:
             side, v[0] = _IDX[ev.side], ev.value
         elif isinstance(ev, CurrentCommandSeen):
             kind, side, v[0] = fk.EV_COMMAND, _IDX[ev.side], ev.current
-        t = ev.t if kind != fk.EV_OTHER else 0.0
+        if kind == fk.EV_OTHER:  # counted only (feed_event's rule, without the call)
+            self.fc[fk.C_OTHER] += 1
+            return False
+        t = ev.t
         code = self._compiled(kind, side, t)
         if code == fk.PRE_INIT:
             assert isinstance(ev, WheelFeedback)
