@@ -100,8 +100,13 @@ def _cmd_sim(args: argparse.Namespace) -> int:
               "For a virtual bus: sudo ip link add dev vcan0 type vcan && sudo ip link set "
               "vcan0 up (or scripts/with-vcan -- krang sim ...)", file=sys.stderr)
         return 1
+    from krang_hw.app.config import KrangConfig
+
+    timing = (KrangConfig.loads("[sim]\nframe_timing = true\n").live_timing()
+              if args.frame_timing else None)
     vk = VirtualKrang(bus, time_scale=args.time_scale, imu_rate_hz=args.imu_rate,
-                      dmu_streaming=args.dmu_streaming, seed=args.seed, owns_bus=True)
+                      dmu_streaming=args.dmu_streaming, seed=args.seed, owns_bus=True,
+                      frame_timing=timing)
     import signal
 
     def _stop(signum: int, frame: object) -> None:
@@ -215,6 +220,9 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--duration", type=float, default=None,
                        help="stop after this many wall seconds (default: until Ctrl-C)")
         p.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+        p.add_argument("--frame-timing", action="store_true",
+                       help="positions trail their frames as on a real bus (0.2-0.6 ms: ready "
+                            "time, then queued by CAN-ID priority; the [sim] defaults)")
 
     commands.append(("sim", "run the virtual Krang (two AMC drives and the DMU on the real "
                      "protocol, the plant behind them) on a CAN bus", add_sim, _cmd_sim))

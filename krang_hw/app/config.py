@@ -3,7 +3,8 @@
 facts of docs/krang-hardware.md; a user file overrides any subset of keys.
 
 Sections: [bus], [drives], [imu_bus], [limits], [commands] (what the daemon accepts on
-``krang/cmd/torque``), [daemon], [zenoh], [log] (MCAP), [robot] (mechanics), [drivetrain],
+``krang/cmd/torque``), [daemon], [zenoh], [log] (MCAP), [sim] (the virtual Krang's frame
+timing), [robot] (mechanics), [drivetrain],
 [imu], [estimator] (the EKF's noise model and behaviour, ``estimator.ekf.EkfTuning``, plus the
 standing-initialization time and the command timeout of its torque input). ``krang config``
 prints every key with its unit and meaning (``key_docs``).
@@ -30,6 +31,7 @@ from krang_hw.torque import TorqueLimits
 if TYPE_CHECKING:
     from estimator.ekf import EkfTuning
     from krang_hw.app.feed import EstimatorFeed
+    from krang_hw.app.virtual_krang import LiveTiming
 
 __all__ = ["KrangConfig"]
 
@@ -49,6 +51,8 @@ _PROTOCOL_DEFAULTS: dict[str, dict[str, Any]] = {
               "listen": [], "multicast_scouting": True, "username": "", "password": ""},
     "log": {"enabled": True, "dir": "logs", "flush_s": 1.0, "rotate_mb": 1024.0,
             "rotate_s": 3600.0, "queue": 50000},
+    "sim": {"frame_timing": False, "drive_ready_s": [1.5e-4, 3.0e-4], "imu_ready_s": 1.0e-4,
+            "command_ready_s": 1.0e-4, "ready_spread_s": 0.0},
 }
 
 _START_MODES = ("stand", "auto", "flying")
@@ -107,6 +111,15 @@ _DOCS: dict[str, dict[str, str]] = {
             "rotate_s": "s, start a new file after this long",
             "queue": "records between the CAN path and the writer; beyond it they are "
                      "dropped and counted"},
+    "sim": {"frame_timing": "krang run --sim: the virtual Krang's positions trail their "
+                            "frames' stamps as on a real bus (ready time, then queued by "
+                            "CAN-ID priority); off: they are the step's",
+            "drive_ready_s": "s, [left, right]: a drive's frame is ready this long after "
+                             "its sampling instant",
+            "imu_ready_s": "s, the same for the DMU's frames",
+            "command_ready_s": "s into each step: when the host's commands are taken to "
+                               "enter the bus",
+            "ready_spread_s": "s, a uniform random part added to each frame's ready time"},
 }
 
 
@@ -195,6 +208,20 @@ class KrangConfig:
         return krang_budget(int(dr["tpdo_mask"]), int(dr["tpdo_period_ms"]),
                             float(self.tables["imu"]["rate_hz"]),
                             float(self.tables["commands"]["rate_hz"]), float(b["bitrate"]))
+
+    def live_timing(self) -> LiveTiming | None:
+        """The virtual Krang's frame timing from [sim], or None when it is off."""
+        from krang_hw.app.virtual_krang import LiveTiming
+
+        t = self.tables["sim"]
+        if not t["frame_timing"]:
+            return None
+        return LiveTiming(drive_ready_s=(float(t["drive_ready_s"][0]),
+                                         float(t["drive_ready_s"][1])),
+                          imu_ready_s=float(t["imu_ready_s"]),
+                          command_ready_s=float(t["command_ready_s"]),
+                          spread_s=float(t["ready_spread_s"]),
+                          bitrate=float(self.tables["bus"]["bitrate"]))
 
     def robot(self) -> RobotParams:
         return RobotParams.from_mapping(self.tables["robot"])

@@ -48,7 +48,8 @@ def main(argv: list[str] | None = None) -> int:
     vk = VirtualKrang(bus, robot=cfg.robot(), drivetrain=cfg.drivetrain(), imu=cfg.imu(),
                       imu_rate_hz=float(cfg.tables["imu"]["rate_hz"]), pushes=pushes,
                       left_node=int(cfg.tables["drives"]["left_node_id"]),
-                      right_node=int(cfg.tables["drives"]["right_node_id"]), seed=args.seed)
+                      right_node=int(cfg.tables["drives"]["right_node_id"]), seed=args.seed,
+                      frame_timing=cfg.live_timing())
     holder["vk"] = vk
     vk.on_stand = args.on_stand
 
