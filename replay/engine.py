@@ -476,7 +476,7 @@ class _Batched:
             elif why == B.STOP_AFTER:
                 self._maybe_leave_stand(i - 1, stop_at, float(t[i - 1]) - rep.t0)
         self._flush(on_rows, up_t, up_slot, up_gated, up_nis)
-        rep.est.frames += n
+        rep.est.frames += int(est_mask.sum())  # as FrameEstimator.frame counts them
         rep.t_last = float(fb_t[n - 1]) if n else rep.t_last
         rep.bins_bits.add_many(fb_t, fb_bits.astype(float))
 

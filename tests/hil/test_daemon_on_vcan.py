@@ -1,8 +1,10 @@
 """The daemon (``krang run``) on real SocketCAN against the virtual Krang: each fault of the
 daemon issue, observed from outside (a separate raw socket, candump, the MCAP file).
 
-The daemon runs in this process on vcan0 (zenoh off: its session is tested in
-tests/unit/test_daemon.py); the virtual Krang runs beside it on its own socket. Rates as in
+The daemon runs in this process on vcan0, zenoh off (its session is tested in
+tests/unit/test_daemon.py) except in the last test, where a controller's zenoh session sends
+the commands and reads the watchdog's trip on krang/health; the virtual Krang runs
+beside it on its own socket. Rates as in
 test_drivers_on_vcan (TPDOs every 10 ms, DMU 100 Hz) and every deadline stretched by
 ``hil_scale``."""
 
@@ -240,3 +242,67 @@ def test_sigkill_mid_run_leaves_a_log_readable_to_its_last_flush(
     assert last is not None
     # at most the flush interval (0.5 s) lost, plus the writer's drain and the guest's pace
     assert killed_at - last < 0.5 + 0.1 * hil_scale, killed_at - last
+
+
+def test_watchdog_over_zenoh(vcan_channel: str, krang: VirtualKrang, hil_scale: float,
+                             tmp_path: Path) -> None:
+    """The watchdog with zenoh on, as a controller sees it: a torque command put on
+    krang/cmd/torque reaches the bus, the currents (a separate raw socket) go to zero within
+    the watchdog's deadline when no other follows, the trip is read from krang/health, and
+    commands put faster than the watchdog drive the motors again."""
+    import socket
+
+    import zenoh
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = int(s.getsockname()[1])
+    cfg = KrangConfig.loads(hil_toml(vcan_channel, hil_scale, tmp_path / "logs")
+                            + f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\n'
+                              "multicast_scouting = false\n")
+    d = Daemon(cfg, DaemonOptions())
+    d.open()
+    loop = threading.Thread(target=d._loop, daemon=True)
+    loop.start()
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    session = zenoh.open(conf)
+    health: list[dict] = []
+    sub = session.declare_subscriber(
+        "krang/health", lambda smp: health.append(json.loads(smp.payload.to_bytes())))
+    seq = [0]
+
+    def command(tau: float) -> None:
+        seq[0] += 1
+        session.put("krang/cmd/torque", _cmd(seq[0], tau))
+
+    def trips() -> int:
+        return int(health[-1]["protocol"]["torque"]["watchdog_trips"]) if health else -1
+
+    obs = Observer(vcan_channel)
+    try:
+        wait_for(lambda: bool(health), 20 * hil_scale, "krang/health over zenoh")
+        before = trips()
+        command(5.0)
+        wait_for(lambda: trips() > before, 5 * hil_scale, "the watchdog trip on krang/health")
+        t_end = time.monotonic() + 0.3 * hil_scale
+        while time.monotonic() < t_end:  # commanding again, faster than the watchdog
+            command(5.0)
+            time.sleep(0.01 * hil_scale)
+        time.sleep(0.1 * hil_scale)
+    finally:
+        obs.close()
+        sub.undeclare()
+        session.close()
+        d.stop_requested.set()
+        loop.join(timeout=5 * hil_scale)
+        d.close()
+    cur = _counts(obs.frames)
+    t_cmd = next(t for t, c in cur if c != 0)
+    t_zero = next(t for t, c in cur if t > t_cmd and c == 0)
+    watchdog = d.config.protocol_config().limits.watchdog_s
+    assert t_zero - t_cmd <= watchdog + 0.012 * hil_scale, t_zero - t_cmd
+    assert any(c != 0 for t, c in cur if t > t_zero)  # driven again over zenoh
+    assert d.gate.counts["accepted"] >= 3

@@ -150,3 +150,18 @@ def test_slip_and_start_are_seen(lines: list[str], tmp_path: Path) -> None:
     assert s["push_alarms"] >= 1
     assert s["rows"] > 3500
     assert abs(s["duration_s"] - (_stamp(lines[-1]) - _stamp(lines[0]))) < 1e-9
+
+
+def test_cli_csv_is_the_same_batched_and_frame_by_frame(lines: list[str],
+                                                        tmp_path: Path) -> None:
+    """`krang replay --csv` runs batched; with `--out` (every update's innovation) frame by
+    frame: the two CSV files are byte-identical."""
+    from krang_hw.cli import main
+
+    log = write_log(tmp_path / "drive.log.gz", _noisy(lines))
+    a, b = tmp_path / "a.csv", tmp_path / "b.csv"
+    assert main(["replay", str(log), "--csv", str(a), "-q"]) == 0
+    assert main(["replay", str(log), "--csv", str(b), "--out", str(tmp_path / "b.mcap"),
+                 "-q"]) == 0
+    assert a.read_bytes() == b.read_bytes()
+    assert len(a.read_text().splitlines()) > 3000
