@@ -99,6 +99,17 @@ def _counts(frames: list[Frame]) -> list[tuple[float, int]]:
             if f.can_id == CURRENT_IDS[0]]
 
 
+def _zeroed_within_the_watchdog(cur: list[tuple[float, int]], daemon: Daemon,
+                                hil_scale: float) -> float:
+    """The first command's currents went to zero within the watchdog's deadline plus one
+    protocol poll (2 ms) and one TPDO cycle, in stretched time; returns when."""
+    t_cmd = next(t for t, c in cur if c != 0)
+    t_zero = next(t for t, c in cur if t > t_cmd and c == 0)
+    watchdog = daemon.config.protocol_config().limits.watchdog_s
+    assert t_zero - t_cmd <= watchdog + 0.012 * hil_scale, t_zero - t_cmd
+    return t_zero
+
+
 def test_no_command_for_the_watchdog_time_zeroes_within_the_deadline(
         vcan_channel: str, daemon: Daemon, hil_scale: float) -> None:
     obs = Observer(vcan_channel)
@@ -107,12 +118,7 @@ def test_no_command_for_the_watchdog_time_zeroes_within_the_deadline(
         time.sleep(0.3 * hil_scale)
     finally:
         obs.close()
-    cur = _counts(obs.frames)
-    t_cmd = next(t for t, c in cur if c != 0)
-    t_zero = next(t for t, c in cur if t > t_cmd and c == 0)
-    watchdog = daemon.config.protocol_config().limits.watchdog_s
-    # the deadline plus one protocol poll (2 ms) and one TPDO cycle, in stretched time
-    assert t_zero - t_cmd <= watchdog + 0.012 * hil_scale, t_zero - t_cmd
+    _zeroed_within_the_watchdog(_counts(obs.frames), daemon, hil_scale)
     assert daemon.health()["protocol"]["torque"]["watchdog_trips"] == 1
 
 
@@ -300,9 +306,6 @@ def test_watchdog_over_zenoh(vcan_channel: str, krang: VirtualKrang, hil_scale: 
         loop.join(timeout=5 * hil_scale)
         d.close()
     cur = _counts(obs.frames)
-    t_cmd = next(t for t, c in cur if c != 0)
-    t_zero = next(t for t, c in cur if t > t_cmd and c == 0)
-    watchdog = d.config.protocol_config().limits.watchdog_s
-    assert t_zero - t_cmd <= watchdog + 0.012 * hil_scale, t_zero - t_cmd
+    t_zero = _zeroed_within_the_watchdog(cur, d, hil_scale)
     assert any(c != 0 for t, c in cur if t > t_zero)  # driven again over zenoh
     assert d.gate.counts["accepted"] >= 3
