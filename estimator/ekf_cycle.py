@@ -59,7 +59,10 @@ CC_PUSH_ALARM_TORQUE_GAIN = _cc.field()
 CC_TORQUE_ABS = _cc.field()  # N·m, the tuning's torque_abs_sigma
 CC_RECOVER_MAX_SIGMA = _cc.field(N)  # SI per state
 CC_RECOVER_MASK = _cc.field(N_SLOTS * N)  # 1: a recovery of that slot inflates the state
+CC_ADAPT_TAU = _cc.field()  # s, time constant of the encoders' timing-spread estimate; 0: off
+CC_ADAPT_VAR = _cc.field(2)  # s², its floor and cap
 CC_SIZE = _cc.size
+ADAPT_MIN_RATE = 2.0  # rad/s: slower wheels say too little about their frames' timing
 
 _fs = _Layout()
 FS_T = _fs.field()  # s, the filter's time; NaN before initialization
@@ -72,6 +75,7 @@ FS_LAST_NIS = _fs.field(N_SLOTS)
 FS_SLIP_SINCE = _fs.field(2)  # s; NaN: no slip under way
 FS_ENC_OFFSET = _fs.field(2)  # rad, each encoder's offset after slips
 FS_LAST_OUT_T = _fs.field(N_SLOTS)  # s; NaN: never updated
+FS_ADAPT_T = _fs.field(2)  # s, each encoder's last timing-spread sample; NaN: none yet
 FS_SIZE = _fs.size
 
 _is = _Layout()
@@ -102,6 +106,7 @@ def new_state() -> tuple[Vec, NDArray[np.int64], Vec, Vec, Vec]:
     fs[FS_GATED_SINCE:FS_GATED_SINCE + N_SLOTS] = math.nan
     fs[FS_SLIP_SINCE:FS_SLIP_SINCE + 2] = math.nan
     fs[FS_LAST_OUT_T:FS_LAST_OUT_T + N_SLOTS] = math.nan
+    fs[FS_ADAPT_T:FS_ADAPT_T + 2] = math.nan
     return (fs, np.zeros(IS_SIZE, dtype=np.int64), np.zeros((PEND_CAP, 3)),
             np.zeros((2, SEEN_CAP, 2)), np.zeros((N_SLOTS, OUT_SIZE)))
 
@@ -120,6 +125,9 @@ def constants(tuning: object, recover_states: tuple[NDArray[np.int64], ...],
     cc[CC_PUSH_ALARM_TORQUE_GAIN] = tuning.push_alarm_torque_gain  # type: ignore[attr-defined]
     cc[CC_TORQUE_ABS] = tuning.torque_abs_sigma  # type: ignore[attr-defined]
     cc[CC_RECOVER_MAX_SIGMA:CC_RECOVER_MAX_SIGMA + N] = recover_max_sigma
+    cc[CC_ADAPT_TAU] = tuning.encoder_time_adapt_s  # type: ignore[attr-defined]
+    lo, hi = tuning.encoder_time_sigma_range_s  # type: ignore[attr-defined]
+    cc[CC_ADAPT_VAR], cc[CC_ADAPT_VAR + 1] = lo * lo, hi * hi
     mask = cc[CC_RECOVER_MASK:CC_RECOVER_MASK + N_SLOTS * N].reshape(N_SLOTS, N)
     for slot, ix in enumerate(recover_states):
         mask[slot, ix] = 1.0
@@ -207,6 +215,32 @@ def set_torque(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F:
 
 
 # --- the rules around an update ---
+@njit(cache=True)
+def _adapt_timing(tc: Vec, cc: Vec, fs: Vec, out: Vec, t: float, i: int) -> None:
+    """Learn encoder ``i``'s frame-timing spread σ_t from its innovations: with the wheel
+    turning at ω, y² − (H P Hᵀ + σ_q²) is a sample of ω² σ_t² (the part of the innovation
+    the frame's timing makes); averaged over CC_ADAPT_TAU s of such updates, within the
+    floor and cap. A sample's y² is capped at the gate's (a gated update still counts, so a
+    spread estimated too small grows back instead of locking the encoder out)."""
+    off = SENSOR_OFFSETS[ENC_L + i]
+    w = out[kern.OUT_W + i]
+    if abs(w) < ADAPT_MIN_RATE:
+        return
+    S = out[kern.OUT_S + off * kern.N_SENSOR_ROWS + off]
+    y = out[kern.OUT_Y + off]
+    v = tc[kern.VAR_ENC_TIME + i]
+    y2 = min(y * y, tc[kern.GATES + 1] * S)
+    sample = (y2 - (S - w * w * v)) / (w * w)
+    last = fs[FS_ADAPT_T + i]
+    fs[FS_ADAPT_T + i] = t
+    if math.isnan(last):
+        return
+    a = min(1.0, max(0.0, t - last) / cc[CC_ADAPT_TAU])
+    v += a * (sample - v)
+    tc[kern.VAR_ENC_TIME + i] = min(cc[CC_ADAPT_VAR + 1], max(cc[CC_ADAPT_VAR], v))
+
+
+
 @njit(cache=True)
 def _recover(cc: Vec, P: Vec, fs: Vec, ist: NDArray[np.int64], t: float, slot: int) -> None:
     """Lockout recovery: ``slot`` has been gated for recover_after_s. Scale the covariance
@@ -382,6 +416,9 @@ def update(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F: Vec
             # ahead: the encoder read more than the model in the wheel's own direction
             ahead = out[kern.OUT_Y + SENSOR_OFFSETS[slot]] * out[kern.OUT_W + i] > 0.0
             _slip_detector(fs, ist, outs, t, i, out[kern.OUT_ACCEPTED + slot] != 0.0, ahead)
+            if cc[CC_ADAPT_TAU] > 0.0 and ist[IS_PUSH_ALARM] == 0 and math.isnan(
+                    fs[FS_SLIP_SINCE + i]):
+                _adapt_timing(tc, cc, fs, out, t, i)
     return m
 
 
