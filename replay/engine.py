@@ -531,13 +531,13 @@ class _Batched:
         kind, side, t = int(ev[0]), int(ev[1]), float(ev[2])
         v = [float(x) for x in ev[3:12]]
         if kind == fk.EV_IMU:
-            obj: object = ImuSample(t, int(v[6]), (v[0], v[1], v[2]), (v[3], v[4], v[5]),
-                                    int(v[7]), int(v[8]))
+            obj: ImuSample | WheelFeedback = ImuSample(
+                t, int(v[6]), (v[0], v[1], v[2]), (v[3], v[4], v[5]), int(v[7]), int(v[8]))
         else:
             obj = WheelFeedback(Side.LEFT if side == 0 else Side.RIGHT, Pdo.POSITION, t, v[0],
                                 int(v[1]))
         was = feed.initialized
-        feed.on_event(obj)  # type: ignore[arg-type]
+        feed.before_init(obj)  # feed_event has run on it already
         if not was and feed.initialized:
             self.rep.started_at = t_rel
 

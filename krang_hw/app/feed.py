@@ -189,7 +189,7 @@ class EstimatorFeed:
             v[3], v[4], v[5] = ev.accel
             code = self._compiled(fk.EV_IMU, 0, ev.t)
             if code == fk.PRE_INIT:
-                return self._imu_before_init(ev)
+                return self.before_init(ev)
             if code == fk.UPDATED:
                 self.last_update = UpdateResults(ev.t - self.ff[fk.FF_LAT_IMU], self._out)
             return code == fk.UPDATED
@@ -208,8 +208,7 @@ class EstimatorFeed:
         t = ev.t
         code = self._compiled(kind, side, t)
         if code == fk.PRE_INIT:
-            assert isinstance(ev, WheelFeedback)
-            return self._position_before_init(ev)
+            return self.before_init(ev)
         if code == fk.UPDATED:
             self.last_update = UpdateResults(t - self.ff[fk.FF_LAT_ENC + side], self._out)
         return code == fk.UPDATED
@@ -219,15 +218,14 @@ class EstimatorFeed:
         return int(fk.feed_event(self.ekf.kernel_arrays(), self.torque.ts, self.torque.ti,
                                  self.ff, self.fc, kind, side, t, self._v, self._out))
 
-    def _bunched(self, side: int, t: float) -> bool:
-        """The position's stamp is too close to its predecessor's (MIN_SAMPLE_SPACING_S)."""
-        ff = self.ff
-        last = ff[fk.FF_LAST_STAMP + side]
-        ff[fk.FF_LAST_STAMP + side] = t
-        if t - last < MIN_SAMPLE_SPACING_S:
-            self.fc[fk.C_BUNCHED] += 1
-            return True
-        return False
+    def before_init(self, ev: ImuSample | WheelFeedback) -> bool:
+        """The rest of ``on_event`` for an IMU sample or a position that
+        ``feed_kernel.feed_event`` returned PRE_INIT for (the filter does not run yet):
+        into the standing and flying initialization, which may start the filter. Returns
+        False (no update)."""
+        if isinstance(ev, ImuSample):
+            return self._imu_before_init(ev)
+        return self._position_before_init(ev)
 
     def _imu_before_init(self, ev: ImuSample) -> bool:
         t = ev.t - self.ff[fk.FF_LAT_IMU]
@@ -238,12 +236,9 @@ class EstimatorFeed:
         return False
 
     def _position_before_init(self, ev: WheelFeedback) -> bool:
-        assert ev.value is not None
+        assert ev.value is not None  # not bunched, and kept (feed_event)
         side = _IDX[ev.side]
-        if self._bunched(side, ev.t):
-            return False
         t = ev.t - self.ff[fk.FF_LAT_ENC + side]
-        self.ff[fk.FF_POSITION + side] = ev.value
         self.flying.add_wheel(side, t, ev.value)
         self.fc[fk.C_BEFORE_INIT] += 1
         if self.start_mode != "stand":

@@ -81,8 +81,17 @@ def feed_event(e: tuple, ts: Vec, ti: NDArray[np.int64], ff: Vec, fc: NDArray[np
                kind: int, side: int, t: float, v: Vec, out: Vec) -> int:
     """One event (module docstring); UPDATED when it updated the filter (``out`` then
     holds the update's results), PRE_INIT for an IMU sample or position before the filter
-    runs (nothing done: the caller initializes), IGNORED otherwise."""
+    runs (a position is checked for bunching and kept first; the caller initializes),
+    IGNORED otherwise."""
     mc, tc, cc, x, P, tau, lin, F, Q, K, stats, last_t, fs, ist, pend, seen, outs = e
+    if kind == EV_POSITION:
+        # a position stamped too close after its predecessor was not stamped on arrival
+        last = ff[FF_LAST_STAMP + side]
+        ff[FF_LAST_STAMP + side] = t
+        if t - last < ff[FF_MIN_SPACING]:
+            fc[C_BUNCHED] += 1
+            return IGNORED
+        ff[FF_POSITION + side] = v[0]
     if kind in (EV_IMU, EV_POSITION):
         if math.isnan(fs[cyc.FS_T]):
             return PRE_INIT
@@ -95,13 +104,6 @@ def feed_event(e: tuple, ts: Vec, ti: NDArray[np.int64], ff: Vec, fc: NDArray[np
             m = cyc.update(mc, tc, cc, x, P, tau, lin, F, Q, K, stats, last_t, fs, ist, pend,
                            seen, outs, z, _GYRO_ACCEL, t - ff[FF_LAT_IMU], out)
             return _applied(m, fc, C_IMU)
-        # a position stamped too close after its predecessor was not stamped on arrival
-        last = ff[FF_LAST_STAMP + side]
-        ff[FF_LAST_STAMP + side] = t
-        if t - last < ff[FF_MIN_SPACING]:
-            fc[C_BUNCHED] += 1
-            return IGNORED
-        ff[FF_POSITION + side] = v[0]
         slot = cyc.ENC_L + side
         z[SENSOR_OFFSETS[slot]] = v[0] - ff[FF_ZERO + side]
         m = cyc.update(mc, tc, cc, x, P, tau, lin, F, Q, K, stats, last_t, fs, ist, pend,
