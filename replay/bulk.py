@@ -19,24 +19,23 @@ Memory stays flat: a chunk is at most CHUNK_BYTES of text.
 from __future__ import annotations
 
 import gzip
-import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
 from replay.logs import (
-    _ERROR_FRAME,
-    _NOT_CLASSIC,
-    LogError,
+    GZIP_ERRORS,
     LogFrame,
     LogStats,
-    _parse_candump_line,
+    candump_frame,
     detect_format,
     read_log,
+    warn_gzip_cut,
 )
 
 __all__ = ["CHUNK_FRAMES", "FrameChunk", "read_chunks"]
@@ -190,71 +189,66 @@ def _scan(buf: NDArray[np.uint8], hexv: I64, pow10: NDArray[np.float64], starts:
     return n
 
 
-def _blocks(p: Path, gz: bool, st: LogStats) -> Iterator[bytes]:
-    """The file's text in blocks of whole lines (the last may lack its newline)."""
-    rest = b""
-    with gzip.open(p, "rb") if gz else p.open("rb") as f:
-        buf: list[bytes] = [rest]
-        size = 0
-        while True:
-            try:
-                piece = f.read(READ_BYTES)
-            except (EOFError, zlib.error, gzip.BadGzipFile, OSError) as e:
-                tail = b"".join(buf)
-                if tail:
-                    yield tail
-                st.warn(f"{p.name}: the gzip stream ends early ({type(e).__name__}): "
-                        f"replayed the {{frames}} frames before the cut")
-                return
-            if not piece:
-                break
-            buf.append(piece)
-            size += len(piece)
-            if size >= CHUNK_BYTES:
-                block = b"".join(buf)
-                cut = block.rfind(b"\n") + 1
-                if cut == 0:
-                    continue
-                yield block[:cut]
-                buf, size = [block[cut:]], len(block) - cut
-        tail = b"".join(buf)
-        if tail:
-            yield tail
+def _blocks(f: IO[bytes]) -> Iterator[bytes]:
+    """The file's text in blocks of whole lines (the last may lack its newline). A gzip
+    stream that ends early raises after the block read before the cut."""
+    buf: list[bytes] = []
+    size = 0
+    while True:
+        try:
+            piece = f.read(READ_BYTES)
+        except GZIP_ERRORS:
+            if buf:
+                yield b"".join(buf)
+            raise
+        if not piece:
+            break
+        buf.append(piece)
+        size += len(piece)
+        if size >= CHUNK_BYTES:
+            block = b"".join(buf)
+            cut = block.rfind(b"\n") + 1
+            if cut == 0:
+                continue
+            yield block[:cut]
+            buf, size = [block[cut:]], len(block) - cut
+    if buf:
+        yield b"".join(buf)
 
 
 def _candump_chunks(p: Path, gz: bool, st: LogStats) -> Iterator[FrameChunk]:
     line_no = 0
-    for block in _blocks(p, gz, st):
-        buf = np.frombuffer(block, dtype=np.uint8)
-        cap = block.count(b"\n") + 1
-        starts, ends, status = (np.empty(cap, dtype=np.int64) for _ in range(3))
-        t = np.empty(cap)
-        can_id, dlc, tx = (np.empty(cap, dtype=np.int64) for _ in range(3))
-        data = np.zeros((cap, 8), dtype=np.uint8)
-        n = _scan(buf, _HEX, _POW10, starts, ends, status, t, can_id, dlc, data, tx)
-        keep = np.ones(n, dtype=bool)
-        for j in np.flatnonzero(status[:n] != OK):
-            line = block[starts[j]:ends[j]].decode("ascii", errors="replace")
-            lf = _parse_candump_line(line)
-            if lf is None or lf is _ERROR_FRAME or lf is _NOT_CLASSIC:
-                keep[j] = False
-                if lf is _ERROR_FRAME:
-                    st.error_frames += 1
-                elif lf is _NOT_CLASSIC:
-                    st.not_classic += 1
-                elif line.strip():
-                    st.bad_lines += 1
-                    if len(st.bad_examples) < 3:
-                        st.bad_examples.append(f"line {line_no + j + 1}: {line.strip()[:60]!r}")
-                continue
+    with gzip.open(p, "rb") if gz else p.open("rb") as f:
+        try:
+            for block in _blocks(f):
+                yield _scan_block(block, line_no, st)
+                line_no += block.count(b"\n") + (not block.endswith(b"\n"))
+        except GZIP_ERRORS as e:
+            warn_gzip_cut(p, e, st)
+
+
+def _scan_block(block: bytes, line_no: int, st: LogStats) -> FrameChunk:
+    """The frames of ``block`` (whole lines, the first being line ``line_no`` + 1): the
+    compiled scanner, and ``logs.candump_frame`` for every line it is not sure of."""
+    buf = np.frombuffer(block, dtype=np.uint8)
+    cap = block.count(b"\n") + 1
+    starts, ends, status = (np.empty(cap, dtype=np.int64) for _ in range(3))
+    t = np.empty(cap)
+    can_id, dlc, tx = (np.empty(cap, dtype=np.int64) for _ in range(3))
+    data = np.zeros((cap, 8), dtype=np.uint8)
+    n = _scan(buf, _HEX, _POW10, starts, ends, status, t, can_id, dlc, data, tx)
+    keep = np.ones(n, dtype=bool)
+    for j in np.flatnonzero(status[:n] != OK):
+        line = block[starts[j]:ends[j]].decode("ascii", errors="replace")
+        lf = candump_frame(line, line_no + int(j) + 1, st)
+        if lf is None:
+            keep[j] = False
+        else:
             _put(lf, int(j), t, can_id, dlc, data, tx)
-        line_no += n
-        idx = np.flatnonzero(keep)
-        st.frames += len(idx)
-        yield FrameChunk(t[idx], can_id[idx], dlc[idx], data[idx], tx[idx],
-                         np.full(len(idx), -1, dtype=np.int64))
-    for i, w in enumerate(st.warnings):
-        st.warnings[i] = w.replace("{frames}", str(st.frames))
+    idx = np.flatnonzero(keep)
+    st.frames += len(idx)
+    return FrameChunk(t[idx], can_id[idx], dlc[idx], data[idx], tx[idx],
+                      np.full(len(idx), -1, dtype=np.int64))
 
 
 def _put(lf: LogFrame, j: int, t: NDArray[np.float64], can_id: I64, dlc: I64,
@@ -299,8 +293,4 @@ def read_chunks(path: str | Path, stats: LogStats | None = None) -> Iterator[Fra
     if fmt != "candump":
         return _stream_chunks(read_log(p, st))
     st.path, st.format = str(p), fmt + (" (gzip)" if gz else "")
-    try:
-        p.open("rb").close()
-    except OSError as e:
-        raise LogError(f"{p}: cannot be read ({e})") from e
     return _candump_chunks(p, gz, st)

@@ -113,24 +113,41 @@ def _read_candump(p: Path, gz: bool, st: LogStats) -> Iterator[LogFrame]:
     with _open_text(p, gz) as f:
         try:
             for n, line in enumerate(f, start=1):
-                lf = _parse_candump_line(line)
-                if lf is None:
-                    if line.strip():
-                        st.bad_lines += 1
-                        if len(st.bad_examples) < 3:
-                            st.bad_examples.append(f"line {n}: {line.strip()[:60]!r}")
-                    continue
-                if lf is _ERROR_FRAME:
-                    st.error_frames += 1
-                    continue
-                if lf is _NOT_CLASSIC:
-                    st.not_classic += 1
-                    continue
-                st.frames += 1
-                yield lf
-        except (EOFError, zlib.error, gzip.BadGzipFile, OSError) as e:
-            st.warn(f"{p.name}: the gzip stream ends early ({type(e).__name__}): "
-                    f"replayed the {st.frames} frames before the cut")
+                lf = candump_frame(line, n, st)
+                if lf is not None:
+                    st.frames += 1
+                    yield lf
+        except GZIP_ERRORS as e:
+            warn_gzip_cut(p, e, st)
+
+
+GZIP_ERRORS = (EOFError, zlib.error, gzip.BadGzipFile, OSError)
+
+
+def warn_gzip_cut(p: Path, e: BaseException, st: LogStats) -> None:
+    """The warning for a gzip stream that ends early, after ``st.frames`` frames."""
+    st.warn(f"{p.name}: the gzip stream ends early ({type(e).__name__}): "
+            f"replayed the {st.frames} frames before the cut")
+
+
+def candump_frame(line: str, n: int, st: LogStats) -> LogFrame | None:
+    """Line ``n`` of a candump log as a data frame, or None when it is none: a line that is
+    not a frame, an error or remote frame, a 29-bit or CAN FD frame, each counted in
+    ``st`` (``st.frames`` is the caller's to count)."""
+    lf = _parse_candump_line(line)
+    if lf is None:
+        if line.strip():
+            st.bad_lines += 1
+            if len(st.bad_examples) < 3:
+                st.bad_examples.append(f"line {n}: {line.strip()[:60]!r}")
+        return None
+    if lf is _ERROR_FRAME:
+        st.error_frames += 1
+        return None
+    if lf is _NOT_CLASSIC:
+        st.not_classic += 1
+        return None
+    return lf
 
 
 _ERROR_FRAME = LogFrame(Frame(0, b"", 0.0))
@@ -166,7 +183,7 @@ def _parse_candump_line(line: str) -> LogFrame | None:
         return None
     if can_id > 0x7FF or len(cid) > 3 or len(payload) > 8:
         return _NOT_CLASSIC
-    if len(payload) > 64 or t != t:
+    if t != t:
         return None
     return LogFrame(Frame(can_id, payload, t), tx)
 
