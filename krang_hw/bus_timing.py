@@ -9,14 +9,14 @@ from __future__ import annotations
 
 import heapq
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from krang_hw.amc_codec import CURRENT_COMMAND, FEEDBACK_I16, FEEDBACK_I32, STATUSWORD
-from krang_hw.dmu_codec import HALF
+from krang_hw.amc_codec import CURRENT_COMMAND, FEEDBACK_I16, FEEDBACK_I32, STATUSWORD, Pdo, pdo_id
+from krang_hw.dmu_codec import ACCEL_ID, HALF, RATE_ID
 
-__all__ = ["BusBudget", "arbitrate", "frame_bits_worst", "host_stamps", "krang_budget",
+__all__ = ["BusBudget", "BusTiming", "arbitrate", "frame_bits_worst", "host_stamps", "krang_budget",
            "load_percent"]
 
 WARN_PERCENT = 90.0
@@ -114,3 +114,36 @@ def host_stamps(done: Sequence[float], jitter_s: float, rng: np.random.Generator
     if jitter_s <= 0:
         return list(done)
     return [t + abs(float(rng.normal(0.0, jitter_s))) for t in done]
+
+
+@dataclass(frozen=True)
+class BusTiming:
+    """When frames are ready after their sampling instant (s), per drive node, for the DMU
+    and for the host's commands (after the step they were computed in); ``ready_spread_s``
+    adds a uniform random part to each; ``host_jitter_s`` the scale of the host's stamp
+    delay (half-normal, never early: the offline recorder's stamps; the live simulator's
+    frames get the receiving host's own). Default: 0.15/0.3 ms per drive (0.2–0.6 ms once
+    queued, as the independent simulator of ``krang-drive-1``), 20 µs host jitter."""
+
+    drive_ready_s: dict[int, float] = field(
+        default_factory=lambda: {0x20: 1.5e-4, 0x21: 3.0e-4})
+    imu_ready_s: float = 1.0e-4
+    command_ready_s: float = 1.0e-4
+    ready_spread_s: float = 0.0
+    host_jitter_s: float = 2.0e-5
+    bitrate: float = 1_000_000.0
+
+    def ready_after_s(self, can_id: int, rng: np.random.Generator) -> float:
+        """How long after its sampling instant a device's frame ``can_id`` is ready: the
+        DMU's, else the drive's whose PDO block holds it (below the next node's block: the
+        lower one's), plus the random part."""
+        if can_id in (RATE_ID, ACCEL_ID):
+            ready = self.imu_ready_s
+        else:
+            nodes = sorted(self.drive_ready_s)
+            node = next((n for n in nodes[1:][::-1] if can_id >= pdo_id(n, Pdo(0))),
+                        nodes[0])
+            ready = self.drive_ready_s[node]
+        if self.ready_spread_s > 0:
+            ready += float(rng.uniform(0.0, self.ready_spread_s))
+        return ready

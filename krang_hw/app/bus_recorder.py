@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import gzip
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import NamedTuple
 
@@ -25,8 +25,7 @@ from estimator.model import WipModel
 from estimator.params import DriveTrain, RobotParams
 from krang_hw.amc_codec import Pdo, pdo_id
 from krang_hw.app.virtual_krang import VirtualKrang
-from krang_hw.bus_timing import arbitrate, host_stamps
-from krang_hw.dmu_codec import ACCEL_ID, RATE_ID
+from krang_hw.bus_timing import BusTiming, arbitrate, host_stamps
 from krang_hw.frames import Frame
 from krang_hw.protocol import KrangProtocol, ProtocolConfig
 from krang_hw.sim.control import LqrController, Reference
@@ -37,22 +36,6 @@ __all__ = ["T0", "BusTiming", "Recording", "Slip", "record", "truth_at", "write_
 
 T0 = 1_700_000_000.0  # s, the log's clock at its first step: epoch seconds, as candump's
 LEFT_NODE, RIGHT_NODE = 0x20, 0x21
-
-
-@dataclass(frozen=True)
-class BusTiming:
-    """When frames are ready after their sampling instant (s), per drive node, for the DMU
-    and for the host's commands (after the step they were computed in); ``ready_spread_s``
-    adds a uniform random part to each; ``host_jitter_s`` the scale of the host's stamp
-    delay (half-normal, never early). Default: 0.15/0.3 ms per drive (0.2–0.6 ms once
-    queued, as the independent simulator of ``krang-drive-1``), 20 µs host jitter."""
-
-    drive_ready_s: dict[int, float] = field(
-        default_factory=lambda: {LEFT_NODE: 1.5e-4, RIGHT_NODE: 3.0e-4})
-    imu_ready_s: float = 1.0e-4
-    command_ready_s: float = 1.0e-4
-    ready_spread_s: float = 0.0
-    host_jitter_s: float = 2.0e-5
 
 
 @dataclass(frozen=True)
@@ -120,11 +103,6 @@ def record(seconds: float, profile: Profile, pushes: tuple[Push, ...] = (), seed
         on_bus: list[tuple[Frame, float]] = []
         for f in rx:
             deliver(proto.receive(Frame(f.can_id, f.data, now), now)[1])
-            if f.can_id in (RATE_ID, ACCEL_ID):
-                ready = timing.imu_ready_s
-            else:
-                ready = timing.drive_ready_s[LEFT_NODE if f.can_id < pdo_id(RIGHT_NODE, Pdo(0))
-                                             else RIGHT_NODE]
             if slip is not None and f.can_id == slip_id:
                 counts = int.from_bytes(f.data[2:6], "little", signed=True)
                 if slip_prev is not None and slip.t_start <= t_rel < slip.t_start + slip.duration:
@@ -132,9 +110,7 @@ def record(seconds: float, profile: Profile, pushes: tuple[Push, ...] = (), seed
                 slip_prev = counts
                 f = Frame(f.can_id, f.data[:2] + int(counts + round(slip_extra)).to_bytes(
                     4, "little", signed=True) + f.data[6:])
-            if timing.ready_spread_s > 0:
-                ready += float(rng.uniform(0.0, timing.ready_spread_s))
-            on_bus.append((f, t_log + ready))
+            on_bus.append((f, t_log + timing.ready_after_s(f.can_id, rng)))
         deliver(proto.poll(now)[1])
         v, r, a, j, s = profile(t_rel)
         x_ref += v * vk.plant.dt
@@ -144,7 +120,7 @@ def record(seconds: float, profile: Profile, pushes: tuple[Push, ...] = (), seed
             on_bus.append((f, t_log + timing.command_ready_s))
             vk._handle(f)
         done, bus_free = arbitrate([(f.can_id, len(f.data), t) for f, t in on_bus],
-                                   bus_free_at=bus_free)
+                                   timing.bitrate, bus_free)
         for (f, _), stamp in zip(on_bus, host_stamps(done, timing.host_jitter_s, rng),
                                  strict=True):
             lines.append((stamp, f"({stamp:.6f}) can0 {f.can_id:03X}#{f.data.hex().upper()}"))

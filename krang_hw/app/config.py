@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 import can
 
 from estimator.params import DriveTrain, ImuParams, RobotParams, load_reference_toml
-from krang_hw.bus_timing import BusBudget, krang_budget
+from krang_hw.bus_timing import BusBudget, BusTiming, krang_budget
 from krang_hw.frames import BusError
 from krang_hw.imu_stream import ImuStreamParams
 from krang_hw.protocol import ProtocolConfig
@@ -31,7 +31,6 @@ from krang_hw.torque import TorqueLimits
 if TYPE_CHECKING:
     from estimator.ekf import EkfTuning
     from krang_hw.app.feed import EstimatorFeed
-    from krang_hw.app.virtual_krang import LiveTiming
 
 __all__ = ["KrangConfig"]
 
@@ -209,19 +208,17 @@ class KrangConfig:
                             float(self.tables["imu"]["rate_hz"]),
                             float(self.tables["commands"]["rate_hz"]), float(b["bitrate"]))
 
-    def live_timing(self) -> LiveTiming | None:
+    def live_timing(self) -> BusTiming | None:
         """The virtual Krang's frame timing from [sim], or None when it is off."""
-        from krang_hw.app.virtual_krang import LiveTiming
-
-        t = self.tables["sim"]
+        t, dr = self.tables["sim"], self.tables["drives"]
         if not t["frame_timing"]:
             return None
-        return LiveTiming(drive_ready_s=(float(t["drive_ready_s"][0]),
-                                         float(t["drive_ready_s"][1])),
-                          imu_ready_s=float(t["imu_ready_s"]),
-                          command_ready_s=float(t["command_ready_s"]),
-                          spread_s=float(t["ready_spread_s"]),
-                          bitrate=float(self.tables["bus"]["bitrate"]))
+        return BusTiming(drive_ready_s={int(dr["left_node_id"]): float(t["drive_ready_s"][0]),
+                                        int(dr["right_node_id"]): float(t["drive_ready_s"][1])},
+                         imu_ready_s=float(t["imu_ready_s"]),
+                         command_ready_s=float(t["command_ready_s"]),
+                         ready_spread_s=float(t["ready_spread_s"]),
+                         bitrate=float(self.tables["bus"]["bitrate"]))
 
     def robot(self) -> RobotParams:
         return RobotParams.from_mapping(self.tables["robot"])

@@ -8,15 +8,16 @@ Simulated time is the devices' clock: TPDO cycles, SDO delays and DMU samples ar
 seconds. ``imu_rate_hz`` and the drives' Timer-1 cycle (set by the client at start-up) set
 the frame rate; inside UML keep the total near 1,000 frames/s.
 
-``frame_timing`` (``LiveTiming``): the frames of a step go out together, stamped by the
-receiving host when they arrive, as before; but each drive's position is the angle of its
-frame's delay earlier (θ − ω·delay), the delay being what a real bus gives that frame: the
-drive's ready time after sampling, then the wait behind the step's other frames by CAN-ID
-priority (``bus_timing.arbitrate``, the bus's backlog carried from step to step). So the
-daemon sees positions that trail their stamps by 0.2-0.6 ms, as on the robot, without
-scheduling frames to the microsecond. The host's commands enter the arbitration as ready
-``command_ready_s`` into each step (the simulator cannot know when they are sent); the DMU's
-signals are not shifted (they change too slowly for 0.1-0.3 ms to matter).
+``frame_timing`` (``bus_timing.BusTiming``, its host jitter unused): the frames of a step go
+out together, stamped by the receiving host when they arrive, as before; but each drive's
+position is the angle of its frame's delay earlier (θ − ω·delay), the delay being what a
+real bus gives that frame: the drive's ready time after sampling, then the wait behind the
+step's other frames by CAN-ID priority (``bus_timing.arbitrate``, the bus's backlog carried
+from step to step). So the daemon sees positions that trail their stamps by 0.2-0.6 ms, as
+on the robot, without scheduling frames to the microsecond. The host's commands enter the
+arbitration as ready ``command_ready_s`` into each step (the simulator cannot know when
+they are sent); the DMU's signals are not shifted (they change too slowly for 0.1-0.3 ms to
+matter).
 """
 
 from __future__ import annotations
@@ -24,37 +25,22 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 
 import can
 import numpy as np
 
 from estimator.params import DriveTrain, ImuParams, RobotParams
 from krang_hw.amc_codec import Pdo, pdo_id
-from krang_hw.bus_timing import arbitrate
+from krang_hw.bus_timing import BusTiming, arbitrate
 from krang_hw.driver import from_message, to_message
 from krang_hw.frames import Frame
 from krang_hw.sim.plant import IX, Plant, Push
 from krang_hw.sim.sensors import ImuModel
 from krang_hw.virtual.devices import VirtualDmu, VirtualDrive
 
-__all__ = ["LiveTiming", "VirtualKrang"]
+__all__ = ["VirtualKrang"]
 
 MAX_BACKLOG_S = 0.005  # s of frames waiting on an overloaded bus, at most
-
-
-@dataclass(frozen=True)
-class LiveTiming:
-    """When the virtual Krang's frames are ready after their sampling instant, s: per drive
-    (left, right), the DMU's and the host's commands' (into each step); ``spread_s`` adds a
-    uniform random part per frame. Defaults: those of the offline recorder
-    (``bus_recorder.BusTiming``), which gave 0.2-0.6 ms once queued, as krang-drive-1."""
-
-    drive_ready_s: tuple[float, float] = (1.5e-4, 3.0e-4)
-    imu_ready_s: float = 1.0e-4
-    command_ready_s: float = 1.0e-4
-    spread_s: float = 0.0
-    bitrate: float = 1_000_000.0
 
 
 class VirtualKrang:
@@ -64,7 +50,7 @@ class VirtualKrang:
                  dmu_streaming: bool = False, pushes: Sequence[Push] = (),
                  left_node: int = 0x20, right_node: int = 0x21, dt: float = 1e-3,
                  initial_pitch: float = 0.0, owns_bus: bool = False,
-                 frame_timing: LiveTiming | None = None) -> None:
+                 frame_timing: BusTiming | None = None) -> None:
         if time_scale <= 0:
             raise ValueError("time_scale must be > 0 (1 = real time, 10 = ten times slower)")
         self.bus = bus
@@ -101,7 +87,7 @@ class VirtualKrang:
         # each drive's position delay (s) from the last step's arbitration, the bus's backlog
         # and the host's last command frames (id, length)
         self.position_delay_s = ([0.0, 0.0] if frame_timing is None
-                                 else list(frame_timing.drive_ready_s))
+                                 else [frame_timing.drive_ready_s[n] for n in self._nodes])
         self._bus_free = -np.inf
         self._commands: dict[int, int] = {}
         # after each step: (plant time s, true (x, ψ, φ, ẋ, ψ̇, φ̇)), e.g. to export the truth
@@ -163,16 +149,8 @@ class VirtualKrang:
         drive's position delay for the next step."""
         ft = self.frame_timing
         assert ft is not None
-        rng = self._timing_rng
-        frames = []
-        for f in out:
-            if f.can_id in (0x40, 0x50):
-                ready = ft.imu_ready_s
-            else:
-                ready = ft.drive_ready_s[0 if f.can_id < pdo_id(self._nodes[1], Pdo(0)) else 1]
-            if ft.spread_s > 0:
-                ready += float(rng.uniform(0.0, ft.spread_s))
-            frames.append((f.can_id, len(f.data), t + ready))
+        frames = [(f.can_id, len(f.data), t + ft.ready_after_s(f.can_id, self._timing_rng))
+                  for f in out]
         frames += [(cid, n, t + ft.command_ready_s) for cid, n in self._commands.items()]
         done, free = arbitrate(frames, ft.bitrate, self._bus_free)
         self._bus_free = min(free, t + MAX_BACKLOG_S)  # an overloaded bus: do not grow forever

@@ -1,4 +1,4 @@
-"""The live virtual Krang's frame timing (``LiveTiming``): positions trail their frames by
+"""The live virtual Krang's frame timing (``BusTiming`` from [sim]): positions trail their frames by
 what a real bus gives them (ready time, then the wait behind the step's other frames by
 CAN-ID priority), so the daemon sees what it sees on the robot."""
 
@@ -10,13 +10,14 @@ import can
 import numpy as np
 
 from krang_hw.app.config import KrangConfig
-from krang_hw.app.virtual_krang import LiveTiming, VirtualKrang
+from krang_hw.app.virtual_krang import VirtualKrang
+from krang_hw.bus_timing import BusTiming
 from krang_hw.frames import Frame
 from krang_hw.protocol import KrangProtocol, ProtocolConfig, Side, WheelFeedback
 from krang_hw.sim.plant import IX
 
 
-def _run(timing: LiveTiming | None, steps: int = 400) -> tuple[VirtualKrang, list, list]:
+def _run(timing: BusTiming | None, steps: int = 400) -> tuple[VirtualKrang, list, list]:
     bus = can.Bus(interface="virtual", channel=f"live-timing-{id(timing)}")
     vk = VirtualKrang(bus, seed=2, frame_timing=timing)
     proto = KrangProtocol(ProtocolConfig())
@@ -47,7 +48,7 @@ def _run(timing: LiveTiming | None, steps: int = 400) -> tuple[VirtualKrang, lis
     return vk, got, truth
 
 
-def _on() -> LiveTiming:
+def _on() -> BusTiming:
     cfg = KrangConfig.loads("[sim]\nframe_timing = true\n")
     timing = cfg.live_timing()
     assert timing is not None and KrangConfig.default().live_timing() is None  # off by default
