@@ -29,7 +29,7 @@ from krang_hw.app.estimation import FrameEstimator
 from krang_hw.app.feed import EstimatorFeed
 from krang_hw.bus_timing import frame_bits_worst, load_percent
 from krang_hw.frames import Frame
-from krang_hw.protocol import Side
+from krang_hw.protocol import KrangProtocol, Side
 from krang_hw.startup import DriveConstants
 from replay.logs import LogFrame
 
@@ -242,7 +242,6 @@ class Replay:
             constants = DriveConstants(dt.k_p, dt.switching_frequency_hz, dt.k_i)
         self.est = FrameEstimator(cfg, start=start, constants=constants)
         self.constants = self.est.constants[Side.LEFT]
-        self.proto = self.est.proto
         self.feed: EstimatorFeed = self.est.feed
         if start == "stand" and start_after_seq is None:
             self.feed.auto_start = True  # no one to call start(): as soon as it is ready
@@ -262,6 +261,11 @@ class Replay:
         self.directions = {"tx": 0, "rx": 0, "unknown": 0}
         # called for every sensor update: (sensor, t s absolute, y, S diagonal, NIS, accepted)
         self.on_update: Callable[[str, float, Vec, Vec, float, bool], None] | None = None
+
+    @property
+    def proto(self) -> KrangProtocol:
+        """The estimator's listening protocol (its counters), as of the last frame."""
+        return self.est.proto
 
     def frame(self, lf: LogFrame) -> Row | None:
         """One frame of the log; returns the new estimate when the frame completed an IMU
@@ -379,7 +383,7 @@ class _Batched:
 
         self.B = B
         self.rep = rep
-        self.ps = B.ProtocolState(rep.proto)
+        self.ps = rep.est.ps  # the protocol's state, shared with the estimator's Python path
         self.bits = np.array(_BITS, dtype=np.int64)
         # per standard ID (a log reader never gives another: Frame holds 11-bit IDs)
         self.id_i = np.zeros((B.N_IDS, 2), dtype=np.int64)
@@ -503,10 +507,8 @@ class _Batched:
                                        self.bits, self.id_i, self.id_f, self.dirs)
             if not est_mask[i]:
                 return
-        self.ps.store()
         step = rep.est.frame(f)
         rep.est.frames -= 1  # counted with the chunk
-        self.ps.load()
         if step.started:
             rep.started_at = t_rel
         for r in step.updates:
@@ -522,20 +524,10 @@ class _Batched:
     def _python_event(self, t_rel: float) -> None:
         """The event the compiled loop decoded before the filter runs: to the feed's
         initialization, as an Event object."""
-        from krang_hw.amc_codec import Pdo
-        from krang_hw.app import feed_kernel as fk
-        from krang_hw.imu_stream import ImuSample
-        from krang_hw.protocol import Side, WheelFeedback
+        from krang_hw.app.frame_kernel import event_of
 
         ev, feed = self.ev, self.rep.feed
-        kind, side, t = int(ev[0]), int(ev[1]), float(ev[2])
-        v = [float(x) for x in ev[3:12]]
-        if kind == fk.EV_IMU:
-            obj: ImuSample | WheelFeedback = ImuSample(
-                t, int(v[6]), (v[0], v[1], v[2]), (v[3], v[4], v[5]), int(v[7]), int(v[8]))
-        else:
-            obj = WheelFeedback(Side.LEFT if side == 0 else Side.RIGHT, Pdo.POSITION, t, v[0],
-                                int(v[1]))
+        obj = event_of(int(ev[0]), float(ev[2]), ev[3:12])
         was = feed.initialized
         feed.before_init(obj)  # feed_event has run on it already
         if not was and feed.initialized:

@@ -6,14 +6,22 @@ are given, read at start-up by the daemon's driver or taken from the configurati
 every frame, received and sent alike: the host's own current commands become
 ``CurrentCommandSeen`` events, the EKF's torque input. ``EstimatorFeed`` turns the events into
 EKF updates on the frames' own timestamps. Nothing here reads a clock.
+
+The 1 kHz frames (feedback TPDOs, DMU halves, current commands) take the compiled path
+(``frame_kernel.estimate_frame``: decode and feed in one call, as replay's batched loop);
+the protocol's state then lives in ``ps``'s arrays, and ``proto`` copies it back first.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
+from estimator import ekf_kernel as kern
 from estimator.ekf import UpdateResults
 from krang_hw.app import feed_kernel as fk
+from krang_hw.app import frame_kernel as frk
 from krang_hw.app.config import KrangConfig
 from krang_hw.app.feed import Estimate, EstimatorFeed
 from krang_hw.app.feed_kernel import OK_EVERY_S
@@ -23,7 +31,6 @@ from krang_hw.protocol import Event, KrangProtocol, Side
 from krang_hw.startup import DriveConstants
 
 __all__ = ["OK_EVERY_S", "FrameEstimator", "Step"]
-
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,7 +50,7 @@ class FrameEstimator:
     def __init__(self, config: KrangConfig, start: str = "stand",
                  constants: DriveConstants | dict[Side, DriveConstants] | None = None) -> None:
         self.config = config
-        self.proto = KrangProtocol(config.protocol_config())
+        proto = KrangProtocol(config.protocol_config())
         if constants is None:
             dt = config.drivetrain()
             constants = DriveConstants(dt.k_p, dt.switching_frequency_hz, dt.k_i)
@@ -51,13 +58,53 @@ class FrameEstimator:
             constants = {Side.LEFT: constants, Side.RIGHT: constants}
         self.constants = constants
         for side, c in constants.items():
-            self.proto.assume_constants_for(side, c)
+            proto.assume_constants_for(side, c)
+        self.ps = frk.ProtocolState(proto)  # the protocol's state while frames are compiled
         self.feed: EstimatorFeed = config.estimator_feed(start=start)
         self.frames = 0
+        self._v = np.zeros(9)
+        self._out = np.empty(kern.OUT_SIZE)
+
+    @property
+    def proto(self) -> KrangProtocol:
+        """The listening protocol, its state as of the last frame."""
+        self.ps.store()
+        return self.ps.proto
 
     def frame(self, f: Frame) -> Step:
         self.frames += 1
-        events, _ = self.proto.receive(f, f.timestamp)
+        ps, cid, n = self.ps, f.can_id, len(f.data)
+        route = ps.routes[cid] if cid < frk.N_IDS and n <= 8 else frk.R_PYTHON
+        if route != frk.R_PYTHON:
+            feed = self.feed
+            r = frk.estimate_frame(
+                route, f.timestamp, n, np.frombuffer(f.data, np.uint8), ps.scales, ps.pi,
+                ps.pf, frk.ST_MASK, frk.ST_VALUE, frk.FAULT, feed.ekf.kernel_arrays(),
+                feed.torque.ts, feed.torque.ti, feed.ff, feed.fc, self._v, self._out)
+            if r == -2:
+                return Step([], [], False, False)
+            if r != -1:
+                return self._compiled_step(int(route), f.timestamp, r % 4)
+        ps.store()
+        events, _ = ps.proto.receive(f, f.timestamp)
+        ps.load()
+        return self._events(events)
+
+    def _compiled_step(self, route: int, t: float, r: int) -> Step:
+        """The Step of a frame ``estimate_frame`` decoded (result ``r``)."""
+        ev = frk.event_of(route, t, self._v)
+        feed = self.feed
+        if r == fk.PRE_INIT:
+            feed.before_init(ev)  # type: ignore[arg-type]  # an IMU sample or a position
+            return Step([ev], [], False, feed.initialized)
+        if r != fk.UPDATED:
+            return Step([ev], [], False, False)
+        imu = route >= frk.R_DMU
+        lat = feed.ff[fk.FF_LAT_IMU] if imu else feed.ff[fk.FF_LAT_ENC + route // 8]
+        u = feed.last_update = UpdateResults(t - lat, self._out.copy())
+        return Step([ev], [u], imu, False)
+
+    def _events(self, events: list[Event]) -> Step:
         feed = self.feed
         updates: list[UpdateResults] = []
         imu_update = started = False
