@@ -19,6 +19,8 @@ import json
 import math
 from dataclasses import dataclass, field
 
+import orjson
+
 __all__ = ["CommandGate", "Rejection", "TorqueRequest"]
 
 REASONS = ("malformed", "wrong_type", "non_finite", "implausible", "out_of_order", "stale")
@@ -67,9 +69,12 @@ class CommandGate:
 
     def _check(self, payload: bytes, now: float) -> TorqueRequest | Rejection:
         try:
-            msg = json.loads(payload)
-        except (ValueError, UnicodeDecodeError) as exc:
-            return Rejection("malformed", f"not JSON: {exc}")
+            msg = orjson.loads(payload)  # 0.5 µs, json's 3 µs
+        except orjson.JSONDecodeError:
+            try:  # what orjson refuses and json reads: NaN and Infinity (non_finite below)
+                msg = json.loads(payload)
+            except (ValueError, UnicodeDecodeError) as exc:
+                return Rejection("malformed", f"not JSON: {exc}")
         if not isinstance(msg, dict):
             return Rejection("malformed", f"not a JSON object: {type(msg).__name__}")
         missing = [k for k in ("seq", "tau_l", "tau_r") if k not in msg]

@@ -396,12 +396,15 @@ class Daemon:
                 if silent > ekf.tuning.stale_s:
                     eh["stale"] = sorted(set(eh.get("stale", [])) | {"gyro", "accel"})
                     eh["ok"] = False
-            h["estimator"] = {"initialized": est.feed.initialized, "ready": est.feed.ready,
+            initialized = est.feed.initialized
+            # ``ready`` looks at the standing window (0.3 ms): only while it matters
+            h["estimator"] = {"initialized": initialized,
+                              "ready": initialized or est.feed.ready,
                               "start_kind": est.feed.start_kind, "flags": eh,
                               "sensors": ekf.sensor_counts, "recoveries": dict(ekf.recoveries),
                               "feed": dict(est.feed.counts),
                               "late_dropped": ekf.counts["late_dropped"]}
-            if est.feed.initialized:
+            if initialized:
                 ok &= bool(eh.get("ok", False))
         h["commands"] = {**self.gate.counts, "last_rejections": list(self.rejections)}
         h["pipeline"] = dict(pipe.counts)
