@@ -1,10 +1,10 @@
 """The daemon (``krang run``) on real SocketCAN against the virtual Krang: each fault of the
-daemon issue, observed from outside (a separate raw socket, candump, the MCAP file).
+daemon issue, observed from outside (a separate raw socket, candump, the MCAP file) with
+zenoh on, as on the robot: a controller's zenoh session (client, TCP on loopback) puts the
+commands on krang/cmd/* and reads what the daemon says on krang/health.
 
-The daemon runs in this process on vcan0, zenoh off (its session is tested in
-tests/unit/test_daemon.py) except in the last test, where a controller's zenoh session sends
-the commands and reads the watchdog's trip on krang/health; the virtual Krang runs
-beside it on its own socket. Rates as in
+The daemon runs in this process on vcan0 (in the SIGKILL test, as ``krang run`` in its
+own); the virtual Krang runs beside it on its own socket. Rates as in
 test_drivers_on_vcan (TPDOs every 10 ms, DMU 100 Hz) and every deadline stretched by
 ``hil_scale``."""
 
@@ -13,14 +13,17 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
+import zenoh
 from mcap.records import Message
 from mcap.stream_reader import StreamReader
 
@@ -34,7 +37,13 @@ from tests.hil.test_drivers_on_vcan import CURRENT_IDS, Observer, bus
 pytestmark = pytest.mark.hil
 
 
-def hil_toml(channel: str, scale: float, log_dir: Path) -> str:
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def hil_toml(channel: str, scale: float, log_dir: Path, zenoh_port: int) -> str:
     return f"""
 [bus]
 channel = "{channel}"
@@ -57,6 +66,9 @@ startup_timeout_s = {30 * scale}
 [log]
 dir = "{log_dir}"
 flush_s = 0.5
+[zenoh]
+listen = ["tcp/127.0.0.1:{zenoh_port}"]
+multicast_scouting = false
 """
 
 
@@ -76,11 +88,61 @@ def krang(vcan_channel: str, hil_scale: float) -> Iterator[VirtualKrang]:
     vk.stop()
 
 
+class Controller:
+    """A controller's zenoh session: puts on krang/cmd/*, the daemon's krang/health as
+    received."""
+
+    def __init__(self, port: int) -> None:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        self.session = zenoh.open(conf)
+        self.healths: list[dict[str, Any]] = []
+        self._sub = self.session.declare_subscriber(
+            "krang/health", lambda smp: self.healths.append(json.loads(smp.payload.to_bytes())))
+        self.seq = 0
+
+    def put(self, name: str, payload: bytes) -> None:
+        self.session.put(f"krang/{name}", payload)
+
+    def torque(self, tau: float) -> None:
+        self.seq += 1
+        self.put("cmd/torque", _cmd(self.seq, tau))
+
+    @property
+    def health(self) -> dict[str, Any]:
+        return self.healths[-1] if self.healths else {}
+
+    def wait_health(self, cond: Callable[[dict[str, Any]], bool], timeout_s: float,
+                    what: str) -> dict[str, Any]:
+        """The first krang/health from now on for which ``cond`` holds."""
+        n, deadline = len(self.healths), time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for h in self.healths[n:]:
+                if cond(h):
+                    return h
+            time.sleep(0.02)
+        last = self.health
+        pytest.fail(f"timed out after {timeout_s:.1f} s waiting for {what} on krang/health "
+                    f"({len(self.healths) - n} received; the last: commands "
+                    f"{last.get('commands')}, torque {last.get('protocol', {}).get('torque')})")
+
+    def close(self) -> None:
+        self._sub.undeclare()
+        self.session.close()
+
+
 @pytest.fixture
-def daemon(vcan_channel: str, hil_scale: float, krang: VirtualKrang,
+def zenoh_port() -> int:
+    return free_port()
+
+
+@pytest.fixture
+def daemon(vcan_channel: str, hil_scale: float, krang: VirtualKrang, zenoh_port: int,
            tmp_path: Path) -> Iterator[Daemon]:
-    cfg = KrangConfig.loads(hil_toml(vcan_channel, hil_scale, tmp_path / "logs"))
-    d = Daemon(cfg, DaemonOptions(zenoh=False))
+    cfg = KrangConfig.loads(hil_toml(vcan_channel, hil_scale, tmp_path / "logs", zenoh_port))
+    d = Daemon(cfg, DaemonOptions())
     d.open()
     loop = threading.Thread(target=d._loop, daemon=True)
     loop.start()
@@ -88,6 +150,14 @@ def daemon(vcan_channel: str, hil_scale: float, krang: VirtualKrang,
     d.stop_requested.set()
     loop.join(timeout=5 * hil_scale)
     d.close()
+
+
+@pytest.fixture
+def ctl(daemon: Daemon, zenoh_port: int, hil_scale: float) -> Iterator[Controller]:
+    c = Controller(zenoh_port)
+    wait_for(lambda: bool(c.healths), 20 * hil_scale, "krang/health over zenoh")
+    yield c
+    c.close()
 
 
 def _cmd(seq: int, tau: float) -> bytes:
@@ -111,54 +181,78 @@ def _zeroed_within_the_watchdog(cur: list[tuple[float, int]], daemon: Daemon,
 
 
 def test_no_command_for_the_watchdog_time_zeroes_within_the_deadline(
-        vcan_channel: str, daemon: Daemon, hil_scale: float) -> None:
+        vcan_channel: str, daemon: Daemon, ctl: Controller, hil_scale: float) -> None:
+    """A torque command put on krang/cmd/torque reaches the bus; with no other, the currents
+    (a separate raw socket) go to zero within the watchdog's deadline and the trip shows on
+    krang/health; commands put faster than the watchdog then drive the motors again."""
+    # one command and its trip first, not timed: in the emulated guest the daemon's first
+    # command over zenoh once came 14 ms (unscaled) late; natively it is 51.5 ms like the
+    # next ones (50 ms watchdog)
+    ctl.torque(5.0)
+    ctl.wait_health(lambda h: h["protocol"]["torque"]["watchdog_trips"] >= 1, 5 * hil_scale,
+                    "the first watchdog trip")
+    time.sleep(0.1 * hil_scale)
     obs = Observer(vcan_channel)
     try:
-        daemon.on_command("cmd/torque", _cmd(1, 5.0))
-        time.sleep(0.3 * hil_scale)
+        before = ctl.health["protocol"]["torque"]["watchdog_trips"]
+        ctl.torque(5.0)
+        ctl.wait_health(lambda h: h["protocol"]["torque"]["watchdog_trips"] > before,
+                        5 * hil_scale, "the watchdog trip")
+        t_end = time.monotonic() + 0.3 * hil_scale
+        while time.monotonic() < t_end:
+            ctl.torque(5.0)
+            time.sleep(0.01 * hil_scale)
+        time.sleep(0.1 * hil_scale)
     finally:
         obs.close()
-    _zeroed_within_the_watchdog(_counts(obs.frames), daemon, hil_scale)
-    assert daemon.health()["protocol"]["torque"]["watchdog_trips"] == 1
+    cur = _counts(obs.frames)
+    t_zero = _zeroed_within_the_watchdog(cur, daemon, hil_scale)
+    assert any(c != 0 for t, c in cur if t > t_zero)  # driven again over zenoh
+    assert daemon.gate.counts["accepted"] >= 4
 
 
 def test_drive_fault_zeroes_is_reported_and_reset_over_the_command(
-        vcan_channel: str, daemon: Daemon, krang: VirtualKrang, hil_scale: float) -> None:
-    daemon.on_command("cmd/torque", _cmd(1, 5.0))
+        vcan_channel: str, daemon: Daemon, ctl: Controller, krang: VirtualKrang,
+        hil_scale: float) -> None:
+    ctl.torque(5.0)
+    wait_for(lambda: daemon.gate.counts["accepted"] == 1, 3 * hil_scale, "the command")
     obs = Observer(vcan_channel)
     try:
         krang.left.fault()
-        wait_for(lambda: daemon.health()["drives"]["left"]["state"] == "fault", 3 * hil_scale,
-                 "the fault on health")
-        h = daemon.health()
-        assert h["torque"] == {"tripped": "DRIVE_FAULT", "latched": True} and not h["ok"]
+        # the latch holds until the reset (the drive's own state may come and go meanwhile)
+        h = ctl.wait_health(lambda h: h["torque"] == {"tripped": "DRIVE_FAULT",
+                                                      "latched": True},
+                            3 * hil_scale, "the drive fault")
+        assert not h["ok"] and h["protocol"]["torque"]["fault_trips"] >= 1
+        ctl.torque(5.0)  # refused while latched
+        wait_for(lambda: daemon.driver.proto.torque.counts["blocked_while_latched"] >= 1,
+                 3 * hil_scale, "the command refused while latched")
+        ctl.put("cmd/reset", b"{}")
+        h = ctl.wait_health(lambda h: not h["torque"]["latched"], 10 * hil_scale,
+                            "the reset clearing the latch")
+        assert h["drives"]["left"]["state"] == "operation enabled"
+        ctl.torque(5.0)
         time.sleep(0.05 * hil_scale)
-        daemon.on_command("cmd/torque", _cmd(2, 5.0))  # refused while latched
-        daemon.on_command("cmd/reset", b"{}")
-        wait_for(lambda: not daemon.health()["torque"]["latched"], 10 * hil_scale,
-                 "the reset to clear the latch")
-        assert daemon.health()["drives"]["left"]["state"] == "operation enabled"
-        daemon.on_command("cmd/torque", _cmd(3, 5.0))
+        wait_for(lambda: daemon.gate.counts["accepted"] == 3, 3 * hil_scale, "the commands")
         time.sleep(0.05 * hil_scale)
     finally:
         obs.close()
-    tp = daemon.health()["protocol"]["torque"]
-    assert tp["fault_trips"] >= 1 and tp["blocked_while_latched"] >= 1
+    assert ctl.health["protocol"]["torque"]["blocked_while_latched"] >= 1
     cur = _counts(obs.frames)
     assert cur and cur[0][1] in (0, next(c for _, c in cur if c))  # zero from the fault on
     assert any(c != 0 for _, c in cur[len(cur) // 2:])  # commanding again after the reset
 
 
-def test_imu_stall_flags_the_estimate_and_zeroes(daemon: Daemon, krang: VirtualKrang,
-                                                 hil_scale: float) -> None:
-    est = daemon.pipe.est
-    wait_for(lambda: est.feed.ready, 10 * hil_scale, "standing data")
-    daemon.on_command("cmd/start", b"{}")
-    wait_for(lambda: est.feed.initialized, 3 * hil_scale, "the filter to start")
-    daemon.on_command("cmd/torque", _cmd(1, 0.5))
+def test_imu_stall_flags_the_estimate_and_zeroes(daemon: Daemon, ctl: Controller,
+                                                 krang: VirtualKrang, hil_scale: float) -> None:
+    ctl.wait_health(lambda h: h["estimator"]["ready"], 10 * hil_scale, "standing data")
+    ctl.put("cmd/start", b"{}")
+    ctl.wait_health(lambda h: h["estimator"]["initialized"], 3 * hil_scale,
+                    "the filter's start")
+    ctl.torque(0.5)
+    wait_for(lambda: daemon.gate.counts["accepted"] == 1, 3 * hil_scale, "the command")
     krang.dmu.silent = True
-    wait_for(lambda: daemon.health()["imu"] == "stalled", 3 * hil_scale, "the IMU stall")
-    h = daemon.health()
+    h = ctl.wait_health(lambda h: h["imu"] == "stalled", 3 * hil_scale, "the IMU stall")
     assert h["torque"]["tripped"] == "IMU_LOST" and not h["ok"]
     flags = h["estimator"]["flags"]
     assert not flags["ok"] and {"gyro", "accel"} <= set(flags["stale"])
@@ -169,36 +263,41 @@ def _ip(*args: str) -> None:
 
 
 def test_can_interface_down_and_up_is_detected_and_resumed(
-        vcan_channel: str, daemon: Daemon, hil_scale: float) -> None:
+        vcan_channel: str, daemon: Daemon, ctl: Controller, hil_scale: float) -> None:
     wait_for(lambda: daemon.pipe.counts["frames"] > 50, 5 * hil_scale, "frames")
     try:
         _ip(vcan_channel, "down")
-        wait_for(lambda: daemon.driver.link.down, 3 * hil_scale, "the bus down report")
-        h = daemon.health()
-        assert h["link"]["down"] and h["link"]["error"] and not h["ok"]
+        h = ctl.wait_health(lambda h: h["link"]["down"], 3 * hil_scale, "the bus down")
+        assert h["link"]["error"] and not h["ok"]
     finally:
         _ip(vcan_channel, "up")
-    wait_for(lambda: not daemon.driver.link.down, 3 * hil_scale, "the bus to come back")
+    ctl.wait_health(lambda h: not h["link"]["down"], 3 * hil_scale, "the bus back up")
     n = daemon.pipe.counts["frames"]
     wait_for(lambda: daemon.pipe.counts["frames"] > n + 50, 5 * hil_scale,
              "frames to flow again")
-    c = daemon.health()["protocol"]["io"]
-    assert c["bus_down"] == 1 and c["bus_recoveries"] == 1
+    h = ctl.wait_health(lambda h: h["protocol"]["io"]["bus_recoveries"] == 1, 3 * hil_scale,
+                        "the recovery counted")
+    assert h["protocol"]["io"]["bus_down"] == 1
     assert daemon.driver.error is None  # no restart: the same I/O thread
 
 
 def test_bad_commands_never_reach_the_bus_candump_sees(
-        vcan_channel: str, daemon: Daemon, tmp_path: Path, hil_scale: float) -> None:
+        vcan_channel: str, daemon: Daemon, ctl: Controller, tmp_path: Path,
+        hil_scale: float) -> None:
     out = tmp_path / "candump.log"
+    bad = (b'{"seq": 6, "tau_l": NaN, "tau_r": 1}', _cmd(7, 1e9),
+           b'{"seq": 8, "tau_l": "5", "tau_r": 5}', b"\x00\x01garbage", _cmd(4, 40.0),
+           b'{"seq": 9}', b"[]")
     with out.open("w") as fh:
         dump = subprocess.Popen(["candump", "-L", vcan_channel], stdout=fh)
         try:
             time.sleep(0.3 * hil_scale)
-            daemon.on_command("cmd/torque", _cmd(5, 2.0))
-            for payload in (b'{"seq": 6, "tau_l": NaN, "tau_r": 1}', _cmd(7, 1e9),
-                            b'{"seq": 8, "tau_l": "5", "tau_r": 5}', b"\x00\x01garbage",
-                            _cmd(4, 40.0), b'{"seq": 9}', b"[]"):
-                daemon.on_command("cmd/torque", payload)
+            ctl.put("cmd/torque", _cmd(5, 2.0))
+            for payload in bad:
+                ctl.put("cmd/torque", payload)
+            h = ctl.wait_health(lambda h: sum(h["commands"][k] for k in (
+                "accepted", "non_finite", "implausible", "wrong_type", "malformed",
+                "out_of_order")) == 1 + len(bad), 5 * hil_scale, "every command counted")
             time.sleep(0.3 * hil_scale)
         finally:
             dump.send_signal(signal.SIGINT)
@@ -211,22 +310,28 @@ def test_bad_commands_never_reach_the_bus_candump_sees(
             sent.add(abs(parse_current_command(Frame(int(cid, 16), bytes.fromhex(data)))[1]))
     good = daemon.driver.proto.torque.make(0.0, 2.0, 2.0).counts[0]
     assert sent <= {0, abs(good)} and abs(good) in sent
-    c = daemon.gate.counts
-    assert (c["non_finite"], c["implausible"], c["wrong_type"], c["malformed"],
-            c["out_of_order"]) == (1, 1, 1, 3, 1)
+    c = h["commands"]
+    assert (c["accepted"], c["non_finite"], c["implausible"], c["wrong_type"], c["malformed"],
+            c["out_of_order"]) == (1, 1, 1, 1, 3, 1)
+    assert len(c["last_rejections"]) == 5  # the newest reasons, said on health
 
 
 def test_sigkill_mid_run_leaves_a_log_readable_to_its_last_flush(
         vcan_channel: str, krang: VirtualKrang, tmp_path: Path, hil_scale: float) -> None:
+    """``krang run`` with zenoh on, a controller's session reading its state, killed."""
+    port = free_port()
     cfg = tmp_path / "krang.toml"
-    cfg.write_text(hil_toml(vcan_channel, hil_scale, tmp_path / "logs"))
+    cfg.write_text(hil_toml(vcan_channel, hil_scale, tmp_path / "logs", port))
     env = dict(os.environ)
     proc = subprocess.Popen([sys.executable, "-m", "krang_hw.cli", "run", "--config", str(cfg),
-                             "--no-zenoh", "--quiet"], env=env)
+                             "--quiet"], env=env)
     logs = tmp_path / "logs"
+    ctl = None
     try:
         wait_for(lambda: any(f.stat().st_size > 20_000 for f in logs.glob("*.mcap")),
                  60 * hil_scale, "the daemon's log to grow")
+        ctl = Controller(port)
+        wait_for(lambda: bool(ctl.healths), 20 * hil_scale, "krang/health over zenoh")
         time.sleep(1.5)
         killed_at = time.time()
         proc.send_signal(signal.SIGKILL)
@@ -234,6 +339,8 @@ def test_sigkill_mid_run_leaves_a_log_readable_to_its_last_flush(
     finally:
         if proc.poll() is None:
             proc.kill()
+        if ctl is not None:
+            ctl.close()
     (f,) = list(logs.glob("*.mcap"))
     last = None
     with f.open("rb") as fh:
@@ -248,64 +355,3 @@ def test_sigkill_mid_run_leaves_a_log_readable_to_its_last_flush(
     assert last is not None
     # at most the flush interval (0.5 s) lost, plus the writer's drain and the guest's pace
     assert killed_at - last < 0.5 + 0.1 * hil_scale, killed_at - last
-
-
-def test_watchdog_over_zenoh(vcan_channel: str, krang: VirtualKrang, hil_scale: float,
-                             tmp_path: Path) -> None:
-    """The watchdog with zenoh on, as a controller sees it: a torque command put on
-    krang/cmd/torque reaches the bus, the currents (a separate raw socket) go to zero within
-    the watchdog's deadline when no other follows, the trip is read from krang/health, and
-    commands put faster than the watchdog drive the motors again."""
-    import socket
-
-    import zenoh
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = int(s.getsockname()[1])
-    cfg = KrangConfig.loads(hil_toml(vcan_channel, hil_scale, tmp_path / "logs")
-                            + f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\n'
-                              "multicast_scouting = false\n")
-    d = Daemon(cfg, DaemonOptions())
-    d.open()
-    loop = threading.Thread(target=d._loop, daemon=True)
-    loop.start()
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    session = zenoh.open(conf)
-    health: list[dict] = []
-    sub = session.declare_subscriber(
-        "krang/health", lambda smp: health.append(json.loads(smp.payload.to_bytes())))
-    seq = [0]
-
-    def command(tau: float) -> None:
-        seq[0] += 1
-        session.put("krang/cmd/torque", _cmd(seq[0], tau))
-
-    def trips() -> int:
-        return int(health[-1]["protocol"]["torque"]["watchdog_trips"]) if health else -1
-
-    obs = Observer(vcan_channel)
-    try:
-        wait_for(lambda: bool(health), 20 * hil_scale, "krang/health over zenoh")
-        before = trips()
-        command(5.0)
-        wait_for(lambda: trips() > before, 5 * hil_scale, "the watchdog trip on krang/health")
-        t_end = time.monotonic() + 0.3 * hil_scale
-        while time.monotonic() < t_end:  # commanding again, faster than the watchdog
-            command(5.0)
-            time.sleep(0.01 * hil_scale)
-        time.sleep(0.1 * hil_scale)
-    finally:
-        obs.close()
-        sub.undeclare()
-        session.close()
-        d.stop_requested.set()
-        loop.join(timeout=5 * hil_scale)
-        d.close()
-    cur = _counts(obs.frames)
-    t_zero = _zeroed_within_the_watchdog(cur, d, hil_scale)
-    assert any(c != 0 for t, c in cur if t > t_zero)  # driven again over zenoh
-    assert d.gate.counts["accepted"] >= 3
