@@ -3,13 +3,15 @@
 1. Live: ``krang run --sim`` (the virtual Krang in its child process) with the reference
    LQR as a zenoh client (``krang control``, 500 Hz), for ``--seconds``: the daemon
    process's CPU per second of robot time, frame → zenoh-put latency of the state (p50, p99,
-   max), frames/s and drops, MCAP bytes per minute — read from its own ``/health``.
+   max), frames/s and drops, MCAP bytes per minute — read from its own ``/health``. Twice:
+   the CAN I/O thread on the normal scheduler (the baseline), then SCHED_FIFO
+   (``[daemon] rt_priority``, ``--rt-priority``; needs root or CAP_SYS_NICE).
 2. Per frame, on the frames that run logged: the project's ``Pipeline`` (one frame order,
    fast JSON writers, the MCAP writer's deque) beside the straightforward pipeline
    (``json.dumps`` of a dict per message, a ``queue.Queue`` to the MCAP writer thread), both
    with the same EKF and decode, publishing into a no-op: µs of CPU per frame.
 
-    python bench/bench_daemon.py [--seconds 20]
+    python bench/bench_daemon.py [--seconds 20] [--rt-priority 50]
 
 Targets (the daemon issue): latency p99 ≤ 1 ms, the daemon ≤ 50% of one core.
 """
@@ -42,13 +44,13 @@ from krang_hw.startup import DriveConstants
 from replay.logs import read_log
 
 
-def live(seconds: float, out: Path) -> Path:
+def live(seconds: float, out: Path, rt_priority: int = 0) -> Path:
     from krang_hw.app.demo import _free_port
 
     port = _free_port()
     cfg = out / "bench.toml"
     cfg.write_text(f'[zenoh]\nlisten = ["tcp/127.0.0.1:{port}"]\nmulticast_scouting = false\n'
-                   f'[log]\ndir = "{out / "logs"}"\n')
+                   f'[log]\ndir = "{out / "logs"}"\n[daemon]\nrt_priority = {rt_priority}\n')
     ctl = out / "ctl.toml"
     ctl.write_text(f'[zenoh]\nmode = "client"\nconnect = ["tcp/127.0.0.1:{port}"]\n'
                    "multicast_scouting = false\n")
@@ -73,7 +75,8 @@ def live(seconds: float, out: Path) -> Path:
     lat = last["latency_s"]
     span = run[-1]["uptime_s"] - run[0]["uptime_s"]
     log = last["log"]
-    print(f"live, {span:.0f} s of robot time (krang run --sim + krang control at 500 Hz):")
+    print(f"live, {span:.0f} s of robot time (krang run --sim + krang control at 500 Hz; "
+          f"CAN thread: {last['io_scheduler']}):")
     print(f"  daemon CPU            {np.median(cpu):5.1f}% of one core (median of 10 Hz "
           f"samples; p90 {np.percentile(cpu, 90):.1f}%)")
     print(f"  frame → zenoh put     p50 {lat['p50'] * 1e3:.2f} ms  p99 {lat['p99'] * 1e3:.2f} ms"
@@ -174,9 +177,16 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--rt-priority", type=int, default=50,
+                    help="[daemon] rt_priority of the live run, after a baseline run on the "
+                         "normal scheduler (0: only that one; refused without root or "
+                         "CAP_SYS_NICE, as the run says)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        f = live(args.seconds, Path(tmp))
+        if args.rt_priority:  # the baseline: the same run on the normal scheduler
+            with tempfile.TemporaryDirectory() as base:
+                live(args.seconds, Path(base), 0)
+        f = live(args.seconds, Path(tmp), args.rt_priority)
         per_frame(f)
     return 0
 

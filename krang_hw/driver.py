@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import os
 import signal
 import threading
 import time
@@ -66,7 +67,10 @@ class KrangDriver:
                  on_event: Callable[[Event], None] | None = None,
                  on_frame: Callable[[Frame, str], None] | None = None,
                  clock: Callable[[], float] = time.monotonic,
-                 owns_bus: bool = False) -> None:
+                 owns_bus: bool = False, rt_priority: int = 0) -> None:
+        """``rt_priority`` 1-99: the I/O thread runs SCHED_FIFO at that priority (Linux;
+        needs CAP_SYS_NICE or root), so a frame is read as soon as it arrives whatever else
+        the machine runs; 0: the normal scheduler. ``rt_status`` says which it got."""
         self.bus = bus
         self.proto = KrangProtocol(config)
         self.on_event = on_event
@@ -83,6 +87,8 @@ class KrangDriver:
         self._thread: threading.Thread | None = None
         self._closed = False
         self._prev_handlers: dict[int, object] = {}
+        self.rt_priority = rt_priority
+        self.rt_status = "off"
 
     # --- lifecycle ---
     def start(self, timeout_s: float = 30.0, wait_imu: bool = True) -> None:
@@ -212,7 +218,18 @@ class KrangDriver:
                 except Exception:
                     self.io["callback_errors"] += 1
 
+    def _set_priority(self) -> None:
+        if self.rt_priority <= 0:
+            return
+        try:  # pid 0: this thread (Linux schedules threads, not processes)
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))
+            self.rt_status = f"SCHED_FIFO {self.rt_priority}"
+        except (OSError, AttributeError) as exc:
+            self.rt_status = (f"normal: SCHED_FIFO {self.rt_priority} refused ({exc}); run "
+                              "as root, give the binary CAP_SYS_NICE, or set rt_priority 0")
+
     def _run(self) -> None:
+        self._set_priority()
         next_poll = self.clock()
         try:
             while not self._stop.is_set():

@@ -45,7 +45,7 @@ _PROTOCOL_DEFAULTS: dict[str, dict[str, Any]] = {
                "watchdog_s": 0.05, "zero_on_imu_loss": True, "drive_timeout_s": 0.05},
     "commands": {"reject_above_nm": 120.0, "max_age_s": 0.05, "rate_hz": 1000.0},
     "daemon": {"start": "stand", "start_on_first_torque": False, "health_hz": 10.0,
-               "sensors_every": 10, "startup_timeout_s": 30.0},
+               "sensors_every": 10, "startup_timeout_s": 30.0, "rt_priority": 0},
     "zenoh": {"prefix": "krang", "config_file": "", "mode": "peer", "connect": [],
               "listen": [], "multicast_scouting": True, "username": "", "password": ""},
     "log": {"enabled": True, "dir": "logs", "flush_s": 1.0, "rotate_mb": 1024.0,
@@ -91,7 +91,10 @@ _DOCS: dict[str, dict[str, str]] = {
                "health_hz": "Hz of krang/health and /health",
                "sensors_every": "publish every n-th wheel and IMU sample on zenoh "
                                 "(1 = all; the MCAP log always has all)",
-               "startup_timeout_s": "s to wait for both drives and the DMU at start"},
+               "startup_timeout_s": "s to wait for both drives and the DMU at start",
+               "rt_priority": "1-99: the CAN I/O thread runs SCHED_FIFO at this priority "
+                              "(needs root or CAP_SYS_NICE; refused: said on health, runs "
+                              "on); 0: the normal scheduler"},
     "zenoh": {"prefix": "key-expression prefix of every topic (krang/state, ...)",
               "config_file": "a zenoh JSON5 config file; when set it replaces mode, "
                              "connect, listen and scouting below",
@@ -196,6 +199,9 @@ class KrangConfig:
         if d["start"] not in _START_MODES:
             raise ValueError(f"{where}: [daemon] start must be one of {_START_MODES}, "
                              f"got {d['start']!r}")
+        if not 0 <= int(d["rt_priority"]) <= 99:
+            raise ValueError(f"{where}: [daemon] rt_priority must be 0 (normal scheduler) "
+                             f"or 1-99 (SCHED_FIFO), got {d['rt_priority']!r}")
         if self.tables["zenoh"]["mode"] not in _ZENOH_MODES:
             raise ValueError(f"{where}: [zenoh] mode must be one of {_ZENOH_MODES}, "
                              f"got {self.tables['zenoh']['mode']!r}")

@@ -378,6 +378,7 @@ class Daemon:
             h.update({"drives": drives, "protocol": c,
                       "imu": proto.imu.state.value,
                       "link": {"down": drv.link.down, "error": drv.link.error},
+                      "io_scheduler": drv.rt_status,
                       "torque": {"tripped": tp.tripped.name if tp and tp.tripped else None,
                                  "latched": bool(tp and tp.latched)}})
             ok &= proto.imu.state.value == "streaming" and not drv.link.down
@@ -492,7 +493,8 @@ class Daemon:
             return
         bus = self._open_bus()
         self.driver = KrangDriver(bus, cfg.protocol_config(), on_frame=self.pipe.frame,
-                                  owns_bus=True)
+                                  owns_bus=True,
+                                  rt_priority=int(cfg.tables["daemon"]["rt_priority"]))
         self.driver.start(timeout_s=float(cfg.tables["daemon"]["startup_timeout_s"]))
         constants = {}
         for side in Side:

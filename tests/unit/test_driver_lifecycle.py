@@ -65,3 +65,34 @@ def test_sigterm_shuts_down() -> None:
     assert exc.value.code == 128 + signal.SIGTERM
     _assert_shut_down(vk)
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # previous handler restored
+
+
+@pytest.mark.parametrize("allowed", [True, False])
+def test_the_io_thread_asks_for_sched_fifo_and_runs_on_if_refused(
+        monkeypatch: pytest.MonkeyPatch, allowed: bool) -> None:
+    calls = []
+
+    def fake(pid: int, policy: int, param: os.sched_param) -> None:
+        calls.append((pid, policy, param.sched_priority))
+        if not allowed:
+            raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", fake)
+    ch = f"rt-{random.random()}"
+    vk = VirtualKrang(can.Bus(interface="virtual", channel=ch), imu_rate_hz=200.0,
+                      owns_bus=True).start()
+    cfg = ProtocolConfig(drive_timeout_s=0.5, imu=ImuStreamParams(stall_s=0.5),
+                         limits=TorqueLimits(watchdog_s=0.5))
+    drv = KrangDriver(can.Bus(interface="virtual", channel=ch), cfg, owns_bus=True,
+                      rt_priority=40)
+    with drv:
+        drv.start(timeout_s=10.0)  # refused or not, the drives come up
+        _drive(drv)
+        assert vk.left.current > 5.0
+    _assert_shut_down(vk)
+    assert calls == [(0, os.SCHED_FIFO, 40)]  # this thread (pid 0), once
+    if allowed:
+        assert drv.rt_status == "SCHED_FIFO 40"
+    else:
+        assert drv.rt_status.startswith("normal: SCHED_FIFO 40 refused")
+        assert "CAP_SYS_NICE" in drv.rt_status  # what to do about it
