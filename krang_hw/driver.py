@@ -89,6 +89,9 @@ class KrangDriver:
         self._prev_handlers: dict[int, object] = {}
         self.rt_priority = rt_priority
         self.rt_status = "off"
+        # called on the I/O thread after every frame and every receive timeout (at least
+        # every POLL_INTERVAL_S): work that belongs on it, e.g. taking queued commands
+        self.on_poll: Callable[[], None] | None = None
 
     # --- lifecycle ---
     def start(self, timeout_s: float = 30.0, wait_imu: bool = True) -> None:
@@ -260,6 +263,11 @@ class KrangDriver:
                         self._send(out)
                     self._dispatch(events)
                     next_poll = now + POLL_INTERVAL_S
+                if self.on_poll is not None:
+                    try:
+                        self.on_poll()
+                    except Exception:
+                        self.io["callback_errors"] += 1
         except BaseException as exc:  # the thread must never die with the motors on
             self.error = exc
             with self._lock:

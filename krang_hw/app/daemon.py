@@ -5,8 +5,10 @@ Threads: the driver's I/O thread reads the bus and runs the protocol's timers; e
 it receives, and every frame anyone sends, goes through ``Pipeline.frame`` under one lock,
 which gives each frame its place (``seq``) in one order: the MCAP log records that order
 and the estimator runs in it, so a replay of the log reproduces the published estimates bit
-for bit. zenoh's threads deliver commands; the MCAP writer has its own thread behind a
-bounded queue; the main thread publishes health and waits for a signal.
+for bit. Commands from zenoh wait in its ring channels until the I/O thread takes them
+between frames (``ZenohLink.poll``), so torque reaches the bus from that one thread; the
+MCAP writer has its own thread behind a bounded queue; the main thread publishes health and
+waits for a signal.
 
 Stop (SIGINT, SIGTERM, ``--duration``, or a fatal error), each step bounded in time: zero
 current and the Shutdown controlword → the MCAP log finished → the zenoh session closed.
@@ -457,7 +459,9 @@ class Daemon:
         if self.opt.zenoh:
             from krang_hw.app.zenoh_link import ZenohLink
 
-            self.link = ZenohLink(zt, self.on_command)
+            # commands taken by the CAN I/O thread between frames (ZenohLink.poll); a
+            # listener has no I/O loop of ours to poll from, and sends nothing anyway
+            self.link = ZenohLink(zt, self.on_command, poll_commands=not self.opt.listen)
             publish = self.link.put
         if self.opt.foxglove_port is not None:
             from krang_hw.app.foxglove_live import FoxgloveLive
@@ -495,6 +499,8 @@ class Daemon:
         self.driver = KrangDriver(bus, cfg.protocol_config(), on_frame=self.pipe.frame,
                                   owns_bus=True,
                                   rt_priority=int(cfg.tables["daemon"]["rt_priority"]))
+        if self.link is not None:
+            self.driver.on_poll = self.link.poll
         self.driver.start(timeout_s=float(cfg.tables["daemon"]["startup_timeout_s"]))
         constants = {}
         for side in Side:

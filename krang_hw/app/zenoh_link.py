@@ -6,7 +6,14 @@ Thin: no decoding, no policy (``commands.CommandGate`` and the daemon hold those
 
 A put releases the GIL and takes it back: with the daemon's 0.2 ms switch interval that
 costs the calling (CAN) thread at most that much per message (measured: frame → put p99
-below 1 ms)."""
+below 1 ms).
+
+Commands: with ``poll_commands`` they wait in a ring channel per key (the newest
+``COMMAND_RING`` kept; a command older than those is stale anyway) until ``poll`` hands them
+to ``on_command`` on the caller's thread: the daemon polls from its CAN I/O thread between
+frames, so no second Python thread takes the GIL 500 times a second (that hand-off cost more
+than the command itself: 11 % of a core for 500 commands/s against 3 % for the same callbacks
+doing nothing). Otherwise (listen-only) zenoh's thread calls ``on_command``."""
 
 from __future__ import annotations
 
@@ -22,6 +29,7 @@ __all__ = ["PUBLISHED", "ZenohLink", "close_within", "zenoh_config"]
 
 PUBLISHED = ("state", "sensors/wheels", "sensors/imu", "health")
 COMMANDS = ("cmd/torque", "cmd/reset", "cmd/start")
+COMMAND_RING = 64  # commands kept per key between two polls
 
 
 def zenoh_config(table: dict[str, Any]) -> zenoh.Config:
@@ -48,9 +56,10 @@ def zenoh_config(table: dict[str, Any]) -> zenoh.Config:
 
 class ZenohLink:
     def __init__(self, table: dict[str, Any], on_command: Callable[[str, bytes], None],
-                 extra: tuple[str, ...] = ()) -> None:
-        """``on_command(name, payload)`` is called from zenoh's threads for each put on
-        ``<prefix>/cmd/torque|reset|start`` (name without the prefix)."""
+                 extra: tuple[str, ...] = (), poll_commands: bool = False) -> None:
+        """``on_command(name, payload)`` is called for each put on
+        ``<prefix>/cmd/torque|reset|start`` (name without the prefix): from ``poll`` with
+        ``poll_commands``, else from zenoh's threads."""
         self.prefix = str(table.get("prefix", "krang")).strip("/")
         self.session = zenoh.open(zenoh_config(table))
         self._pubs = {name: self.session.declare_publisher(
@@ -59,15 +68,32 @@ class ZenohLink:
             priority=zenoh.Priority.REAL_TIME if name == "state" else zenoh.Priority.DATA,
             express=name == "state") for name in (*PUBLISHED, *extra)}
         self._subs = []
+        self._rings: list[tuple[str, Any]] = []
+        self._on_command = on_command
         for name in COMMANDS:
-            def handler(sample: zenoh.Sample, name: str = name) -> None:
-                on_command(name, sample.payload.to_bytes())
-            self._subs.append(self.session.declare_subscriber(f"{self.prefix}/{name}",
-                                                              handler))
+            key = f"{self.prefix}/{name}"
+            if poll_commands:
+                sub = self.session.declare_subscriber(
+                    key, zenoh.handlers.RingChannel(COMMAND_RING))
+                self._rings.append((name, sub))
+            else:
+                def handler(sample: zenoh.Sample, name: str = name) -> None:
+                    on_command(name, sample.payload.to_bytes())
+                sub = self.session.declare_subscriber(key, handler)
+            self._subs.append(sub)
         self._token = self.session.liveliness().declare_token(f"{self.prefix}/alive")
         self.counts = {name: 0 for name in self._pubs} | {"put_errors": 0, "dropped": 0}
         self._closed = False
         self.on_put: Callable[[str, float], None] | None = None  # (name, frame time) after
+
+    def poll(self) -> None:
+        """With ``poll_commands``: every command received since the last poll to
+        ``on_command``, in order per key (0.3 µs when there are none)."""
+        if self._closed:
+            return
+        for name, sub in self._rings:
+            while (sample := sub.try_recv()) is not None:
+                self._on_command(name, sample.payload.to_bytes())
 
     def put(self, name: str, payload: bytes, frame_t: float | None = None) -> None:
         """Publish ``payload`` on ``<prefix>/<name>``; never raises. ``frame_t``: the frame
