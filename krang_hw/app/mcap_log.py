@@ -3,9 +3,10 @@ blocks the CAN path (a full queue drops the record and counts it, never silently
 queue is a deque the writer drains in bursts every few ms: no lock, no wake-up per record
 (a ``queue.Queue`` cost the CAN thread several µs and a GIL hand-off per record).
 
-Every channel is JSON with its JSON schema (``messages.SCHEMAS``), chunks are zstd; the
-writer flushes (finishes the chunk, writes it, fsyncs) at least every ``flush_s``, so a
-SIGKILL loses at most that much. A new file starts beyond ``rotate_bytes`` or ``rotate_s``;
+The writer is foxglove-sdk's (Rust; the files are read back with the ``mcap`` package in the
+tests and by replay). Every channel is JSON with its JSON schema (``messages.SCHEMAS``),
+chunks are zstd; the writer flushes (finishes the chunk, writes it, fsyncs) at least every
+``flush_s``, so a SIGKILL loses at most that much. A new file starts beyond ``rotate_bytes`` or ``rotate_s``;
 each file begins with the metadata records (configuration, versions, git revision).
 
 A directory that cannot be written, or a full disk, does not stop the robot: the error is in
@@ -24,12 +25,16 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
-from mcap.writer import CompressionType, Writer
+import foxglove
+from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
 from krang_hw.app import messages
 
 __all__ = ["McapLog"]
 
+# what a failing write raises: the file's own OSError, or foxglove's writer's RuntimeError
+# ("FoxgloveError: MCAP error: I/O error ...")
+_WRITE_ERRORS = (OSError, RuntimeError)
 DRAIN_S = 0.005  # the writer drains the queue this often
 ROTATE_CHECK_EVERY = 256
 
@@ -53,8 +58,12 @@ class McapLog:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._fh: IO[bytes] | None = None
-        self._w: Writer | None = None
-        self._channels: dict[str, int] = {}
+        # foxglove-sdk's writer (Rust): 1.0 µs a record against the mcap package's 3.6 µs
+        # (Python), which at 14,000 records/s was most of this thread's 9 % of a core. Its
+        # channels live in a context of this log's own, so nothing else logs to the file.
+        self._ctx = foxglove.Context()
+        self._w: Any = None
+        self._channels: dict[str, foxglove.Channel] = {}
         self._opened_at = 0.0
         self._retry_at = 0.0
         self.files: list[Path] = []
@@ -129,13 +138,12 @@ class McapLog:
         try:
             if not topic:
                 name, data = msg
-                self._w.add_metadata(name, data)
+                self._w.write_metadata(name, data)
                 return
             ch = self._channels.get(topic)
             if ch is None:
                 ch = self._register(topic)
-            data = msg if isinstance(msg, bytes) else messages.encode(msg)
-            self._w.add_message(ch, log_time=t_ns, data=data, publish_time=t_ns)
+            ch.log(msg if isinstance(msg, bytes) else messages.encode(msg), log_time=t_ns)
             self.counts["written"] += 1
             # rotation checked every ROTATE_CHECK_EVERY records: a file's tell() costs a
             # system call, and it was 17% of a core at 7,000 records/s
@@ -143,17 +151,17 @@ class McapLog:
                     self._fh.tell() > self.rotate_bytes
                     or time.monotonic() - self._opened_at > self.rotate_s):
                 self._finish()
-        except OSError as exc:
+        except _WRITE_ERRORS as exc:
             self._fail(exc)
 
-    def _register(self, topic: str) -> int:
-        assert self._w is not None
-        schema = messages.SCHEMAS.get(topic, {"type": "object"})
+    def _register(self, topic: str) -> foxglove.Channel:
         import json
 
-        sid = self._w.register_schema(schema.get("title", topic), "jsonschema",
-                                      json.dumps(schema).encode())
-        ch = self._w.register_channel(f"/{topic}", "json", sid)
+        schema = messages.SCHEMAS.get(topic, {"type": "object"})
+        ch = foxglove.Channel(f"/{topic}", message_encoding="json", context=self._ctx,
+                              schema=foxglove.Schema(name=schema.get("title", topic),
+                                                     encoding="jsonschema",
+                                                     data=json.dumps(schema).encode()))
         self._channels[topic] = ch
         return ch
 
@@ -169,15 +177,15 @@ class McapLog:
         try:
             self.directory.mkdir(parents=True, exist_ok=True)
             fh = self._open_file(path)
-            w = Writer(fh, compression=CompressionType.ZSTD)
-            w.start(profile="", library="krang-hw daemon")
+            w = foxglove.open_mcap(fh, context=self._ctx, writer_options=MCAPWriteOptions(
+                compression=MCAPCompression.Zstd, compression_threads=0))
             for name, data in self.metadata.items():
-                w.add_metadata(name, data)
+                w.write_metadata(name, data)
             fh.flush()
-        except OSError as exc:
+        except _WRITE_ERRORS as exc:
             self._fail(exc, path)
             return False
-        self._fh, self._w, self._channels = fh, w, {}
+        self._fh, self._w = fh, w
         self._opened_at = now
         self.files.append(path)
         self.counts["files"] += 1
@@ -192,7 +200,7 @@ class McapLog:
             with contextlib.suppress(OSError, ValueError, AttributeError):
                 os.fsync(self._fh.fileno())
             self.counts["flushes"] += 1
-        except OSError as exc:
+        except _WRITE_ERRORS as exc:
             self._fail(exc)
 
     def _finish(self) -> None:
@@ -201,25 +209,28 @@ class McapLog:
         if w is None or fh is None:
             return
         try:
-            w.finish()
+            w.close()  # the summary and footer; the writer leaves the context
             fh.flush()
             with contextlib.suppress(OSError, ValueError, AttributeError):
                 os.fsync(fh.fileno())
-        except OSError as exc:
+        except _WRITE_ERRORS as exc:
             self._fail(exc)
         finally:
             with contextlib.suppress(OSError):
                 fh.close()
 
-    def _fail(self, exc: OSError, path: Path | None = None) -> None:
+    def _fail(self, exc: Exception, path: Path | None = None) -> None:
         where = path or (self.files[-1] if self.files else self.directory)
-        self.error = (f"cannot write the MCAP log {where}: {exc.strerror or exc} — "
+        why = getattr(exc, "strerror", None) or exc
+        self.error = (f"cannot write the MCAP log {where}: {why} — "
                       f"free space or fix [log] dir; retrying every {self.retry_s:g} s")
         self.counts["errors"] += 1
         self._retry_at = time.monotonic() + self.retry_s
         w, fh = self._w, self._fh
         self._w = self._fh = None
+        if w is not None:  # out of the context, or later records would still go to it
+            with contextlib.suppress(Exception):
+                w.close()
         if fh is not None:
             with contextlib.suppress(Exception):
                 fh.close()
-        del w
