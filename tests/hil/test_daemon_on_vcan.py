@@ -43,7 +43,9 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def hil_toml(channel: str, scale: float, log_dir: Path, zenoh_port: int) -> str:
+def hil_toml(channel: str, scale: float, log_dir: Path, zenoh_port: int,
+             zenoh_role: str = "listen") -> str:
+    """``zenoh_role``: the daemon's session "listen"s on the port or "connect"s to it."""
     return f"""
 [bus]
 channel = "{channel}"
@@ -67,7 +69,7 @@ startup_timeout_s = {30 * scale}
 dir = "{log_dir}"
 flush_s = 0.5
 [zenoh]
-listen = ["tcp/127.0.0.1:{zenoh_port}"]
+{zenoh_role} = ["tcp/127.0.0.1:{zenoh_port}"]
 multicast_scouting = false
 """
 
@@ -90,12 +92,20 @@ def krang(vcan_channel: str, hil_scale: float) -> Iterator[VirtualKrang]:
 
 class Controller:
     """A controller's zenoh session: puts on krang/cmd/*, the daemon's krang/health as
-    received."""
+    received. ``listen``: it listens on the port (peer) and the daemon connects, so that it
+    can open before a daemon in the same process (opening a session holds this process's
+    GIL long enough, in the emulated guest, for a running daemon's drives to time out);
+    else it connects to the daemon's port (client)."""
 
-    def __init__(self, port: int) -> None:
+    def __init__(self, port: int, listen: bool = False) -> None:
         conf = zenoh.Config()
-        conf.insert_json5("mode", '"client"')
-        conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+        endpoints = json.dumps([f"tcp/127.0.0.1:{port}"])
+        if listen:
+            conf.insert_json5("mode", '"peer"')
+            conf.insert_json5("listen/endpoints", endpoints)
+        else:
+            conf.insert_json5("mode", '"client"')
+            conf.insert_json5("connect/endpoints", endpoints)
         conf.insert_json5("scouting/multicast/enabled", "false")
         self.session = zenoh.open(conf)
         self.healths: list[dict[str, Any]] = []
@@ -139,9 +149,17 @@ def zenoh_port() -> int:
 
 
 @pytest.fixture
+def controller(zenoh_port: int) -> Iterator[Controller]:
+    c = Controller(zenoh_port, listen=True)
+    yield c
+    c.close()
+
+
+@pytest.fixture
 def daemon(vcan_channel: str, hil_scale: float, krang: VirtualKrang, zenoh_port: int,
-           tmp_path: Path) -> Iterator[Daemon]:
-    cfg = KrangConfig.loads(hil_toml(vcan_channel, hil_scale, tmp_path / "logs", zenoh_port))
+           controller: Controller, tmp_path: Path) -> Iterator[Daemon]:
+    cfg = KrangConfig.loads(hil_toml(vcan_channel, hil_scale, tmp_path / "logs", zenoh_port,
+                                     "connect"))
     d = Daemon(cfg, DaemonOptions())
     d.open()
     loop = threading.Thread(target=d._loop, daemon=True)
@@ -153,11 +171,11 @@ def daemon(vcan_channel: str, hil_scale: float, krang: VirtualKrang, zenoh_port:
 
 
 @pytest.fixture
-def ctl(daemon: Daemon, zenoh_port: int, hil_scale: float) -> Iterator[Controller]:
-    c = Controller(zenoh_port)
-    wait_for(lambda: bool(c.healths), 20 * hil_scale, "krang/health over zenoh")
-    yield c
-    c.close()
+def ctl(daemon: Daemon, controller: Controller, hil_scale: float) -> Controller:
+    """The controller once the daemon's health reaches it, with the torque path clear."""
+    controller.wait_health(lambda h: not h["torque"]["latched"], 20 * hil_scale,
+                           "the daemon running, its torque path clear")
+    return controller
 
 
 def _cmd(seq: int, tau: float) -> bytes:
