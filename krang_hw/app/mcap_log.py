@@ -6,8 +6,9 @@ queue is a deque the writer drains in bursts every few ms: no lock, no wake-up p
 The writer is foxglove-sdk's (Rust; the files are read back with the ``mcap`` package in the
 tests and by replay). Every channel is JSON with its JSON schema (``messages.SCHEMAS``),
 chunks are zstd; the writer flushes (finishes the chunk, writes it, fsyncs) at least every
-``flush_s``, so a SIGKILL loses at most that much. A new file starts beyond ``rotate_bytes`` or ``rotate_s``;
-each file begins with the metadata records (configuration, versions, git revision).
+``flush_s``, so a SIGKILL loses at most that much. A new file starts beyond
+``rotate_bytes`` or ``rotate_s``; each file begins with the metadata records (configuration,
+versions, git revision).
 
 A directory that cannot be written, or a full disk, does not stop the robot: the error is in
 ``status()`` (the daemon puts it on ``krang/health``), records are dropped and counted while
