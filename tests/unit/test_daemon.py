@@ -120,7 +120,10 @@ def test_bad_commands_are_rejected_counted_and_never_on_the_bus(run: dict) -> No
     c = run["counts"]
     assert c["malformed"] == 2 and c["non_finite"] == 1 and c["implausible"] == 1
     assert c["wrong_type"] == 1 and c["out_of_order"] == 1
-    assert run["torque"]["accepted"] == c["accepted"]  # only accepted ones reached the path
+    # only accepted ones reached the path (said on failure: its counts and trip, the drives)
+    h = run["health"]
+    assert run["torque"]["accepted"] == c["accepted"], (run["torque"], h.get("torque"),
+                                                         h.get("drives"), h.get("imu"))
     lim = run["daemon"].config.protocol_config().limits
     for f in run["files"]:
         with f.open("rb") as fh:
@@ -130,7 +133,6 @@ def test_bad_commands_are_rejected_counted_and_never_on_the_bus(run: dict) -> No
                     _, counts = parse_current_command(Frame(d["id"], bytes.fromhex(d["data"])))
                     amps = abs(counts) * 60.0 / 2**15
                     assert amps <= lim.max_current_a + 0.01
-    h = run["health"]
     assert h["commands"]["non_finite"] == 1 and h["commands"]["last_rejections"]
 
 
