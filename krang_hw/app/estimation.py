@@ -64,6 +64,15 @@ class FrameEstimator:
         self.frames = 0
         self._v = np.zeros(9)
         self._out = np.empty(kern.OUT_SIZE)
+        # the compiled path loaded now (compiled, the first time on a machine), not on the
+        # first frame: there, a compile held the GIL for seconds while the drives ran, and
+        # their liveness trip latched the torque path (a fresh clone's test_daemon). A DMU
+        # route with no data: decode returns at once, nothing changes.
+        feed = self.feed
+        frk.estimate_frame(frk.R_DMU, 0.0, 0, np.frombuffer(b"", np.uint8), self.ps.scales,
+                           self.ps.pi, self.ps.pf, frk.ST_MASK, frk.ST_VALUE, frk.FAULT,
+                           feed.ekf.kernel_arrays(), feed.torque.ts, feed.torque.ti, feed.ff,
+                           feed.fc, self._v, self._out)
 
     @property
     def proto(self) -> KrangProtocol:
