@@ -25,6 +25,7 @@ from krang_hw.bus_timing import BusBudget, BusTiming, krang_budget
 from krang_hw.frames import BusError
 from krang_hw.imu_stream import ImuStreamParams
 from krang_hw.protocol import ProtocolConfig
+from krang_hw.receive_buffer import enlarge_receive_buffer
 from krang_hw.startup import TIMER1_POSITION_CURRENT, StartupParams
 from krang_hw.torque import TorqueLimits
 
@@ -35,7 +36,8 @@ if TYPE_CHECKING:
 __all__ = ["KrangConfig"]
 
 _PROTOCOL_DEFAULTS: dict[str, dict[str, Any]] = {
-    "bus": {"interface": "socketcan", "channel": "can0", "bitrate": 1_000_000},
+    "bus": {"interface": "socketcan", "channel": "can0", "bitrate": 1_000_000,
+            "receive_buffer_kb": 4096},
     "drives": {"left_node_id": 0x20, "right_node_id": 0x21, "tpdo_period_ms": 1,
                "tpdo_mask": TIMER1_POSITION_CURRENT,
                "startup_retries": 100, "startup_retry_interval_s": 0.1,
@@ -62,7 +64,10 @@ _ZENOH_MODES = ("peer", "client", "router")
 _DOCS: dict[str, dict[str, str]] = {
     "bus": {"interface": "python-can interface (socketcan on the robot, virtual in tests)",
             "channel": "CAN channel (can0 on the robot, vcan0 for the virtual Krang)",
-            "bitrate": "bit/s of the bus (1 Mbit/s on Krang)"},
+            "bitrate": "bit/s of the bus (1 Mbit/s on Krang)",
+            "receive_buffer_kb": "KiB of kernel receive buffer for a SocketCAN bus (4096: "
+                                 "over 10,000 frames, 1.4 s of Krang's traffic, wait out a "
+                                 "stalled reader; 0: the kernel's default, 278 frames)"},
     "drives": {"left_node_id": "CANopen node id of the left wheel drive",
                "right_node_id": "CANopen node id of the right (mirrored) wheel drive",
                "tpdo_period_ms": "ms, Timer 1 cycle of the feedback TPDOs",
@@ -284,8 +289,10 @@ class KrangConfig:
         """The python-can bus of [bus]; errors say how to bring the interface up."""
         b = self.tables["bus"]
         try:
-            return can.Bus(interface=b["interface"], channel=b["channel"],
-                           bitrate=int(b["bitrate"]), receive_own_messages=False)
+            bus = can.Bus(interface=b["interface"], channel=b["channel"],
+                          bitrate=int(b["bitrate"]), receive_own_messages=False)
+            enlarge_receive_buffer(bus, int(b["receive_buffer_kb"]) * 1024)
+            return bus
         except (OSError, can.CanError) as exc:
             raise BusError(
                 f"cannot open {b['interface']} channel '{b['channel']}': {exc}. On the robot: "

@@ -70,3 +70,34 @@ def test_candump_sees_python_can(vcan_channel: str, hil_scale: float) -> None:
         assert iface == vcan_channel
         assert float(stamp.strip("()")) > 0
         assert frame == "040#" + bytes(range(i, i + 8)).hex().upper()
+
+
+def _held(cfg_toml: str, channel: str, n: int) -> int:
+    """Frames a reader that reads nothing while ``n`` are sent still gets afterwards."""
+    from krang_hw.app.config import KrangConfig
+
+    reader = KrangConfig.loads(f'[bus]\nchannel = "{channel}"\n{cfg_toml}').open_bus()
+    try:
+        with _bus(channel) as tx:
+            for i in range(n):
+                tx.send(can.Message(arbitration_id=0x2E3, data=i.to_bytes(4, "little"),
+                                    is_extended_id=False))
+        got = []
+        while (m := reader.recv(timeout=0.2)) is not None:
+            got.append(int.from_bytes(m.data, "little"))
+    finally:
+        reader.shutdown()
+    assert got == list(range(len(got)))  # in order; a full buffer drops the newest
+    return len(got)
+
+
+def test_the_receive_buffer_holds_a_stalled_readers_frames(vcan_channel: str) -> None:
+    """[bus] receive_buffer_kb (4096 by default, root here): 10,000 frames, 1.4 s of
+    Krang's 7,000 frames/s, wait in the kernel for a reader that is held up; the kernel's
+    default buffer kept 278 (40 ms)."""
+    n = 10_000
+    big = _held("", vcan_channel, n)
+    small = _held("receive_buffer_kb = 0", vcan_channel, n)
+    print(f"held of {n}: {big} with 4096 KiB, {small} with the default buffer")
+    assert big == n
+    assert small < n // 2
