@@ -140,9 +140,12 @@ class EkfTuning:
     # sensor: the covariance of the states it sees is inflated until it is accepted again
     recover_after_s: float = 0.03  # s
     # shoves: while the IMU's NIS (the larger of accelerometer and gyro, smoothed over
-    # push_alarm_s) is above push_alarm_nis, the push force's process noise is
-    # push_alarm_gain times its own and the torque disturbance's spread push_alarm_torque_gain
-    push_alarm_nis: float = 12.0  # (3 dof: 3 is its mean)
+    # push_alarm_s) is above the threshold a consistent filter exceeds with
+    # push_alarm_probability per IMU sample, the push force's process noise is
+    # push_alarm_gain times its own and the torque disturbance's spread push_alarm_torque_gain.
+    # The threshold follows the IMU rate (ekf_cycle.push_alarm_threshold): 6.9 at 1 kHz,
+    # 12.4 at 200 Hz, where fewer samples in the 10 ms smooth it less
+    push_alarm_probability: float = 1e-4
     push_alarm_s: float = 0.01  # s, smoothing
     # 1600 × (5 N)²: the alarm's level, (200 N)² over the correlation time, as before
     push_alarm_gain: float = 1600.0  # × the push force's process noise during the alarm

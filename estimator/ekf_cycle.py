@@ -53,7 +53,7 @@ CC_MIN_PREDICT = _cc.field()  # s
 CC_MAX_STEP = _cc.field()  # s
 CC_RECOVER_AFTER = _cc.field()  # s
 CC_PUSH_ALARM_S = _cc.field()  # s
-CC_PUSH_ALARM_NIS = _cc.field()
+CC_PUSH_ALARM_Z = _cc.field()  # the normal quantile of 1 - push_alarm_probability
 CC_PUSH_ALARM_GAIN = _cc.field()
 CC_PUSH_ALARM_TORQUE_GAIN = _cc.field()
 CC_TORQUE_ABS = _cc.field()  # N·m, the tuning's torque_abs_sigma
@@ -120,7 +120,7 @@ def constants(tuning: object, recover_states: tuple[NDArray[np.int64], ...],
     cc[CC_MAX_STEP] = tuning.max_step_s  # type: ignore[attr-defined]
     cc[CC_RECOVER_AFTER] = tuning.recover_after_s  # type: ignore[attr-defined]
     cc[CC_PUSH_ALARM_S] = tuning.push_alarm_s  # type: ignore[attr-defined]
-    cc[CC_PUSH_ALARM_NIS] = tuning.push_alarm_nis  # type: ignore[attr-defined]
+    cc[CC_PUSH_ALARM_Z] = push_alarm_z(tuning.push_alarm_probability)  # type: ignore[attr-defined]
     cc[CC_PUSH_ALARM_GAIN] = tuning.push_alarm_gain  # type: ignore[attr-defined]
     cc[CC_PUSH_ALARM_TORQUE_GAIN] = tuning.push_alarm_torque_gain  # type: ignore[attr-defined]
     cc[CC_TORQUE_ABS] = tuning.torque_abs_sigma  # type: ignore[attr-defined]
@@ -331,6 +331,48 @@ def _slip_detector(fs: Vec, ist: NDArray[np.int64], outs: Vec, t: float, i: int,
         ist[IS_SLIPS + i] += 1
 
 
+def _max2_moments() -> tuple[float, float]:
+    """Mean and variance of the larger of two independent χ²₃ (the IMU's two NIS):
+    ∫ x dF² over a fine grid (F the χ²₃ CDF)."""
+    from scipy.special import gammainc
+
+    x = np.linspace(0.0, 120.0, 240_001)
+    f2 = gammainc(1.5, x / 2.0) ** 2
+    dx = x[1] - x[0]
+    tail = 1.0 - f2
+    mean = float(np.sum(tail) * dx)  # E[X] = ∫ (1 - F²)
+    ex2 = float(np.sum(2.0 * x * tail) * dx)  # E[X²] = ∫ 2x (1 - F²)
+    return mean, ex2 - mean * mean
+
+
+# the smoothed NIS as a gamma variable: the larger of two χ²₃ (mean 4.27, variance 6.92)
+# moment-matched by Gamma(MAX2_SHAPE, MAX2_SCALE); an EMA of n samples of it by
+# Gamma(n · shape, scale / n)
+_m, _v = _max2_moments()
+MAX2_SHAPE, MAX2_SCALE = _m * _m / _v, _v / _m
+
+
+def push_alarm_z(probability: float) -> float:
+    """The standard normal quantile of 1 - ``probability`` (the alarm threshold's)."""
+    from scipy.special import ndtri
+
+    return float(ndtri(1.0 - probability))
+
+
+@njit(cache=True)
+def push_alarm_threshold(a: float, z: float) -> float:
+    """The smoothed NIS a consistent filter exceeds with the probability of ``z`` (its
+    normal quantile), for an EMA of weight ``a`` per IMU sample: it holds n = (2 - a) / a
+    samples' worth (the variance of an EMA of iid samples is a / (2 - a) of theirs), so the
+    threshold is the quantile of Gamma(n · shape, scale / n), by Wilson–Hilferty on the
+    χ² with 2 n · shape dof. 6.9 at 1 kHz and 12.4 at 200 Hz (push_alarm_s 10 ms, 1e-4)."""
+    n = (2.0 - a) / a
+    k = 2.0 * n * MAX2_SHAPE
+    h = 2.0 / (9.0 * k)
+    q = k * (1.0 - h + z * math.sqrt(h)) ** 3
+    return q * MAX2_SCALE / (2.0 * n)
+
+
 @njit(cache=True)
 def _push_detector(tc: Vec, cc: Vec, fs: Vec, ist: NDArray[np.int64], t: float,
                    nis: float) -> None:
@@ -338,14 +380,16 @@ def _push_detector(tc: Vec, cc: Vec, fs: Vec, ist: NDArray[np.int64], t: float,
     disturbances (a shove from the side turns the robot: a yaw moment the push state, along
     x0, cannot carry), while the IMU disagrees with the model, and only then: ``nis``, the
     larger of the accelerometer's and the gyro's NIS, smoothed over push_alarm_s, against
-    push_alarm_nis. Writes both into ``tc``."""
+    the threshold its push_alarm_probability gives at this IMU rate (fewer samples in the
+    smoothing window spread the average wider: ``push_alarm_threshold``). Writes both into
+    ``tc``."""
     alarm_s = cc[CC_PUSH_ALARM_S]
     dt = alarm_s if math.isnan(fs[FS_IMU_T]) else max(0.0, t - fs[FS_IMU_T])
     fs[FS_IMU_T] = t
     a = min(1.0, dt / alarm_s)
     nis = min(nis, 1e4) if math.isfinite(nis) else 1e4
     fs[FS_NIS_AVG] += a * (nis - fs[FS_NIS_AVG])
-    alarm = fs[FS_NIS_AVG] > cc[CC_PUSH_ALARM_NIS]
+    alarm = fs[FS_NIS_AVG] > push_alarm_threshold(max(a, 1e-3), cc[CC_PUSH_ALARM_Z])
     was = ist[IS_PUSH_ALARM] != 0
     if alarm and not was:
         ist[IS_PUSH_ALARMS] += 1

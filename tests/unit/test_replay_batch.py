@@ -119,7 +119,8 @@ def test_batched_replay_is_bit_identical(case: str, lines: list[str], tmp_path: 
     elif case == "tight":  # a tight gate: lockout recoveries, push alarms
         cfg = KrangConfig.default()
         cfg.tables["estimator"].update(gate_probability=0.99, recover_after_s=0.004,
-                                       encoder_time_sigma_s=[2e-5, 2e-5], push_alarm_nis=6.0)
+                                       encoder_time_sigma_s=[2e-5, 2e-5],
+                                       push_alarm_probability=0.01)
     log = write_log(tmp_path / f"{case}.log", src)
     (rows_a, sum_a, ser_a, p_a), (rows_b, sum_b, ser_b, p_b) = _both(log, cfg, start, **run)
     assert len(rows_a) > 2000
