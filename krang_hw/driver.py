@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import atexit
 import contextlib
-import os
 import signal
 import threading
 import time
@@ -31,10 +30,17 @@ from krang_hw.frames import Frame, StartupError
 from krang_hw.imu_stream import ImuSample
 from krang_hw.link import LinkHealth
 from krang_hw.protocol import Event, KrangProtocol, ProtocolConfig, Side
+from krang_hw.sched import fifo_this_thread
 
 __all__ = ["KrangDriver", "WheelState"]
 
 POLL_INTERVAL_S = 0.002  # protocol timers run at least every 2 ms (the watchdog is 50 ms)
+# While frames keep coming without a break (the socket not empty), the timers wait for
+# them, at most this long: after this thread itself was held up (a host pause, a long GIL
+# hold, the EKF's start), the frames queued meanwhile are taken first, so its own stall
+# does not look like a silent DMU or drive (make demo: a daemon stall at the EKF's start
+# latched the torque path as a lost IMU while the DMU's frames sat in the socket)
+POLL_BACKLOG_S = 0.01
 
 
 @dataclass(frozen=True)
@@ -221,19 +227,10 @@ class KrangDriver:
                 except Exception:
                     self.io["callback_errors"] += 1
 
-    def _set_priority(self) -> None:
-        if self.rt_priority <= 0:
-            return
-        try:  # pid 0: this thread (Linux schedules threads, not processes)
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.rt_priority))
-            self.rt_status = f"SCHED_FIFO {self.rt_priority}"
-        except (OSError, AttributeError) as exc:
-            self.rt_status = (f"normal: SCHED_FIFO {self.rt_priority} refused ({exc}); run "
-                              "as root, give the binary CAP_SYS_NICE, or set rt_priority 0")
-
     def _run(self) -> None:
-        self._set_priority()
+        self.rt_status = fifo_this_thread(self.rt_priority)
         next_poll = self.clock()
+        draining_since: float | None = None  # since when frames have kept coming
         try:
             while not self._stop.is_set():
                 try:
@@ -257,7 +254,12 @@ class KrangDriver:
                             events, out = self.proto.receive(frame, now)
                             self._send(out)
                         self._dispatch(events)
-                if now >= next_poll:
+                if msg is None:
+                    draining_since = None  # the socket is empty
+                elif draining_since is None:
+                    draining_since = now
+                if now >= next_poll and (draining_since is None
+                                         or now - draining_since >= POLL_BACKLOG_S):
                     with self._lock:
                         events, out = self.proto.poll(now)
                         self._send(out)
