@@ -108,7 +108,13 @@ def run_pipeline_demo(out_dir: str | Path = "demo-out", duration_s: float = 24.0
         "# krang demo: the daemon listens on the loopback, the controller connects\n"
         f'[zenoh]\nprefix = "krang"\nlisten = ["tcp/127.0.0.1:{port}"]\n'
         "multicast_scouting = false\n"
-        f'[log]\ndir = "{logs}"\n')
+        f'[log]\ndir = "{logs}"\n'
+        "# the drives' and the DMU's liveness deadlines 0.15 s instead of the robot's 0.05 s:\n"
+        "# a simulation on a shared machine pauses now and then (every frame of the\n"
+        "# simulator 40-70 ms late at once), and at 0.05 s such a pause latched the torque\n"
+        "# path as a lost IMU in 9 of 29 runs and the robot fell; the\n"
+        "# torque watchdog stays at 0.05 s\n"
+        "[limits]\ndrive_timeout_s = 0.15\n[imu_bus]\nstall_s = 0.15\n")
     ctl_path = out / "demo-controller.toml"
     ctl_path.write_text(f'[zenoh]\nmode = "client"\nconnect = ["tcp/127.0.0.1:{port}"]\n'
                         "multicast_scouting = false\n")
