@@ -35,11 +35,13 @@ from krang_hw.sched import fifo_this_thread
 __all__ = ["KrangDriver", "WheelState"]
 
 POLL_INTERVAL_S = 0.002  # protocol timers run at least every 2 ms (the watchdog is 50 ms)
-# While frames keep coming without a break (the socket not empty), the timers wait for
-# them, at most this long: after this thread itself was held up (a host pause, a long GIL
-# hold, the EKF's start), the frames queued meanwhile are taken first, so its own stall
-# does not look like a silent DMU or drive (make demo: a daemon stall at the EKF's start
-# latched the torque path as a lost IMU while the DMU's frames sat in the socket)
+# A frame received more than BACKLOG_LAG_S after its stamp waited in the socket: this
+# thread was held up (a host pause, a long GIL hold, the EKF's start). While such frames
+# come, the timers wait for them, at most POLL_BACKLOG_S, so the frames queued meanwhile
+# are taken before liveness is judged and the thread's own stall does not look like a
+# silent DMU or drive (make demo: a daemon stall latched the torque path as a lost IMU while
+# the DMU's frames sat in the socket). Frames on time: the timers every POLL_INTERVAL_S.
+BACKLOG_LAG_S = 2 * POLL_INTERVAL_S
 POLL_BACKLOG_S = 0.01
 
 
@@ -230,7 +232,7 @@ class KrangDriver:
     def _run(self) -> None:
         self.rt_status = fifo_this_thread(self.rt_priority)
         next_poll = self.clock()
-        draining_since: float | None = None  # since when frames have kept coming
+        draining_since: float | None = None  # since when late frames have kept coming
         try:
             while not self._stop.is_set():
                 try:
@@ -242,8 +244,10 @@ class KrangDriver:
                     time.sleep(self.link.receive_failed(exc, POLL_INTERVAL_S))
                     msg = None
                 now = self.clock()
+                late = False
                 if msg is not None:
                     frame = from_message(msg)
+                    late = time.time() - msg.timestamp > BACKLOG_LAG_S
                     if frame is None:
                         self.io["not_modelled"] += 1
                     else:
@@ -254,8 +258,8 @@ class KrangDriver:
                             events, out = self.proto.receive(frame, now)
                             self._send(out)
                         self._dispatch(events)
-                if msg is None:
-                    draining_since = None  # the socket is empty
+                if not late:
+                    draining_since = None
                 elif draining_since is None:
                     draining_since = now
                 if now >= next_poll and (draining_since is None

@@ -96,3 +96,33 @@ def test_the_io_thread_asks_for_sched_fifo_and_runs_on_if_refused(
     else:
         assert drv.rt_status.startswith("normal: SCHED_FIFO 40 refused")
         assert "CAP_SYS_NICE" in drv.rt_status  # what to do about it
+
+
+def test_a_stall_of_the_io_thread_is_not_taken_for_a_lost_imu() -> None:
+    """The I/O thread held up for 3 × the DMU's stall time while the DMU kept sending: the
+    frames queued meanwhile are taken before the timers judge liveness (driver
+    BACKLOG_LAG_S), so neither the IMU nor a drive counts as lost and nothing trips."""
+    ch = f"stall-{random.random()}"
+    vk = VirtualKrang(can.Bus(interface="virtual", channel=ch), imu_rate_hz=1000.0,
+                      owns_bus=True).start()
+    cfg = ProtocolConfig(drive_timeout_s=0.05, imu=ImuStreamParams(stall_s=0.05),
+                         limits=TorqueLimits(watchdog_s=0.5))
+    stall = {"armed": False}
+
+    def on_frame(frame: object, direction: str) -> None:
+        if stall["armed"] and direction == "rx":
+            stall["armed"] = False
+            time.sleep(0.15)  # the thread held up; the virtual bus keeps the frames
+
+    drv = KrangDriver(can.Bus(interface="virtual", channel=ch), cfg, owns_bus=True,
+                      on_frame=on_frame)
+    with drv:
+        drv.start(timeout_s=10.0)
+        time.sleep(0.2)
+        stall["armed"] = True
+        time.sleep(0.5)
+        assert not stall["armed"]  # it stalled
+        assert drv.proto.torque is not None and drv.proto.torque.tripped is None
+        assert drv.proto.imu.state.value == "streaming"
+        assert not any(d.lost for d in drv.proto.drives.values())
+    vk.stop()
