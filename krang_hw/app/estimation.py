@@ -68,11 +68,7 @@ class FrameEstimator:
         # first frame: there, a compile held the GIL for seconds while the drives ran, and
         # their liveness trip latched the torque path (a fresh clone's test_daemon). A DMU
         # route with no data: decode returns at once, nothing changes.
-        feed = self.feed
-        frk.estimate_frame(frk.R_DMU, 0.0, 0, np.frombuffer(b"", np.uint8), self.ps.scales,
-                           self.ps.pi, self.ps.pf, frk.ST_MASK, frk.ST_VALUE, frk.FAULT,
-                           feed.ekf.kernel_arrays(), feed.torque.ts, feed.torque.ti, feed.ff,
-                           feed.fc, self._v, self._out)
+        self._estimate(frk.R_DMU, 0.0, b"")
 
     @property
     def proto(self) -> KrangProtocol:
@@ -85,11 +81,7 @@ class FrameEstimator:
         ps, cid, n = self.ps, f.can_id, len(f.data)
         route = ps.routes[cid] if cid < frk.N_IDS and n <= 8 else frk.R_PYTHON
         if route != frk.R_PYTHON:
-            feed = self.feed
-            r = frk.estimate_frame(
-                route, f.timestamp, n, np.frombuffer(f.data, np.uint8), ps.scales, ps.pi,
-                ps.pf, frk.ST_MASK, frk.ST_VALUE, frk.FAULT, feed.ekf.kernel_arrays(),
-                feed.torque.ts, feed.torque.ti, feed.ff, feed.fc, self._v, self._out)
+            r = self._estimate(int(route), f.timestamp, f.data)
             if r == -2:
                 return Step([], [], False, False)
             if r != -1:
@@ -98,6 +90,14 @@ class FrameEstimator:
         events, _ = ps.proto.receive(f, f.timestamp)
         ps.load()
         return self._events(events)
+
+    def _estimate(self, route: int, t: float, data: bytes) -> int:
+        """``frame_kernel.estimate_frame`` on this estimator's state: its result."""
+        ps, feed = self.ps, self.feed
+        return int(frk.estimate_frame(
+            route, t, len(data), np.frombuffer(data, np.uint8), ps.scales, ps.pi, ps.pf,
+            frk.ST_MASK, frk.ST_VALUE, frk.FAULT, feed.ekf.kernel_arrays(), feed.torque.ts,
+            feed.torque.ti, feed.ff, feed.fc, self._v, self._out))
 
     def _compiled_step(self, route: int, t: float, r: int) -> Step:
         """The Step of a frame ``estimate_frame`` decoded (result ``r``)."""
