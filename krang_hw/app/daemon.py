@@ -36,6 +36,8 @@ import can
 import numpy as np
 
 from krang_hw.amc_codec import Pdo
+from krang_hw.app import feed_kernel as fk
+from krang_hw.app import frame_kernel as frk
 from krang_hw.app import messages
 from krang_hw.app.commands import CommandGate, Rejection
 from krang_hw.app.config import KrangConfig
@@ -54,6 +56,9 @@ __all__ = ["Daemon", "DaemonOptions", "run_daemon"]
 
 _PDO_QUANTITY = {Pdo.POSITION: "position", Pdo.VELOCITY: "velocity", Pdo.CURRENT: "current",
                  Pdo.STATUSWORD: "statusword"}
+_ROUTE_QUANTITY = {frk.R_POSITION: "position", frk.R_VELOCITY: "velocity",
+                   frk.R_CURRENT: "current", frk.R_STATUSWORD: "statusword"}
+_SIDE_NAMES = (Side.LEFT.value, Side.RIGHT.value)  # frame_kernel's side index
 
 
 @dataclass
@@ -129,21 +134,42 @@ class Pipeline:
                 self.counts["estimator_errors"] += 1
 
     def _estimate(self, est: FrameEstimator, f: Frame, seq: int, arrived: float) -> None:
-        step = est.frame(f)
-        for ev in step.events:
-            if isinstance(ev, WheelFeedback):
-                self._n_wheel += 1
-                data = messages.encode_wheel(ev.t, ev.side.value, _PDO_QUANTITY[ev.pdo],
-                                             ev.value, ev.statusword)
-                self._sensor("sensors/wheels", ev.t, data, self._n_wheel)
-                self.counts["wheel_msgs"] += 1
-            elif isinstance(ev, ImuSample):
+        r = est.frame_code(f)
+        if r >= 0:  # compiled: the event's values in est.values, no event object made
+            route, v, t = est.route, est.values, f.timestamp
+            if route >= frk.R_DMU:
                 self._n_imu += 1
-                data = messages.encode_imu(ev.t, ev.seq, ev.gyro, ev.accel)
-                self._sensor("sensors/imu", ev.t, data, self._n_imu)
+                data = messages.encode_imu(t, int(v[6]), (float(v[0]), float(v[1]),
+                                                          float(v[2])),
+                                           (float(v[3]), float(v[4]), float(v[5])))
+                self._sensor("sensors/imu", t, data, self._n_imu)
                 self.counts["imu_msgs"] += 1
-        if step.imu_update:
-            self._state(est, f.timestamp, arrived)
+                if r % 4 == fk.UPDATED:
+                    self._state(est, t, arrived)
+            elif route % 8 != frk.R_COMMAND:
+                kind = route % 8
+                self._n_wheel += 1
+                data = messages.encode_wheel(
+                    t, _SIDE_NAMES[route // 8], _ROUTE_QUANTITY[kind],
+                    None if kind == frk.R_STATUSWORD else float(v[0]), int(v[1]))
+                self._sensor("sensors/wheels", t, data, self._n_wheel)
+                self.counts["wheel_msgs"] += 1
+        elif r == -1:
+            step = est.step
+            for ev in step.events:
+                if isinstance(ev, WheelFeedback):
+                    self._n_wheel += 1
+                    data = messages.encode_wheel(ev.t, ev.side.value, _PDO_QUANTITY[ev.pdo],
+                                                 ev.value, ev.statusword)
+                    self._sensor("sensors/wheels", ev.t, data, self._n_wheel)
+                    self.counts["wheel_msgs"] += 1
+                elif isinstance(ev, ImuSample):
+                    self._n_imu += 1
+                    data = messages.encode_imu(ev.t, ev.seq, ev.gyro, ev.accel)
+                    self._sensor("sensors/imu", ev.t, data, self._n_imu)
+                    self.counts["imu_msgs"] += 1
+            if step.imu_update:
+                self._state(est, f.timestamp, arrived)
         if self.start_requested and not est.feed.initialized and est.feed.ready:
             e = est.start()
             if e is not None:

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from estimator import ekf_kernel as kern
+from estimator.direct import direct
 from estimator.ekf import UpdateResults
 from krang_hw.app import feed_kernel as fk
 from krang_hw.app import frame_kernel as frk
@@ -64,6 +65,9 @@ class FrameEstimator:
         self.frames = 0
         self._v = np.zeros(9)
         self._out = np.empty(kern.OUT_SIZE)
+        self.route = frk.R_PYTHON  # the last compiled frame's route (frame_code)
+        self.step = Step([], [], False, False)  # the last Python-decoded frame's (frame_code)
+        self._e: tuple | None = None  # the EKF's arrays the entry points below were found for
         # the compiled path loaded now (compiled, the first time on a machine), not on the
         # first frame: there, a compile held the GIL for seconds while the drives ran, and
         # their liveness trip latched the torque path (a fresh clone's test_daemon). A DMU
@@ -77,34 +81,65 @@ class FrameEstimator:
         return self.ps.proto
 
     def frame(self, f: Frame) -> Step:
+        r = self.frame_code(f)
+        if r == -1:
+            return self.step
+        if r == -2:
+            return Step([], [], False, False)
+        return self._compiled_step(self.route, f.timestamp, r % 4)
+
+    def frame_code(self, f: Frame) -> int:
+        """``frame`` without building its Step (the daemon's path: 7,000 frames a second):
+        for a frame of the compiled path ``estimate_frame``'s result ``4 · code + r``, its
+        route in ``route`` and its event's values in ``values`` (``frame_kernel.event_of``
+        makes the event of them); -2 for a frame without an event; -1 for a frame Python
+        decoded, its Step in ``step``. An event of a filter that does not run yet (r
+        PRE_INIT) has gone to its initialization already."""
         self.frames += 1
         ps, cid, n = self.ps, f.can_id, len(f.data)
-        route = ps.routes[cid] if cid < frk.N_IDS and n <= 8 else frk.R_PYTHON
+        route = int(ps.routes[cid]) if cid < frk.N_IDS and n <= 8 else frk.R_PYTHON
         if route != frk.R_PYTHON:
-            r = self._estimate(int(route), f.timestamp, f.data)
+            r = self._estimate(route, f.timestamp, f.data)
+            if r >= 0:
+                self.route = route
+                if r % 4 == fk.PRE_INIT:
+                    self.feed.before_init(frk.event_of(route, f.timestamp, self._v))  # type: ignore[arg-type]
+                return r
             if r == -2:
-                return Step([], [], False, False)
-            if r != -1:
-                return self._compiled_step(int(route), f.timestamp, r % 4)
+                return r
         ps.store()
         events, _ = ps.proto.receive(f, f.timestamp)
         ps.load()
-        return self._events(events)
+        self.step = self._events(events)
+        return -1
+
+    @property
+    def values(self) -> np.ndarray:
+        """The values of the last compiled frame's event (``frame_kernel.decode``'s ``v``)."""
+        return self._v
 
     def _estimate(self, route: int, t: float, data: bytes) -> int:
-        """``frame_kernel.estimate_frame`` on this estimator's state: its result."""
+        """``frame_kernel.estimate_frame`` on this estimator's state: its result. Called
+        through its entry point (``estimator.direct``: the dispatcher's type lookup of these
+        17 arguments cost several times the kernel's own work), found again whenever the
+        EKF's arrays are not those of the last frame."""
         ps, feed = self.ps, self.feed
-        return int(frk.estimate_frame(
-            route, t, len(data), np.frombuffer(data, np.uint8), ps.scales, ps.pi, ps.pf,
-            frk.ST_MASK, frk.ST_VALUE, frk.FAULT, feed.ekf.kernel_arrays(), feed.torque.ts,
-            feed.torque.ti, feed.ff, feed.fc, self._v, self._out))
+        e = feed.ekf.kernel_arrays()
+        d = np.frombuffer(data, np.uint8)
+        args = (route, t, len(data), d, ps.scales, ps.pi, ps.pf, frk.ST_MASK, frk.ST_VALUE,
+                frk.FAULT, e, feed.torque.ts, feed.torque.ti, feed.ff, feed.fc, self._v,
+                self._out)
+        if e is not self._e:
+            self._fast = direct(frk.estimate_frame, *args)
+            self._ok = direct(fk.ok_flag, e, feed.ff)
+            self._e = e
+        return int(self._fast(*args))
 
     def _compiled_step(self, route: int, t: float, r: int) -> Step:
         """The Step of a frame ``estimate_frame`` decoded (result ``r``)."""
         ev = frk.event_of(route, t, self._v)
         feed = self.feed
-        if r == fk.PRE_INIT:
-            feed.before_init(ev)  # type: ignore[arg-type]  # an IMU sample or a position
+        if r == fk.PRE_INIT:  # it went to the initialization (frame_code)
             return Step([ev], [], False, feed.initialized)
         if r != fk.UPDATED:
             return Step([ev], [], False, False)
@@ -140,4 +175,7 @@ class FrameEstimator:
     def ok(self) -> bool:
         """The filter's health flag, held per ``OK_EVERY_S`` of the frames' time
         (``feed_kernel.ok_flag``)."""
-        return bool(fk.ok_flag(self.feed.ekf.kernel_arrays(), self.feed.ff))
+        e = self.feed.ekf.kernel_arrays()
+        if e is not self._e:
+            return bool(fk.ok_flag(e, self.feed.ff))
+        return bool(self._ok(e, self.feed.ff))
