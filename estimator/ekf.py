@@ -847,6 +847,17 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         return {n: UpdateResults(float(t_out[i]), self._outs[i].copy())[n]
                 for i, n in enumerate(SENSORS) if not math.isnan(t_out[i])}
 
+    def encoder_time_sigma(self) -> tuple[float | None, float | None]:
+        """Each drive's frame-timing spread σ_t (s, left and right) as learned so far from
+        its innovations (``EkfTuning.encoder_time_adapt_s``); None for a drive whose wheel
+        has not turned fast enough to learn from yet, or when learning is off."""
+        if self.tuning.encoder_time_adapt_s <= 0.0:
+            return None, None
+        fs, v = self._fs, self._tc[kern.VAR_ENC_TIME:kern.VAR_ENC_TIME + 2]
+        left, right = (None if math.isnan(fs[cyc.FS_ADAPT_T + i]) else math.sqrt(v[i])
+                       for i in range(2))
+        return left, right
+
     def health_bits(self, now: float) -> int:
         """The health flags at ``now`` s as ``ekf_cycle.health_bits`` packs them (0: ok)."""
         x, P, _ = self._arrays()

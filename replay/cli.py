@@ -48,7 +48,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                    help="the drives' frame latency and timestamp spread: as configured "
                         "(default; the spread is then estimated online, as the daemon "
                         "does), or identified from the first --identify-s of the log "
-                        "first (on short or slow logs the fit can be far off)")
+                        "first (the latency fit is weak; the spread is the one the "
+                        "filter learned there)")
     p.add_argument("--identify-s", type=float, default=20.0, metavar="S",
                    help="seconds of log the timing is identified on (default 20)")
     p.add_argument("--compare", metavar="OTHER",
@@ -118,9 +119,8 @@ def run(args: argparse.Namespace) -> int:
               f"{info.begin_seq}, start '{start}'"
               + (f" (left the stand after frame {info.start_after_seq})"
                  if info.start_after_seq is not None else ""), file=sys.stderr)
-    # identification is opt-in: in the real-bus Monte Carlo (bench/bench_real_bus.py) a fit
-    # on 4 s of a flying start put a spread at its floor and gated 58% of an encoder's
-    # updates, where the configured timing with the online spread estimate gated < 1%
+    # identification is opt-in: the configured timing with the online spread estimate is
+    # what the daemon runs, and the latency fit moves the latencies by a few µs at most
     timing = args.timing or "config"
     if timing == "identify":
         from replay.timing import identify_timing, with_timing

@@ -7,17 +7,22 @@ encoder innovation carries ω (L₀ - L) + ω·(its own timing error) on top of 
 quantization, ω the wheel's rate relative to the body. Over a replay of part of the log:
 
 - the latency is L = L₀ - Σ yω / Σ ω² (the innovation's regression on the wheel rate);
-- the spread is the slope b of the regression of the residual² on ω² (residual
-  r = y - ω (L₀ - L)): σ_t² = b.
+- the spread is what the filter itself learned of it over the pass (``KrangEkf.
+  encoder_time_sigma``: y² − H P Hᵀ − σ_q² at the wheel's rate, gated updates counted, so
+  it errs on the large side); the configured one for a drive whose wheel never turned fast
+  enough to learn from, or when learning is off.
 
-Both are lower bounds of a sort: the filter absorbs part of a constant latency error into
-x and ψ (the encoders are what it trusts most), so the innovations show only part of it.
-The identified σ_t is floored at ``MIN_SIGMA_S`` (the host's own timestamp jitter).
+The latency is a lower bound of a sort: the filter absorbs part of a constant latency error
+into x and ψ (the encoders are what it trusts most), so the innovations show only part of
+it. The spread used to come from the regression of the residual² (r = y - ω (L₀ - L)) on
+ω²; it ignores H P Hᵀ, and on 4-s logs of a flying start it gave its 20 µs floor for drives
+whose frames spread by 60-100 µs: replayed with that, an encoder was gated in 6-31% of its
+updates, and one run with the DMU at 200 Hz ended 4.6° RMSE off in φ (bench_real_bus,
+2026-12-17).
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 
@@ -28,7 +33,6 @@ from replay.logs import LogFrame
 
 __all__ = ["TimingFit", "identify_timing", "with_timing"]
 
-MIN_SIGMA_S = 2e-5
 MIN_RATE = 0.5  # rad/s: slower updates say nothing about timing
 _SLOTS = {SENSORS.index("encoder_left"): 0, SENSORS.index("encoder_right"): 1}
 
@@ -38,10 +42,6 @@ class _Sums:
     n: int = 0
     yw: float = 0.0
     ww: float = 0.0
-    yy: float = 0.0
-    yyww: float = 0.0
-    yw3: float = 0.0
-    w4: float = 0.0
 
 
 @dataclass
@@ -84,27 +84,14 @@ def identify_timing(frames: Iterable[LogFrame], config: KrangConfig,
             s.n += 1
             s.yw += y * w
             s.ww += w * w
-            s.yy += y * y
-            s.yyww += y * y * w * w
-            s.yw3 += y * w**3
-            s.w4 += w**4
     tn = rep.feed.ekf.tuning
+    learned = rep.feed.ekf.encoder_time_sigma()
     lat, sig = [], []
     for side, s in enumerate(sums):
         l0 = float(tn.encoder_latency_s[side])
-        if s.n < 200:
-            lat.append(l0)
-            sig.append(float(tn.encoder_time_sigma_s[side]))
-            continue
-        d = s.yw / s.ww
-        lat.append(float(min(2e-3, max(0.0, l0 - d))))
-        # regression of r² on u = ω²: Σr² and Σr²u from the sums with r = y - d ω
-        r2 = s.yy - 2 * d * s.yw + d * d * s.ww
-        r2u = s.yyww - 2 * d * s.yw3 + d * d * s.w4
-        n, su, suu = s.n, s.ww, s.w4
-        den = n * suu - su * su
-        b = (n * r2u - r2 * su) / den if den > 0 else 0.0
-        sig.append(float(max(MIN_SIGMA_S, math.sqrt(max(b, 0.0)))))
+        lat.append(l0 if s.n < 200 else float(min(2e-3, max(0.0, l0 - s.yw / s.ww))))
+        sig.append(learned[side] if learned[side] is not None
+                   else float(tn.encoder_time_sigma_s[side]))
     return TimingFit((lat[0], lat[1]), (sig[0], sig[1]), (sums[0].n, sums[1].n),
                      (float(tn.encoder_latency_s[0]), float(tn.encoder_latency_s[1])), sums)
 

@@ -1,0 +1,61 @@
+"""`krang replay --timing identify` (replay/timing.py) on logs of the virtual Krang with real
+bus timing: frames 0.15 / 0.3 ms late (left / right drive) plus 0–0.2 ms, queued by CAN-ID
+priority, 20 µs of stamp jitter. The identified timing must never make the replay worse
+than the configured one: a spread identified too small gates the encoder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from krang_hw.app.bus_recorder import BusTiming
+from krang_hw.app.config import KrangConfig
+from krang_hw.sim.scenarios import Profile
+from replay.engine import Replay
+from replay.logs import read_log
+from replay.timing import identify_timing, with_timing
+from tests.unit.drive_log import record, write_log
+
+TIMING = BusTiming(ready_spread_s=2e-4)
+
+
+def _gated(log: Path, cfg: KrangConfig) -> dict[str, float]:
+    rep = Replay(cfg, start="flying")
+    rep.run(read_log(log))
+    s = rep.summary()["sensors"]
+    return {n: s[n]["gated_fraction"] for n in ("encoder_left", "encoder_right")}
+
+
+def test_slow_wheels_keep_the_configured_spread(tmp_path: Path) -> None:
+    # 0.3 m/s: the wheels turn at ~1 rad/s, too slow to learn a timing spread from. The
+    # regression this replaced gave its 20 µs floor here, and the replay then gated the
+    # right encoder in 22-29% of its updates.
+    rec = record(4.0, Profile(accel=((0.2, 1.0, 0.3),), yaw_rate=((1.0, 10.0, 0.2),)),
+                 seed=3, timing=TIMING)
+    log = write_log(tmp_path / "slow.log", rec.lines)
+    cfg = KrangConfig.default()
+    fit = identify_timing(read_log(log), cfg)
+    configured = tuple(cfg.ekf_tuning().encoder_time_sigma_s)
+    print(f"\nidentified σ_t {[round(s * 1e6) for s in fit.sigma_s]} µs, configured "
+          f"{[round(s * 1e6) for s in configured]} µs; latency "
+          f"{[round(v * 1e6) for v in fit.latency_s]} µs")
+    assert fit.sigma_s == configured
+    gated = _gated(log, with_timing(cfg, fit))
+    assert max(gated.values()) < 0.01, gated
+
+
+def test_turning_wheels_learn_a_spread_in_range_and_the_replay_stays_ungated(
+        tmp_path: Path) -> None:
+    rec = record(6.0, Profile(accel=((0.2, 1.5, 1.2),), yaw_rate=((1.0, 10.0, 1.0),)),
+                 seed=4, timing=TIMING)
+    log = write_log(tmp_path / "turn.log", rec.lines)
+    cfg = KrangConfig.default()
+    tn = cfg.ekf_tuning()
+    fit = identify_timing(read_log(log), cfg)
+    lo, hi = tn.encoder_time_sigma_range_s
+    print(f"\nidentified σ_t {[round(s * 1e6) for s in fit.sigma_s]} µs on "
+          f"{fit.samples} updates")
+    assert fit.sigma_s != tuple(tn.encoder_time_sigma_s)  # learned, not the default
+    assert all(lo <= s <= hi for s in fit.sigma_s)
+    assert all(0.0 <= v <= 2e-3 for v in fit.latency_s)
+    gated = _gated(log, with_timing(cfg, fit))
+    assert max(gated.values()) < 0.01, gated
