@@ -7,7 +7,6 @@ from __future__ import annotations
 import os
 import threading
 import time
-from collections import deque
 
 import numpy as np
 
@@ -48,22 +47,31 @@ class BusMonitor:
 
 
 class Latency:
-    """The last ``keep`` latencies (s): p50, p99, max, count."""
+    """The last ``keep`` latencies (s): p50, p99, max, count. A ring of floats, so that the
+    percentiles at 10 Hz cost one partial sort in C (a deque copied into an array and
+    ``np.percentile`` took about 1 % of a core in the daemon's main thread, twice)."""
 
     def __init__(self, keep: int = 10_000) -> None:
-        self._v: deque[float] = deque(maxlen=keep)
+        self._v = np.empty(keep)
+        self._i = 0
         self.count = 0
 
     def add(self, seconds: float) -> None:
-        self._v.append(seconds)
+        self._v[self._i] = seconds
+        self._i = (self._i + 1) % self._v.size
         self.count += 1
 
     def percentiles(self) -> dict[str, float | int | None]:
-        if not self._v:
+        n = min(self.count, self._v.size)
+        if n == 0:
             return {"p50": None, "p99": None, "max": None, "n": 0}
-        a = np.fromiter(self._v, float)
-        p50, p99 = np.percentile(a, [50, 99])
-        return {"p50": float(p50), "p99": float(p99), "max": float(a.max()),
+        # the order statistics np.percentile's default (linear) interpolates between
+        q = np.array([0.5, 0.99]) * (n - 1)
+        lo = np.floor(q).astype(int)
+        hi = np.minimum(lo + 1, n - 1)
+        a = np.partition(self._v[:n], np.unique(np.concatenate((lo, hi, [n - 1]))))
+        p50, p99 = a[lo] + (q - lo) * (a[hi] - a[lo])
+        return {"p50": float(p50), "p99": float(p99), "max": float(a[n - 1]),
                 "n": self.count}
 
 
@@ -71,8 +79,13 @@ class CpuMonitor:
     """The process's CPU in % of one core since the last ``snapshot``, and per thread (by
     its Python name, from /proc on Linux; empty elsewhere)."""
 
-    def __init__(self) -> None:
-        self._last = (time.monotonic(), time.process_time(), self._threads())
+    def __init__(self, threads_every_s: float = 1.0) -> None:
+        """``threads_every_s``: the per-thread split is read this often (from /proc, in
+        clock ticks of 10 ms: over a 0.1-s window it would only say 0, 10, 20 %)."""
+        self.threads_every_s = threads_every_s
+        self._last = (time.monotonic(), time.process_time())
+        self._last_threads = (self._last[0], self._threads())
+        self._thread_split: dict[str, float] = {}
 
     @staticmethod
     def _threads() -> dict[str, float]:
@@ -91,12 +104,16 @@ class CpuMonitor:
         return out
 
     def snapshot(self) -> dict[str, object]:
-        now, cpu, thr = time.monotonic(), time.process_time(), self._threads()
-        w0, c0, th0 = self._last
-        self._last = (now, cpu, thr)
+        now, cpu = time.monotonic(), time.process_time()
+        w0, c0 = self._last
+        self._last = (now, cpu)
         span = now - w0
         if span <= 0:
-            return {"percent": 0.0, "threads": {}}
-        return {"percent": 100.0 * (cpu - c0) / span,
-                "threads": {k: round(100.0 * (v - th0.get(k, 0.0)) / span, 1)
-                            for k, v in sorted(thr.items())}}
+            return {"percent": 0.0, "threads": self._thread_split}
+        t0, th0 = self._last_threads
+        if now - t0 >= self.threads_every_s:
+            thr = self._threads()
+            self._thread_split = {k: round(100.0 * (v - th0.get(k, 0.0)) / (now - t0), 1)
+                                  for k, v in sorted(thr.items())}
+            self._last_threads = (now, thr)
+        return {"percent": 100.0 * (cpu - c0) / span, "threads": self._thread_split}
