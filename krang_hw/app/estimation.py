@@ -14,7 +14,9 @@ the protocol's state then lives in ``ps``'s arrays, and ``proto`` copies it back
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -68,6 +70,8 @@ class FrameEstimator:
         self.route = frk.R_PYTHON  # the last compiled frame's route (frame_code)
         self.step = Step([], [], False, False)  # the last Python-decoded frame's (frame_code)
         self._e: tuple | None = None  # the EKF's arrays the entry points below were found for
+        self._fast: Callable[..., Any] = frk.estimate_frame
+        self._ok: Callable[..., Any] = fk.ok_flag
         # the compiled path loaded now (compiled, the first time on a machine), not on the
         # first frame: there, a compile held the GIL for seconds while the drives ran, and
         # their liveness trip latched the torque path (a fresh clone's test_daemon). A DMU
