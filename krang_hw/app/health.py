@@ -48,13 +48,18 @@ class BusMonitor:
 
 class Latency:
     """The last ``keep`` latencies (s): p50, p99, max, count. A ring of floats, so that the
-    percentiles at 10 Hz cost one partial sort in C (a deque copied into an array and
-    ``np.percentile`` took about 1 % of a core in the daemon's main thread, twice)."""
+    percentiles cost one partial sort in C (a deque copied into an array and
+    ``np.percentile`` took about 1 % of a core in the daemon's main thread, twice); computed
+    at most every ``every_s`` of the monotonic clock and held in between (over a window of
+    10 s they move slowly, and the sort holds the GIL the CAN thread waits for: 0.3-0.4 ms
+    under the daemon's load, 10 times a second, two of them)."""
 
-    def __init__(self, keep: int = 10_000) -> None:
+    def __init__(self, keep: int = 10_000, every_s: float = 1.0) -> None:
         self._v = np.empty(keep)
         self._i = 0
         self.count = 0
+        self.every_s = every_s
+        self._held: tuple[float, dict[str, float | int | None]] | None = None
 
     def add(self, seconds: float) -> None:
         self._v[self._i] = seconds
@@ -62,6 +67,9 @@ class Latency:
         self.count += 1
 
     def percentiles(self) -> dict[str, float | int | None]:
+        now = time.monotonic()
+        if self._held is not None and now - self._held[0] < self.every_s:
+            return {**self._held[1], "n": self.count}
         n = min(self.count, self._v.size)
         if n == 0:
             return {"p50": None, "p99": None, "max": None, "n": 0}
@@ -69,10 +77,12 @@ class Latency:
         q = np.array([0.5, 0.99]) * (n - 1)
         lo = np.floor(q).astype(int)
         hi = np.minimum(lo + 1, n - 1)
-        a = np.partition(self._v[:n], np.unique(np.concatenate((lo, hi, [n - 1]))))
+        a = np.partition(self._v[:n], sorted({*lo.tolist(), *hi.tolist(), n - 1}))
         p50, p99 = a[lo] + (q - lo) * (a[hi] - a[lo])
-        return {"p50": float(p50), "p99": float(p99), "max": float(a[n - 1]),
-                "n": self.count}
+        out: dict[str, float | int | None] = {"p50": float(p50), "p99": float(p99),
+                                              "max": float(a[n - 1]), "n": self.count}
+        self._held = (now, out)
+        return out
 
 
 class CpuMonitor:

@@ -13,7 +13,7 @@ from krang_hw.app.health import CpuMonitor, Latency
 def test_latency_percentiles_are_numpys_over_the_last_window() -> None:
     rng = np.random.default_rng(1)
     for n in (1, 2, 3, 100, 9_999, 10_000, 25_000):
-        lat = Latency(keep=10_000)
+        lat = Latency(keep=10_000, every_s=0.0)
         xs = rng.exponential(1e-3, n)
         for x in xs:
             lat.add(float(x))
@@ -36,3 +36,13 @@ def test_the_thread_split_is_read_once_per_window_and_held() -> None:
     b = cpu.snapshot()
     assert b["percent"] > 0.0
     assert "MainThread" in b["threads"]
+
+
+def test_percentiles_are_held_between_computations() -> None:
+    lat = Latency(every_s=3600.0)
+    lat.add(1.0)
+    first = lat.percentiles()
+    lat.add(5.0)
+    held = lat.percentiles()
+    assert held["p50"] == first["p50"] == 1.0  # held
+    assert held["n"] == 2  # the count is always the current one
