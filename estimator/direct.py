@@ -1,9 +1,12 @@
 """Calling a compiled kernel without numba's per-call dispatch.
 
 A numba dispatcher looks at the type of every argument on every call to find the machine
-code for them: measured on this project's kernels, 4.4 µs for a call with 11 arguments
-(arrays, ints, floats) whose work takes 0.7 µs, and more for a tuple of 17 arrays. At the
-daemon's 7,000 frames a second that dispatch was most of what the "compiled" path cost.
+code for them. Measured on this project's kernels (``bench/bench_dispatch.py``, krang-drive-1's
+frames, garbage collector on as in a plain script): ``frame_kernel.decode``'s 11 arguments
+0.79 µs a call against 0.48 µs through the entry point; the daemon's per-frame estimator call
+(``estimate_frame``: 17 arguments, one of them a tuple of 17 arrays) 7.81 against 6.54 µs a
+frame, a sixth of it. (A first measurement in a script holding 100,000 live objects gave
+4.4 µs for 11 arguments: the garbage collector's passes, not the lookup.)
 
 ``direct`` does the lookup once, for the types of example arguments, and returns numba's
 entry point for exactly those types: called with arguments of the same types it runs the
