@@ -11,7 +11,10 @@ costs on the daemon's own kernels, over krang-drive-1's frames:
    with the dispatcher put back: µs per frame, and a hash of every estimate, which must be
    the same.
 
-    python bench/bench_dispatch.py [--frames 120000]
+    python bench/bench_dispatch.py [--frames 120000] [--log LOG]
+
+Without ``../shared/data/krang-drive-1.log.gz`` (a checkout on its own) it records 15 s of
+the virtual Krang driving and turning (``krang_hw.app.bus_recorder``) and uses that.
 """
 
 from __future__ import annotations
@@ -87,6 +90,14 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=120_000)
     ap.add_argument("--log", default=str(LOG))
     args = ap.parse_args()
+    if not Path(args.log).exists():
+        import tempfile
+
+        from krang_hw.app.bus_recorder import record, write_log
+        from krang_hw.sim.scenarios import Profile
+
+        rec = record(15.0, Profile(accel=((0.2, 1.5, 1.0),), yaw_rate=((1.0, 15.0, 0.8),)))
+        args.log = str(write_log(Path(tempfile.mkdtemp()) / "drive.log", rec.lines))
     frames = [lf.frame for lf in itertools.islice(read_log(args.log), args.frames)]
     cfg = KrangConfig.default()
     _estimate(frames[:2000], cfg, True)  # kernels loaded before any timing
