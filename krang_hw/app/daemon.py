@@ -138,36 +138,22 @@ class Pipeline:
         if r >= 0:  # compiled: the event's values in est.values, no event object made
             route, v, t = est.route, est.values, f.timestamp
             if route >= frk.R_DMU:
-                self._n_imu += 1
-                data = messages.encode_imu(t, int(v[6]), (float(v[0]), float(v[1]),
-                                                          float(v[2])),
-                                           (float(v[3]), float(v[4]), float(v[5])))
-                self._sensor("sensors/imu", t, data, self._n_imu)
-                self.counts["imu_msgs"] += 1
+                self._imu(t, int(v[6]), (float(v[0]), float(v[1]), float(v[2])),
+                          (float(v[3]), float(v[4]), float(v[5])))
                 if r % 4 == fk.UPDATED:
                     self._state(est, t, arrived)
             elif route % 8 != frk.R_COMMAND:
                 kind = route % 8
-                self._n_wheel += 1
-                data = messages.encode_wheel(
-                    t, _SIDE_NAMES[route // 8], _ROUTE_QUANTITY[kind],
-                    None if kind == frk.R_STATUSWORD else float(v[0]), int(v[1]))
-                self._sensor("sensors/wheels", t, data, self._n_wheel)
-                self.counts["wheel_msgs"] += 1
+                self._wheel(t, _SIDE_NAMES[route // 8], _ROUTE_QUANTITY[kind],
+                            None if kind == frk.R_STATUSWORD else float(v[0]), int(v[1]))
         elif r == -1:
             step = est.step
             for ev in step.events:
                 if isinstance(ev, WheelFeedback):
-                    self._n_wheel += 1
-                    data = messages.encode_wheel(ev.t, ev.side.value, _PDO_QUANTITY[ev.pdo],
-                                                 ev.value, ev.statusword)
-                    self._sensor("sensors/wheels", ev.t, data, self._n_wheel)
-                    self.counts["wheel_msgs"] += 1
+                    self._wheel(ev.t, ev.side.value, _PDO_QUANTITY[ev.pdo], ev.value,
+                                ev.statusword)
                 elif isinstance(ev, ImuSample):
-                    self._n_imu += 1
-                    data = messages.encode_imu(ev.t, ev.seq, ev.gyro, ev.accel)
-                    self._sensor("sensors/imu", ev.t, data, self._n_imu)
-                    self.counts["imu_msgs"] += 1
+                    self._imu(ev.t, ev.seq, ev.gyro, ev.accel)
             if step.imu_update:
                 self._state(est, f.timestamp, arrived)
         if self.start_requested and not est.feed.initialized and est.feed.ready:
@@ -180,6 +166,20 @@ class Pipeline:
                         "kind": "standing"})
                 if self.on_start is not None:
                     self.on_start()
+
+    def _wheel(self, t: float, side: str, quantity: str, value: float | None,
+               statusword: int) -> None:
+        self._n_wheel += 1
+        data = messages.encode_wheel(t, side, quantity, value, statusword)
+        self._sensor("sensors/wheels", t, data, self._n_wheel)
+        self.counts["wheel_msgs"] += 1
+
+    def _imu(self, t: float, seq: int, gyro: tuple[float, float, float],
+             accel: tuple[float, float, float]) -> None:
+        self._n_imu += 1
+        data = messages.encode_imu(t, seq, gyro, accel)
+        self._sensor("sensors/imu", t, data, self._n_imu)
+        self.counts["imu_msgs"] += 1
 
     def _sensor(self, topic: str, t: float, data: bytes, n: int) -> None:
         if self.log is not None:
