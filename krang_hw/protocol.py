@@ -358,5 +358,8 @@ class KrangProtocol:
         c: dict[str, object] = {"frames": dict(self.frames), "malformed": dict(self.malformed),
                                 "events": dict(self.events), "imu": self.imu.counters()}
         if self.torque is not None:
-            c["torque"] = dict(self.torque.counts)
+            t = self.torque
+            c["torque"] = {**t.counts, "watchdog_late_max_ms": t.watchdog_late_max_s * 1e3,
+                           "watchdog_late_ms": (None if t.watchdog_late_s is None
+                                                else t.watchdog_late_s * 1e3)}
         return c

@@ -84,6 +84,11 @@ class TorquePath:
         self.counts = {"accepted": 0, "limited": 0, "rejected_nonfinite": 0,
                        "blocked_while_latched": 0, "watchdog_trips": 0, "fault_trips": 0,
                        "zero_frames": 0}
+        # how late (s) the polls caught the watchdog deadline: the trip itself is exact, so
+        # what lies past the deadline is the caller's scheduling, the number to watch on a
+        # loaded host
+        self.watchdog_late_s: float | None = None
+        self.watchdog_late_max_s = 0.0
         self._i_max = (min(self.limits.max_current_a, self.left.peak_current),
                        min(self.limits.max_current_a, self.right.peak_current))
 
@@ -139,6 +144,8 @@ class TorquePath:
             return self._repeat_zero(now)
         if self._last_fresh is not None and now - self._last_fresh > self.limits.watchdog_s:
             self.counts["watchdog_trips"] += 1
+            self.watchdog_late_s = now - self._last_fresh - self.limits.watchdog_s
+            self.watchdog_late_max_s = max(self.watchdog_late_max_s, self.watchdog_late_s)
             return self._trip(TripReason.WATCHDOG, now, latch=False)
         return []
 

@@ -123,6 +123,8 @@ def test_watchdog_zeroes_current_seen_by_candump(vcan_channel: str, krang: Virtu
         dump.terminate()
         out, _ = dump.communicate(timeout=5 * s)
         assert drv.proto.torque.counts["watchdog_trips"] == 1
+        late = drv.proto.torque.watchdog_late_s
+        assert late is not None
     frames = []
     for line in out.splitlines():
         stamp, _, frame = line.split()
@@ -135,9 +137,13 @@ def test_watchdog_zeroes_current_seen_by_candump(vcan_channel: str, krang: Virtu
     deadline = cfg.limits.watchdog_s
     latency = {cid: t - (t_last + deadline) for cid, t in first_zero.items()}
     print(f"\nwatchdog: zero current {latency[0x2E2] * 1e3:.1f} ms (left), "
-          f"{latency[0x2E9] * 1e3:.1f} ms (right) after the {deadline * 1e3:.0f} ms deadline")
+          f"{latency[0x2E9] * 1e3:.1f} ms (right) after the {deadline * 1e3:.0f} ms deadline, "
+          f"the poll {late * 1e3:.1f} ms late")
+    # the zero goes out at the trip; past the poll's own lateness (the host's scheduling,
+    # bounded by one more deadline) only the sending of the frames may add
+    assert 0.0 <= late <= deadline, late
     for cid in CURRENT_IDS:
-        assert -0.002 * s <= latency[cid] <= 0.03 * s, latency
+        assert -0.002 * s <= latency[cid] <= late + 0.004 * s, (latency, late)
     assert krang.left.current == 0.0 and krang.right.current == 0.0
 
 

@@ -67,10 +67,13 @@ def test_watchdog_zeroes_after_the_deadline_and_repeats() -> None:
     frames = p.poll(1.0501)
     assert sent_currents(frames) == (0.0, 0.0)
     assert p.counts["watchdog_trips"] == 1 and p.tripped == TripReason.WATCHDOG
+    assert p.watchdog_late_s == pytest.approx(1e-4, abs=1e-9)  # how late the poll came
     assert p.poll(1.055) == []
     assert len(p.poll(1.061)) == 2  # re-sent while tripped
     assert p.counts["watchdog_trips"] == 1
     assert sent_currents(p.command(5.0, 5.0, now=1.07))[0] > 3.0  # fresh command re-arms
+    assert p.poll(1.13) and p.watchdog_late_s == pytest.approx(0.01, abs=1e-9)
+    assert p.watchdog_late_max_s == pytest.approx(0.01, abs=1e-9)
 
 
 def test_fault_trip_latches_until_cleared() -> None:
