@@ -105,14 +105,16 @@ def test_a_stall_of_the_io_thread_is_not_taken_for_a_lost_imu() -> None:
     ch = f"stall-{random.random()}"
     vk = VirtualKrang(can.Bus(interface="virtual", channel=ch), imu_rate_hz=1000.0,
                       owns_bus=True).start()
-    cfg = ProtocolConfig(drive_timeout_s=0.05, imu=ImuStreamParams(stall_s=0.05),
+    # 0.2 s, not the DMU's real 50 ms: on a loaded 2-core host the virtual Krang's own
+    # Python thread, in this process, once went 50 ms without sending (a real lost IMU)
+    cfg = ProtocolConfig(drive_timeout_s=0.2, imu=ImuStreamParams(stall_s=0.2),
                          limits=TorqueLimits(watchdog_s=0.5))
     stall = {"armed": False}
 
     def on_frame(frame: object, direction: str) -> None:
         if stall["armed"] and direction == "rx":
             stall["armed"] = False
-            time.sleep(0.15)  # the thread held up; the virtual bus keeps the frames
+            time.sleep(0.6)  # the thread held up; the virtual bus keeps the frames
 
     drv = KrangDriver(can.Bus(interface="virtual", channel=ch), cfg, owns_bus=True,
                       on_frame=on_frame)
@@ -120,7 +122,7 @@ def test_a_stall_of_the_io_thread_is_not_taken_for_a_lost_imu() -> None:
         drv.start(timeout_s=10.0)
         time.sleep(0.2)
         stall["armed"] = True
-        time.sleep(0.5)
+        time.sleep(1.5)
         assert not stall["armed"]  # it stalled
         assert drv.proto.torque is not None and drv.proto.torque.tripped is None
         assert drv.proto.imu.state.value == "streaming"
