@@ -26,13 +26,14 @@ from types import FrameType
 
 import can
 
-from krang_hw.frames import Frame, StartupError
+from krang_hw.frame_reader import frame_reader, from_message
+from krang_hw.frames import NOT_MODELLED, Frame, StartupError
 from krang_hw.imu_stream import ImuSample
 from krang_hw.link import LinkHealth
 from krang_hw.protocol import Event, KrangProtocol, ProtocolConfig, Side
 from krang_hw.sched import fifo_this_thread
 
-__all__ = ["KrangDriver", "WheelState"]
+__all__ = ["KrangDriver", "WheelState", "from_message", "to_message"]
 
 POLL_INTERVAL_S = 0.002  # protocol timers run at least every 2 ms (the watchdog is 50 ms)
 # A frame received more than BACKLOG_LAG_S after its stamp waited in the socket: this
@@ -60,14 +61,6 @@ class WheelState:
 
 def to_message(frame: Frame) -> can.Message:
     return can.Message(arbitration_id=frame.can_id, data=frame.data, is_extended_id=False)
-
-
-def from_message(msg: can.Message) -> Frame | None:
-    """None for frames the protocol layer does not model (error, remote, extended, FD)."""
-    if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or msg.is_fd \
-            or msg.arbitration_id > 0x7FF or len(msg.data) > 8:
-        return None
-    return Frame(msg.arbitration_id, bytes(msg.data), msg.timestamp)
 
 
 class KrangDriver:
@@ -233,24 +226,25 @@ class KrangDriver:
         self.rt_status = fifo_this_thread(self.rt_priority)
         next_poll = self.clock()
         draining_since: float | None = None  # since when late frames have kept coming
+        read = frame_reader(self.bus)  # its socket read directly where its layout is known
         try:
             while not self._stop.is_set():
                 try:
-                    msg = self.bus.recv(timeout=POLL_INTERVAL_S)
-                    self.link.received(msg is not None)
+                    frame = read(POLL_INTERVAL_S)
+                    self.link.received(frame is not None)
                 except (can.CanError, OSError) as exc:
                     # down (ENETDOWN) or broken: report it and keep trying; the protocol's
                     # timers below still run, so lost drives trip the torque path as usual
                     time.sleep(self.link.receive_failed(exc, POLL_INTERVAL_S))
-                    msg = None
+                    frame = None
                 now = self.clock()
                 late = False
-                if msg is not None:
-                    frame = from_message(msg)
-                    late = time.time() - msg.timestamp > BACKLOG_LAG_S
-                    if frame is None:
+                if frame is not None:
+                    if frame is NOT_MODELLED:
                         self.io["not_modelled"] += 1
                     else:
+                        assert isinstance(frame, Frame)
+                        late = time.time() - frame.timestamp > BACKLOG_LAG_S
                         self.io["rx"] += 1
                         if self.on_frame is not None:
                             self._tap(frame, "rx")

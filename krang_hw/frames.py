@@ -17,8 +17,10 @@ Exception tree::
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Final
 
-__all__ = ["BusError", "Frame", "KrangError", "ProtocolError", "SdoAbort", "StartupError"]
+__all__ = ["NOT_MODELLED", "BusError", "Frame", "KrangError", "NotModelled", "ProtocolError",
+           "SdoAbort", "StartupError"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -38,6 +40,19 @@ class Frame:
 
     def __str__(self) -> str:  # candump's compact form
         return f"{self.can_id:03X}#{self.data.hex().upper()}"
+
+
+class NotModelled:
+    """The type of ``NOT_MODELLED``: a frame a receive loop read that the protocol layer
+    does not model (error, remote, extended, FD), counted and skipped."""
+
+    __slots__ = ()
+
+    def __repr__(self) -> str:
+        return "NOT_MODELLED"
+
+
+NOT_MODELLED: Final = NotModelled()
 
 
 class KrangError(Exception):

@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 import can
 
-from krang_hw.driver import from_message
+from krang_hw.frame_reader import frame_reader
 from krang_hw.frames import Frame
 from krang_hw.link import LinkHealth
 
@@ -48,18 +48,18 @@ class BusListener:
             self.bus.shutdown()
 
     def _run(self) -> None:
+        read = frame_reader(self.bus)
         try:
             while not self._stop.is_set():
                 try:
-                    msg = self.bus.recv(timeout=RECV_TIMEOUT_S)
+                    frame = read(RECV_TIMEOUT_S)
                 except (can.CanError, OSError) as exc:
                     time.sleep(self.link.receive_failed(exc))
                     continue
-                self.link.received(msg is not None)
-                if msg is None:
-                    continue
-                frame = from_message(msg)
+                self.link.received(frame is not None)
                 if frame is None:
+                    continue
+                if not isinstance(frame, Frame):
                     self.counts["not_modelled"] += 1
                     continue
                 self.counts["rx"] += 1

@@ -19,6 +19,8 @@ from collections.abc import Callable
 
 import can
 
+from krang_hw.frames import NOT_MODELLED, Frame, NotModelled
+
 __all__ = ["PairBus", "bus_pair"]
 
 _FRAME = struct.Struct("<cdHB8s")
@@ -55,9 +57,10 @@ class PairBus(can.BusABC):
         except OSError as exc:
             raise can.CanOperationError(f"pair bus send failed: {exc}") from exc
 
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        # While frames flow, one non-blocking recv each (no timeout to set, no poll); only
-        # an empty socket waits, in one poll bounded by what is left of ``timeout``.
+    def _datagram(self, timeout: float | None) -> bytes | None:
+        """The next frame datagram (out-of-band records handed on), None after ``timeout``.
+        While frames flow, one non-blocking recv each (no timeout to set, no poll); only an
+        empty socket waits, in one poll bounded by what is left of ``timeout``."""
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             try:
@@ -65,9 +68,9 @@ class PairBus(can.BusABC):
             except BlockingIOError:
                 left = None if deadline is None else deadline - time.monotonic()
                 if left is not None and left <= 0.0:
-                    return None, False
+                    return None
                 if not self._poll.poll(None if left is None else max(1, math.ceil(left * 1e3))):
-                    return None, False
+                    return None
                 continue
             except OSError as exc:
                 raise can.CanOperationError(f"pair bus receive failed: {exc}") from exc
@@ -75,11 +78,28 @@ class PairBus(can.BusABC):
                 self.closed_by_peer = True
                 raise can.CanOperationError("the other end of the pair bus closed")
             if d[:1] == b"F" and len(d) == _FRAME.size:
-                _, ts, cid, n, payload = _FRAME.unpack(d)
-                return can.Message(timestamp=ts, arbitration_id=cid, data=payload[:n],
-                                   is_extended_id=False, channel=self.channel_info), False
+                return d
             if self.on_record is not None:
                 self.on_record(d)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        d = self._datagram(timeout)
+        if d is None:
+            return None, False
+        _, ts, cid, n, payload = _FRAME.unpack(d)
+        return can.Message(timestamp=ts, arbitration_id=cid, data=payload[:n],
+                           is_extended_id=False, channel=self.channel_info), False
+
+    def recv_frame(self, timeout: float) -> Frame | NotModelled | None:
+        """``recv`` without python-can's Message (krang_hw.frame_reader): a Frame, None after
+        ``timeout`` s, NOT_MODELLED for an ID or length no classic frame has."""
+        d = self._datagram(timeout)
+        if d is None:
+            return None
+        _, ts, cid, n, payload = _FRAME.unpack(d)
+        if cid > 0x7FF or n > 8:
+            return NOT_MODELLED
+        return Frame(cid, payload[:n], ts)
 
     def shutdown(self) -> None:
         try:

@@ -32,7 +32,8 @@ import numpy as np
 from estimator.params import DriveTrain, ImuParams, RobotParams
 from krang_hw.amc_codec import Pdo, pdo_id
 from krang_hw.bus_timing import BusTiming, arbitrate
-from krang_hw.driver import from_message, to_message
+from krang_hw.driver import to_message
+from krang_hw.frame_reader import frame_reader
 from krang_hw.frames import Frame
 from krang_hw.sim.plant import IX, Plant, Push
 from krang_hw.sim.sensors import ImuModel
@@ -159,16 +160,14 @@ class VirtualKrang:
                 self.position_delay_s[self._pos_ids.index(cid)] = t_done - t
 
     def _rx_loop(self) -> None:
+        read = frame_reader(self.bus)
         while not self._stop.is_set():
             try:
-                msg = self.bus.recv(timeout=0.01)
+                frame = read(0.01)
             except (can.CanError, OSError):
                 time.sleep(0.01)  # a bus that is down: do not spin
                 continue
-            if msg is None:
-                continue
-            frame = from_message(msg)
-            if frame is not None:
+            if isinstance(frame, Frame):
                 self.counters["rx"] += 1
                 self._handle(frame)
 

@@ -69,6 +69,35 @@ class Observer:
         self.bus.shutdown()
 
 
+def test_frame_reader_gives_what_python_can_gives_on_vcan(vcan_channel: str) -> None:
+    """The receive loops read SocketCAN's socket themselves (krang_hw.frame_reader): on
+    vcan0, two sockets see the same frames, one through python-can's recv, one through
+    the reader: the same IDs, data and kernel stamps, and the frames no protocol models
+    (extended, remote) flagged rather than returned."""
+    from krang_hw.frame_reader import NOT_MODELLED, SocketcanReader, frame_reader, from_message
+
+    tx, theirs, ours = bus(vcan_channel), bus(vcan_channel), bus(vcan_channel)
+    try:
+        read = frame_reader(ours)
+        assert isinstance(read, SocketcanReader)
+        sent = [can.Message(arbitration_id=0x2E3 + (i % 9), data=bytes([i % 256] * (i % 9)),
+                            is_extended_id=False) for i in range(200)]  # < 278 a buffer holds
+        sent.insert(60, can.Message(arbitration_id=0x18FF0001, data=b"\x01",
+                                     is_extended_id=True))
+        sent.insert(150, can.Message(arbitration_id=0x2E2, is_remote_frame=True, dlc=0,
+                                     is_extended_id=False))
+        for m in sent:
+            tx.send(m)
+        a = [from_message(theirs.recv(timeout=1.0)) for _ in sent]
+        b = [read(1.0) for _ in sent]
+        assert [None if f is NOT_MODELLED else f for f in b] == a
+        assert sum(f is NOT_MODELLED for f in b) == 2
+        assert read(0.01) is None
+    finally:
+        for x in (tx, theirs, ours):
+            x.shutdown()
+
+
 @pytest.fixture
 def krang(vcan_channel: str, hil_scale: float):
     vk = VirtualKrang(bus(vcan_channel), imu_rate_hz=100.0, owns_bus=True,
