@@ -55,7 +55,8 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument("--compare", metavar="OTHER",
                    help="RMSE per state against another estimate stream (a CSV with t and "
                         "state columns, e.g. another replay or a motion-capture reference, "
-                        "or an MCAP's /state); the plot goes to the report directory (or "
+                        "or an MCAP's /state: a daemon's log compares the replay with its online "
+                        "estimates); the plot goes to the report directory (or "
                         "compare.png beside --csv)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -226,18 +227,18 @@ def run(args: argparse.Namespace) -> int:
         index = write_report(rep, Path(args.report), Path(args.log).name)
         print(f"report: {index}", file=sys.stderr)
     if args.compare:
-        return _compare(args, kept)
+        return _compare(args, kept, rep.t0)
     return 0
 
 
-def _compare(args: argparse.Namespace, kept: list[tuple[float, ...]]) -> int:
+def _compare(args: argparse.Namespace, kept: list[tuple[float, ...]], t0: float) -> int:
     import numpy as np
 
     from replay.compare import STATES, compare, load_stream
     from replay.logs import LogError
 
     try:
-        other = load_stream(args.compare)
+        other = load_stream(args.compare, t0)
     except LogError as e:
         print(f"krang replay --compare: {e}", file=sys.stderr)
         return 2

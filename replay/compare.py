@@ -20,8 +20,11 @@ Vec = NDArray[np.float64]
 STATES = STATE_COLUMNS[1:7]
 
 
-def load_stream(path: str | Path) -> dict[str, Vec]:
-    """Columns of an estimate stream: ``t`` and whichever of the six states it has."""
+def load_stream(path: str | Path, t0: float | None = None) -> dict[str, Vec]:
+    """Columns of an estimate stream: ``t`` and whichever of the six states it has. An
+    MCAP's ``/state`` (the daemon's or ``krang replay --out``'s) is on the frame clock; with
+    ``t0`` (s, the replayed log's first frame on that clock) its ``t`` is made relative to
+    it, as a replay's rows and CSVs are."""
     p = Path(path)
     if not p.exists():
         raise LogError(f"{p}: no such file")
@@ -37,6 +40,8 @@ def load_stream(path: str | Path) -> dict[str, Vec]:
                 for k in ("t", *STATES):
                     if k in d:
                         cols.setdefault(k, []).append(float(d[k]))
+        if t0 is not None and cols.get("t"):
+            cols["t"] = [t - t0 for t in cols["t"]]
     else:
         try:
             data = np.genfromtxt(p, delimiter=",", names=True, dtype=float)

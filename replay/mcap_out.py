@@ -73,7 +73,7 @@ class ReplayMcap:
                            data=json.dumps(payload, default=_plain).encode())
 
     def state(self, row: Row, t0: float) -> None:
-        d: dict[str, Any] = {"t": row.t}
+        d: dict[str, Any] = {"t": t0 + row.t}  # the frame clock, as the daemon's /state
         for i, c in enumerate(STATE_COLUMNS[1:7]):
             d[c] = float(row.state[i])
         for i, c in enumerate(STATE_COLUMNS[7:]):

@@ -6,6 +6,7 @@ line and a status, never a traceback."""
 from __future__ import annotations
 
 import gzip
+import json
 import math
 from pathlib import Path
 
@@ -221,6 +222,27 @@ def test_compare_against_a_reference_csv(cut_log: Path, drive: tuple[list[str], 
     rc = main(["replay", str(cut_log), "-q", "--compare", str(out)])
     line = next(ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("RMSE"))
     assert all(float(p.split()[1]) == 0.0 for p in line.split(": ", 1)[1].split(", "))
+
+
+def test_compare_against_an_mcaps_state(cut_log: Path, tmp_path: Path,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    """--compare with an MCAP's /state (a daemon's log, or another replay's --out): its
+    times are on the frame clock, the replay's from its first frame; the replay against its
+    own --out is exactly zero, and each states its t on the frame clock, as the daemon."""
+    mc = tmp_path / "r.mcap"
+    assert main(["replay", str(cut_log), "-q", "--out", str(mc)]) == 0
+    with gzip.open(cut_log, "rt") as f:
+        t0 = _stamp(f.readline())
+    from mcap.reader import make_reader
+
+    with mc.open("rb") as fh:
+        first = json.loads(next(make_reader(fh).iter_messages(topics=["/state"]))[2].data)
+    assert first["t"] > t0  # the frame clock
+    capsys.readouterr()
+    assert main(["replay", str(cut_log), "-q", "--compare", str(mc)]) == 0
+    line = next(ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("RMSE"))
+    vals = [float(p.split()[1]) for p in line.split(": ", 1)[1].split(", ")]
+    assert len(vals) == 6 and all(v == 0.0 for v in vals), line
 
 
 def test_the_report_series_stays_bounded_and_spans_the_log(cut_log: Path,
