@@ -1,8 +1,9 @@
 """A python-can bus over one end of a Unix SOCK_SEQPACKET socket pair: what one end sends,
 the other receives, stamped with the sender's host clock at send (as SocketCAN stamps a
-frame). It joins the daemon and the virtual Krang in a child process (``krang run --sim``)
-on machines without CAN: in one process their Python threads would share one GIL, and
-together they need more than one core (measured: 110% of a core, frames 5 ms late).
+frame) or with the stamp the sender gives. It joins the daemon and the virtual Krang in a
+child process (``krang run --sim``) on machines without CAN: in one process their Python
+threads would share one GIL, and together they need more than one core (measured: 110% of
+a core, frames 5 ms late).
 
 Datagrams: a CAN frame is ``b"F"`` + f64 timestamp + u16 id + u8 length + 8 data bytes;
 any other first byte is an out-of-band record (the simulator's truth, a release command),
@@ -39,9 +40,11 @@ class PairBus(can.BusABC):
         super().__init__(channel=channel, **kwargs)  # type: ignore[arg-type]
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        """Stamped ``msg.timestamp`` when the sender sets one (the virtual Krang: when its
+        step was due), else the host clock now."""
         data = bytes(msg.data)
-        self._send(_FRAME.pack(b"F", time.time(), msg.arbitration_id, len(data),
-                               data.ljust(8, b"\0")))
+        self._send(_FRAME.pack(b"F", msg.timestamp or time.time(), msg.arbitration_id,
+                               len(data), data.ljust(8, b"\0")))
 
     def send_record(self, record: bytes) -> None:
         """An out-of-band datagram (first byte not ``F``)."""

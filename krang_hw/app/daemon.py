@@ -296,6 +296,11 @@ class Daemon:
         from krang_hw.pair_bus import PairBus
 
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        # the pair keeps the kernel's default buffer (278 frames, 40 ms of Krang's traffic):
+        # a daemon further behind loses frames, which bounds how old its states get. With
+        # 4 MiB, as a SocketCAN bus gets, a make demo daemon at 98% of a slow host's core
+        # fell 124 ms behind (p99) and the controller let the robot fall; with the default
+        # it lost 63 drive and 176 DMU frame gaps and balanced (φ RMSE 0.006°)
         with tempfile.NamedTemporaryFile("w", suffix=".toml", prefix="krang-sim-",
                                          delete=False) as cfg_file:
             cfg_file.write(self.config.to_toml(docs=False))

@@ -55,7 +55,8 @@ def main(argv: list[str] | None = None) -> int:
 
     def on_step(t: float, s: np.ndarray) -> None:
         with contextlib.suppress(Exception):  # the daemon is gone: the main loop ends
-            bus.send_record(TRUTH.pack(b"T", time.time(), t, *s.tolist()))
+            # on the frames' clock: the instant the step was due (VirtualKrang._sim_loop)
+            bus.send_record(TRUTH.pack(b"T", vk.step_stamp or time.time(), t, *s.tolist()))
 
     vk.on_step = on_step
     from krang_hw.app.realtime import GcControl

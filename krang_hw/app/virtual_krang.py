@@ -32,7 +32,6 @@ import numpy as np
 from estimator.params import DriveTrain, ImuParams, RobotParams
 from krang_hw.amc_codec import Pdo, pdo_id
 from krang_hw.bus_timing import BusTiming, arbitrate
-from krang_hw.driver import to_message
 from krang_hw.frame_reader import frame_reader
 from krang_hw.frames import Frame
 from krang_hw.sim.plant import IX, Plant, Push
@@ -74,7 +73,8 @@ class VirtualKrang:
         self.dmu = VirtualDmu(streaming=dmu_streaming)
         self.time_scale = time_scale
         self.imu_period = 1.0 / imu_rate_hz
-        self.counters = {"steps": 0, "rx": 0, "tx": 0, "tx_errors": 0, "overruns": 0}
+        self.counters = {"steps": 0, "rx": 0, "tx": 0, "tx_errors": 0, "overruns": 0,
+                         "frames_lost": 0}
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -93,6 +93,9 @@ class VirtualKrang:
         self._commands: dict[int, int] = {}
         # after each step: (plant time s, true (x, ψ, φ, ẋ, ψ̇, φ̇)), e.g. to export the truth
         self.on_step: Callable[[float, np.ndarray], None] | None = None
+        # the host's wall clock (s) of the step running now, when the sim loop paces it: the
+        # instant its frames were due, not when this Python thread got to send them
+        self.step_stamp: float | None = None
 
     @property
     def t(self) -> float:
@@ -172,22 +175,41 @@ class VirtualKrang:
                 self._handle(frame)
 
     def _sim_loop(self) -> None:
+        """Steps the plant every dt (× time_scale) of the host's clock and sends each step's
+        frames stamped with the instant the step was due (``step_stamp``). A bus whose
+        driver stamps frames itself (SocketCAN: the kernel, on arrival) ignores the stamp;
+        the socket pair of ``krang run --sim`` carries it, as a kernel would have stamped
+        the frames of devices that keep their schedule: a Python loop on a loaded host
+        sends them up to a millisecond late (σ 0.44-0.67 ms of the stamps' intervals in
+        make demo logs), and those late stamps were the measurement times the EKF got."""
         wall_dt = self.plant.dt * self.time_scale
         next_t = time.monotonic()
+        wall_minus_mono = time.time() - next_t
         while not self._stop.is_set():
+            self.step_stamp = stamp = next_t + wall_minus_mono
             for f in self.step():
                 try:
-                    self.bus.send(to_message(f))
+                    self.bus.send(can.Message(timestamp=stamp, arbitration_id=f.can_id,
+                                              data=f.data, is_extended_id=False))
                     self.counters["tx"] += 1
                 except (can.CanError, OSError):
                     self.counters["tx_errors"] += 1
             next_t += wall_dt
-            delay = next_t - time.monotonic()
+            now = time.monotonic()
+            delay = next_t - now
             if delay > 0:
                 time.sleep(delay)
-            elif delay < -0.05:  # far behind (slow machine): do not try to catch up
+            elif delay < -0.05:
+                # far behind (a slow or loaded machine): the robot does not wait. The plant
+                # runs through the steps it missed and their frames are lost, as frames are
+                # for a reader that missed them; its time stays the host's. (Restarting the
+                # schedule instead froze the plant while the stamps jumped ahead: the EKF
+                # then predicted the robot on over a gap it had stood still in.)
                 self.counters["overruns"] += 1
-                next_t = time.monotonic()
+                while next_t < now:
+                    self.step_stamp = next_t + wall_minus_mono
+                    self.counters["frames_lost"] += len(self.step())
+                    next_t += wall_dt
 
     def start(self) -> VirtualKrang:
         for target, name in ((self._rx_loop, "vkrang-rx"), (self._sim_loop, "vkrang-sim")):

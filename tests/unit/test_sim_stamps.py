@@ -1,0 +1,73 @@
+"""The virtual Krang's frames carry the instant their step was due, not the instant its
+Python thread got to send them (VirtualKrang._sim_loop), and a sim loop far behind runs
+the plant through the steps it missed with their frames lost: the stamps and the plant's
+time stay one clock, as they are for a robot on a bus, whatever the host does."""
+
+from __future__ import annotations
+
+import itertools
+import time
+
+import pytest
+
+from krang_hw.app.virtual_krang import VirtualKrang
+from krang_hw.frame_reader import frame_reader
+from krang_hw.frames import Frame
+from krang_hw.pair_bus import bus_pair
+
+DMU_IDS = (0x040, 0x050)
+
+
+def run_with_stall(stall_s: float, run_s: float = 0.6) -> tuple[VirtualKrang, list[Frame],
+                                                                 list[tuple[float, float]]]:
+    """A streaming DMU at 1 kHz on a socket pair; its sim thread held up once for
+    ``stall_s`` 0.2 s in. Returns the Krang, the frames received, (plant t, stamp) of
+    every step."""
+    a, b = bus_pair("stamps")
+    vk = VirtualKrang(a, dmu_streaming=True, owns_bus=True)
+    steps: list[tuple[float, float]] = []
+    vk.on_step = lambda t, s: steps.append((t, vk.step_stamp or -1.0))
+    step, held = vk.step, {"done": False}
+
+    def stalled_step() -> list[Frame]:
+        out = step()
+        if not held["done"] and vk.t >= 0.2:
+            held["done"] = True
+            time.sleep(stall_s)
+        return out
+
+    vk.step = stalled_step  # type: ignore[method-assign]
+    read = frame_reader(b)
+    frames: list[Frame] = []
+    vk.start()
+    t_end = time.monotonic() + run_s + stall_s
+    try:
+        while time.monotonic() < t_end:
+            f = read(0.01)
+            if isinstance(f, Frame):
+                frames.append(f)
+    finally:
+        vk.stop()
+        b.shutdown()
+    return vk, frames, steps
+
+
+@pytest.mark.parametrize("stall_s", [0.02, 0.15])
+def test_stamps_keep_the_plants_clock_through_a_stall(stall_s: float) -> None:
+    vk, frames, steps = run_with_stall(stall_s)
+    assert len(steps) > 500
+    # one clock: stamp - plant time is the same for every step, the stall's included
+    offsets = [stamp - t for t, stamp in steps]
+    assert max(offsets) - min(offsets) < 1e-6
+    # every frame carries its step's instant: the DMU's every 1 ms to within 1 µs
+    dmu = [f.timestamp for f in frames if f.can_id == DMU_IDS[0]]
+    gaps = [b - a for a, b in itertools.pairwise(dmu)]
+    on_time = [g for g in gaps if g < 1.5e-3]
+    assert len(on_time) > 400 and all(abs(g - 1e-3) < 1e-6 for g in on_time)
+    t_stall = next(stamp for t, stamp in steps if t >= 0.2)
+    around = [b - a for a, b in itertools.pairwise(dmu) if t_stall <= a < t_stall + 0.1]
+    if stall_s < 0.05:  # sent late, stamped on time: nothing lost over the stall
+        assert len(around) >= 99 and max(around) < 1.5e-3
+    else:  # far behind: the missed steps' frames are lost, the plant ran on through them
+        assert vk.counters["overruns"] >= 1 and vk.counters["frames_lost"] > 50
+        assert max(around) > 0.1
