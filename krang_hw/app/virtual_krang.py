@@ -41,6 +41,7 @@ from krang_hw.virtual.devices import VirtualDmu, VirtualDrive
 __all__ = ["VirtualKrang"]
 
 MAX_BACKLOG_S = 0.005  # s of frames waiting on an overloaded bus, at most
+MAX_CATCH_UP_S = 0.5  # s the sim loop may be behind and still send every step's frames
 
 
 class VirtualKrang:
@@ -199,17 +200,18 @@ class VirtualKrang:
             delay = next_t - now
             if delay > 0:
                 time.sleep(delay)
-            elif delay < -0.05:
-                # far behind (a slow or loaded machine): the robot does not wait. The plant
-                # runs through the steps it missed and their frames are lost, as frames are
-                # for a reader that missed them; its time stays the host's. (Restarting the
-                # schedule instead froze the plant while the stamps jumped ahead: the EKF
-                # then predicted the robot on over a gap it had stood still in.)
+            elif delay < -MAX_CATCH_UP_S:
+                # hopelessly behind: the plant runs through the steps it missed, their
+                # frames lost, so its time stays the host's. (Restarting the schedule, as
+                # this did for any 50 ms, froze the plant while the stamps jumped ahead: the
+                # EKF then predicted the robot on over a gap it had stood still in.)
                 self.counters["overruns"] += 1
                 while next_t < now:
                     self.step_stamp = next_t + wall_minus_mono
                     self.counters["frames_lost"] += len(self.step())
                     next_t += wall_dt
+            # behind by less: no sleep, the steps due go out at once, each stamped when it
+            # was due, as a reader that was held up finds frames waiting in its buffer
 
     def start(self) -> VirtualKrang:
         for target, name in ((self._rx_loop, "vkrang-rx"), (self._sim_loop, "vkrang-sim")):

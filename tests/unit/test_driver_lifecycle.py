@@ -15,6 +15,7 @@ from krang_hw.app.virtual_krang import VirtualKrang
 from krang_hw.driver import KrangDriver
 from krang_hw.imu_stream import ImuStreamParams
 from krang_hw.protocol import ProtocolConfig
+from krang_hw.startup import StartupParams
 from krang_hw.torque import TorqueLimits
 
 
@@ -103,12 +104,15 @@ def test_a_stall_of_the_io_thread_is_not_taken_for_a_lost_imu() -> None:
     frames queued meanwhile are taken before the timers judge liveness (driver
     BACKLOG_LAG_S), so neither the IMU nor a drive counts as lost and nothing trips."""
     ch = f"stall-{random.random()}"
-    vk = VirtualKrang(can.Bus(interface="virtual", channel=ch), imu_rate_hz=1000.0,
+    # the DMU at 100 Hz and TPDOs every 10 ms (as in the HIL tests), timeouts of 0.2 s,
+    # not the DMU's real 50 ms at 7,000 frames/s: the virtual Krang's Python thread is in
+    # this process, and on a loaded 2-core host, starved by the 4,000 frames the I/O
+    # thread drained after its stall, it once went silent for longer than that (a real
+    # lost IMU)
+    vk = VirtualKrang(can.Bus(interface="virtual", channel=ch), imu_rate_hz=100.0,
                       owns_bus=True).start()
-    # 0.2 s, not the DMU's real 50 ms: on a loaded 2-core host the virtual Krang's own
-    # Python thread, in this process, once went 50 ms without sending (a real lost IMU)
-    cfg = ProtocolConfig(drive_timeout_s=0.2, imu=ImuStreamParams(stall_s=0.2),
-                         limits=TorqueLimits(watchdog_s=0.5))
+    cfg = ProtocolConfig(startup=StartupParams(tpdo_period_ms=10), drive_timeout_s=0.2,
+                         imu=ImuStreamParams(stall_s=0.2), limits=TorqueLimits(watchdog_s=0.5))
     stall = {"armed": False}
 
     def on_frame(frame: object, direction: str) -> None:

@@ -101,8 +101,10 @@ def test_socketcan_reader_parses_can_frames_and_the_kernel_stamp(
     assert isinstance(f1, Frame) and isinstance(f2, Frame)
     assert (f1.can_id, f1.data) == (0x2E3, bytes([0x27, 0, 1, 2, 3, 4]))
     assert (f2.can_id, f2.data) == (0x040, b"")
-    # the kernel's receive stamp, not the time of the read: both before t1, in order
-    assert t0 - 1e-3 <= f1.timestamp <= f2.timestamp <= t1
+    # the kernel's receive stamps, not the times of the reads (loopback UDP may stamp
+    # two packets a few tens of µs out of order, and a VM's CPUs' clocks differ as much)
+    for f in (f1, f2):
+        assert t0 - 1e-3 <= f.timestamp <= t1 + 1e-3
     assert [read(1.0) for _ in range(4)] == [NOT_MODELLED] * 4
     t = time.monotonic()
     assert read(0.02) is None

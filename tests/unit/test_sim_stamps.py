@@ -1,7 +1,8 @@
 """The virtual Krang's frames carry the instant their step was due, not the instant its
-Python thread got to send them (VirtualKrang._sim_loop), and a sim loop far behind runs
-the plant through the steps it missed with their frames lost: the stamps and the plant's
-time stay one clock, as they are for a robot on a bus, whatever the host does."""
+Python thread got to send them (VirtualKrang._sim_loop); a sim loop behind sends the steps
+it owes at once, and one hopelessly behind (MAX_CATCH_UP_S) runs the plant through them
+with their frames lost: the stamps and the plant's time stay one clock, as they are for a
+robot on a bus, whatever the host does."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import time
 
 import pytest
 
-from krang_hw.app.virtual_krang import VirtualKrang
+from krang_hw.app.virtual_krang import MAX_CATCH_UP_S, VirtualKrang
 from krang_hw.frame_reader import frame_reader
 from krang_hw.frames import Frame
 from krang_hw.pair_bus import bus_pair
@@ -52,7 +53,7 @@ def run_with_stall(stall_s: float, run_s: float = 0.6) -> tuple[VirtualKrang, li
     return vk, frames, steps
 
 
-@pytest.mark.parametrize("stall_s", [0.02, 0.15])
+@pytest.mark.parametrize("stall_s", [0.02, 0.15, 0.7])
 def test_stamps_keep_the_plants_clock_through_a_stall(stall_s: float) -> None:
     vk, frames, steps = run_with_stall(stall_s)
     assert len(steps) > 500
@@ -66,8 +67,8 @@ def test_stamps_keep_the_plants_clock_through_a_stall(stall_s: float) -> None:
     assert len(on_time) > 400 and all(abs(g - 1e-3) < 1e-6 for g in on_time)
     t_stall = next(stamp for t, stamp in steps if t >= 0.2)
     around = [b - a for a, b in itertools.pairwise(dmu) if t_stall <= a < t_stall + 0.1]
-    if stall_s < 0.05:  # sent late, stamped on time: nothing lost over the stall
+    if stall_s < MAX_CATCH_UP_S:  # sent late, stamped when due: nothing lost
         assert len(around) >= 99 and max(around) < 1.5e-3
-    else:  # far behind: the missed steps' frames are lost, the plant ran on through them
-        assert vk.counters["overruns"] >= 1 and vk.counters["frames_lost"] > 50
+    else:  # hopelessly behind: the missed steps' frames lost, the plant ran on through them
+        assert vk.counters["overruns"] >= 1 and vk.counters["frames_lost"] > 100
         assert max(around) > 0.1
