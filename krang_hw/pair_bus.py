@@ -42,9 +42,12 @@ class PairBus(can.BusABC):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Stamped ``msg.timestamp`` when the sender sets one (the virtual Krang: when its
         step was due), else the host clock now."""
-        data = bytes(msg.data)
-        self._send(_FRAME.pack(b"F", msg.timestamp or time.time(), msg.arbitration_id,
-                               len(data), data.ljust(8, b"\0")))
+        self.send_frame(msg.arbitration_id, bytes(msg.data), msg.timestamp or time.time())
+
+    def send_frame(self, can_id: int, data: bytes, stamp: float) -> None:
+        """``send`` without a python-can Message: the virtual Krang's 7,000 frames a second
+        (a Message is about a tenth of its sim process's work)."""
+        self._send(_FRAME.pack(b"F", stamp, can_id, len(data), data.ljust(8, b"\0")))
 
     def send_record(self, record: bytes) -> None:
         """An out-of-band datagram (first byte not ``F``)."""

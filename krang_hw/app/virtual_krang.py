@@ -186,12 +186,16 @@ class VirtualKrang:
         wall_dt = self.plant.dt * self.time_scale
         next_t = time.monotonic()
         wall_minus_mono = time.time() - next_t
+        send_frame = getattr(self.bus, "send_frame", None)  # the socket pair's, no Message
         while not self._stop.is_set():
             self.step_stamp = stamp = next_t + wall_minus_mono
             for f in self.step():
                 try:
-                    self.bus.send(can.Message(timestamp=stamp, arbitration_id=f.can_id,
-                                              data=f.data, is_extended_id=False))
+                    if send_frame is not None:
+                        send_frame(f.can_id, f.data, stamp)
+                    else:
+                        self.bus.send(can.Message(timestamp=stamp, arbitration_id=f.can_id,
+                                                  data=f.data, is_extended_id=False))
                     self.counters["tx"] += 1
                 except (can.CanError, OSError):
                     self.counters["tx_errors"] += 1
