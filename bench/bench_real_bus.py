@@ -30,6 +30,7 @@ for flying starts φ and ẋ errors 1 s after the first frame.
 from __future__ import annotations
 
 import argparse
+import ast
 import math
 import multiprocessing as mp
 import pickle
@@ -238,7 +239,8 @@ def main() -> None:
     overrides = {}
     for kv in args.set:
         k, v = kv.split("=", 1)
-        overrides[k] = float(v)
+        val = ast.literal_eval(v)  # a number, or a list for the per-drive keys
+        overrides[k] = list(val) if isinstance(val, tuple | list) else float(val)
     out = Path(args.out)
     (out / "real_bus_runs").mkdir(parents=True, exist_ok=True)
     jobs = [(s, float(r), seed, overrides, not args.no_identify) for seed in range(args.runs)
