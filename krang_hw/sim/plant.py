@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 
 from estimator.model import WipModel
 from estimator.params import DriveTrain, RobotParams, TorqueDisturbance
+from krang_hw.sim.plant_kernel import rk4_step
 
 __all__ = ["IX", "Plant", "Push"]
 
@@ -70,7 +71,8 @@ class Plant:
         self.friction = drivetrain.viscous_friction if friction else 0.0
         eff = drivetrain.efficiency_plant if efficiency is None else efficiency
         self.torque_per_amp = drivetrain.wheel_torque_per_amp(eff)
-        self.pushes = list(pushes)
+        self.pushes = pushes
+        self._dist = np.zeros(6)  # the disturbance for the kernel (plant_kernel.py)
         self.t = 0.0
         self.state = np.zeros(10)
         self.state[IX.Q_IMU] = params.kappa
@@ -112,45 +114,16 @@ class Plant:
         q = float(s[IX.Q_IMU])
         return self.model.kinetic_energy(q, s[IX.XD:]) + self.model.potential_energy(q)
 
-    # --- dynamics ---
-    def wheel_torques(self, currents: Vec, qd: Vec) -> Vec:
-        """Net torque on each wheel, N·m: motor current × torque per amp minus viscous
-        friction on the wheel's rate relative to the body."""
-        rel_l, rel_r = self.model.wheel_rates(qd[0], qd[1], qd[2])
-        m_l, m_r = currents[0] * self.torque_per_amp, currents[1] * self.torque_per_amp
-        tau = np.array([m_l - self.friction * rel_l, m_r - self.friction * rel_r])
-        d = self.disturbance
-        if d is not None:
-            tau[0] += (d.torque_abs_sigma + d.torque_rel_sigma * abs(m_l)) * self._u[0]
-            tau[1] += (d.torque_abs_sigma + d.torque_rel_sigma * abs(m_r)) * self._u[1]
-        return tau
+    # --- dynamics (the arithmetic: plant_kernel.py) ---
+    @property
+    def pushes(self) -> list[Push]:
+        return self._pushes
 
-    def _q_ext(self, t: float, q_imu: float) -> Vec | None:
-        total = None
-        for push in self.pushes:
-            if push.active(t):
-                f = self.model.external_force(q_imu, np.array(push.point_body),
-                                              np.array(push.force_0))
-                total = f if total is None else total + f
-        return total
-
-    def _deriv(self, t: float, s: Vec, currents: Vec) -> tuple[Vec, Vec, Vec]:
-        p = self.params
-        psi, q = float(s[IX.PSI]), float(s[IX.Q_IMU])
-        xd, psid, phid = float(s[IX.XD]), float(s[IX.PSID]), float(s[IX.PHID])
-        qd = s[IX.XD:]
-        tau = self.wheel_torques(currents, qd)
-        qdd = self.model.accelerations(q, qd, tau, self._q_ext(t, q))
-        d = np.empty(10)
-        d[IX.X0] = xd * math.cos(psi)
-        d[IX.Y0] = xd * math.sin(psi)
-        d[IX.PSI] = psid
-        d[IX.TH_L] = xd / p.R - p.L * psid / (2 * p.R)
-        d[IX.TH_R] = xd / p.R + p.L * psid / (2 * p.R)
-        d[IX.Q_IMU] = -phid
-        d[IX.X] = xd
-        d[IX.XD:] = qdd
-        return d, qdd, tau
+    @pushes.setter
+    def pushes(self, pushes: Sequence[Push]) -> None:
+        self._pushes = list(pushes)
+        self._push_rows = np.array([(p.t_start, p.duration, *p.point_body, *p.force_0)
+                                    for p in self._pushes], dtype=float).reshape(-1, 8)
 
     def hold(self) -> None:
         """Advance one step ``dt`` on the stand: the pose kept, at rest, no acceleration."""
@@ -164,15 +137,18 @@ class Plant:
         i = np.asarray(currents, dtype=float)
         if not np.all(np.isfinite(i)):
             raise ValueError(f"plant currents must be finite, got {currents}")
-        h, t, s = self.dt, self.t, self.state
-        k1, _, _ = self._deriv(t, s, i)
-        k2, _, _ = self._deriv(t + h / 2, s + h / 2 * k1, i)
-        k3, _, _ = self._deriv(t + h / 2, s + h / 2 * k2, i)
-        k4, _, _ = self._deriv(t + h, s + h * k3, i)
-        self.state = s + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-        self.t = t + h
-        if self.disturbance is not None and self._rng is not None:
-            a = self._a
-            self._u = a * self._u + math.sqrt(1.0 - a * a) * self._rng.standard_normal(2)
+        d = self.disturbance
+        if d is not None and self._rng is not None:
+            # held over the step, then drawn anew (the sensors see the new one at its end)
+            u, a = self._u, self._a
+            self._u = a * u + math.sqrt(1.0 - a * a) * self._rng.standard_normal(2)
+            self._dist[:] = (d.torque_abs_sigma, d.torque_rel_sigma, u[0], u[1],
+                             self._u[0], self._u[1])
+        out, qdd, tau = np.empty(10), np.empty(3), np.empty(2)
+        rk4_step(self.model.consts, self.params.R, self.params.L, self.torque_per_amp,
+                 self.friction, self._dist, d is not None, self._push_rows, self.t, self.dt,
+                 self.state, float(i[0]), float(i[1]), out, qdd, tau)
+        self.state = out
+        self.t = self.t + self.dt
         # accelerations and torques at the new state, for the sensor models
-        _, self.last_qdd, self.last_tau = self._deriv(self.t, self.state, i)
+        self.last_qdd, self.last_tau = qdd, tau
