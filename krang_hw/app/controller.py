@@ -12,6 +12,7 @@ import threading
 import time
 
 import numpy as np
+import orjson
 import zenoh
 
 from estimator.model import WipModel
@@ -78,8 +79,12 @@ class ZenohController:
     def _on_state(self, sample: zenoh.Sample) -> None:
         if self._closed:
             return
+        with self._lock:
+            self.counts["states"] += 1
+            if self.counts["states"] % self.every:
+                return  # not this one's turn: not even parsed
         try:
-            s = json.loads(sample.payload.to_bytes())
+            s = orjson.loads(sample.payload.to_bytes())
             state = np.array([s["x"], s["psi"], s["phi"], s["xdot"], s["psidot"],
                               s["phidot"]], dtype=float)
             t = float(s["t"])
@@ -87,9 +92,6 @@ class ZenohController:
             self.counts["bad_states"] += 1
             return
         with self._lock:
-            self.counts["states"] += 1
-            if self.counts["states"] % self.every:
-                return
             if self.t0 is None:
                 self.t0 = self.t_prev = t
             tc = t - self.t0
@@ -105,7 +107,7 @@ class ZenohController:
             self.seq += 1
             msg = {"seq": self.seq, "tau_l": float(tau[0]), "tau_r": float(tau[1]),
                    "t": time.time(), "state_t": t}
-        self.pub.put(json.dumps(msg).encode())
+        self.pub.put(orjson.dumps(msg))
         self.counts["commands"] += 1
 
     def close(self, timeout_s: float = 2.0) -> bool:
