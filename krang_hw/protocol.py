@@ -361,5 +361,7 @@ class KrangProtocol:
             t = self.torque
             c["torque"] = {**t.counts, "watchdog_late_max_ms": t.watchdog_late_max_s * 1e3,
                            "watchdog_late_ms": (None if t.watchdog_late_s is None
-                                                else t.watchdog_late_s * 1e3)}
+                                                else t.watchdog_late_s * 1e3),
+                           "watchdog_poll_gap_ms": (None if t.watchdog_poll_gap_s is None
+                                                    else t.watchdog_poll_gap_s * 1e3)}
         return c

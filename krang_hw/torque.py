@@ -89,6 +89,10 @@ class TorquePath:
         # loaded host
         self.watchdog_late_s: float | None = None
         self.watchdog_late_max_s = 0.0
+        # and the gap between that poll and the one before it: a lateness within it means
+        # the trip came at the first poll past the deadline, however late the host let it be
+        self.watchdog_poll_gap_s: float | None = None
+        self._last_poll = -math.inf
         self._i_max = (min(self.limits.max_current_a, self.left.peak_current),
                        min(self.limits.max_current_a, self.right.peak_current))
 
@@ -140,12 +144,14 @@ class TorquePath:
     def poll(self, now: float) -> list[Frame]:
         """The watchdog; call it often (every few ms). Returns zero frames when it trips
         and, while tripped, every ``zero_repeat_s``."""
+        prev, self._last_poll = self._last_poll, now
         if self.tripped is not None:
             return self._repeat_zero(now)
         if self._last_fresh is not None and now - self._last_fresh > self.limits.watchdog_s:
             self.counts["watchdog_trips"] += 1
             self.watchdog_late_s = now - self._last_fresh - self.limits.watchdog_s
             self.watchdog_late_max_s = max(self.watchdog_late_max_s, self.watchdog_late_s)
+            self.watchdog_poll_gap_s = now - prev
             return self._trip(TripReason.WATCHDOG, now, latch=False)
         return []
 

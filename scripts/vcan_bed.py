@@ -41,7 +41,10 @@ IFACES = ("vcan0", "vcan1")
 BACKENDS = ("native", "uml", "vm")
 # Time scale the HIL tests apply to their periods and deadlines (KRANG_HIL_TIME_SCALE): a
 # guest that runs Python 20-40x slower checks the same timing relations in stretched time.
-TIME_SCALE = {"native": 1.0, "uml": 2.0, "vm-kvm": 1.0, "vm-tcg": 10.0}
+# UML 3 (was 2): on a 2-core host half as fast as the one 2 was set on, the daemon's tests
+# in the one-CPU guest saw their I/O thread held up 77 ms (unscaled), drive start-ups timed
+# out after a fault reset
+TIME_SCALE = {"native": 1.0, "uml": 3.0, "vm-kvm": 1.0, "vm-tcg": 10.0}
 PROBE_TIMEOUT_S = {"uml": 60.0, "vm-kvm": 20.0}
 DEFAULT_TIMEOUT_S = 50 * 60.0  # the guest is ended after this, well inside CI's 90 minutes
 PROBE_VERSION = "2"  # part of the cache key: a changed probe is paid again

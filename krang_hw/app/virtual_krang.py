@@ -22,6 +22,7 @@ matter).
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -42,6 +43,9 @@ __all__ = ["VirtualKrang"]
 
 MAX_BACKLOG_S = 0.005  # s of frames waiting on an overloaded bus, at most
 MAX_CATCH_UP_S = 0.5  # s the sim loop may be behind and still send every step's frames
+# the CPU and the GIL let go: sched_yield releases the GIL around the call (time.sleep(0)
+# only the GIL, where there is no sched_yield)
+_yield = getattr(os, "sched_yield", lambda: time.sleep(0))
 
 
 class VirtualKrang:
@@ -214,8 +218,14 @@ class VirtualKrang:
                     self.step_stamp = next_t + wall_minus_mono
                     self.counters["frames_lost"] += len(self.step())
                     next_t += wall_dt
-            # behind by less: no sleep, the steps due go out at once, each stamped when it
-            # was due, as a reader that was held up finds frames waiting in its buffer
+            else:
+                # behind by less: the steps due go out without waiting, each stamped when it
+                # was due, as a reader that was held up finds frames waiting in its buffer;
+                # one step at a time, the GIL and the CPU let go between them, so that a
+                # catch-up does not starve the threads and processes beside it (the HIL
+                # tests' daemon runs in this process, in a one-CPU guest: its watchdog poll
+                # once came 77 ms late during one)
+                _yield()
 
     def start(self) -> VirtualKrang:
         for target, name in ((self._rx_loop, "vkrang-rx"), (self._sim_loop, "vkrang-sim")):

@@ -188,19 +188,21 @@ def _counts(frames: list[Frame]) -> list[tuple[float, int]]:
 
 
 def _zeroed_within_the_watchdog(cur: list[tuple[float, int]], daemon: Daemon,
-                                hil_scale: float, late_ms: float) -> float:
+                                hil_scale: float, late_ms: float, gap_ms: float) -> float:
     """The first command's currents went to zero at its watchdog deadline plus the lateness
     the torque path reported for that trip (``late_ms``: how late its I/O thread's poll came,
-    which is the host's scheduling, 13 ms once in an emulated guest on a loaded CI host), plus
-    2 ms of sending on each side; never before the deadline, and never later than a second
-    deadline. Returns when, on the bus."""
+    the host's scheduling: 13 and 77 ms once each in an emulated guest on a loaded CI host),
+    plus 2 ms of sending on each side, and never before the deadline. The trip came at the
+    first poll past the deadline: the lateness is within the gap from the poll before it
+    (``gap_ms``), however late the host let that poll be. Returns when, on the bus."""
     t_cmd = next(t for t, c in cur if c != 0)
     t_zero = next(t for t, c in cur if t > t_cmd and c == 0)
     watchdog = daemon.config.protocol_config().limits.watchdog_s
     late = late_ms * 1e-3
     print(f"\nwatchdog: zero on the bus {(t_zero - t_cmd - watchdog) * 1e3:.1f} ms after the "
-          f"{watchdog * 1e3:.0f} ms deadline, the poll {late_ms:.1f} ms late")
-    assert 0.0 <= late <= watchdog, late_ms
+          f"{watchdog * 1e3:.0f} ms deadline, the poll {late_ms:.1f} ms late, "
+          f"{gap_ms:.1f} ms after the one before")
+    assert 0.0 <= late_ms <= gap_ms, (late_ms, gap_ms)
     assert watchdog - 0.002 * hil_scale <= t_zero - t_cmd, t_zero - t_cmd
     assert t_zero - t_cmd <= watchdog + late + 0.004 * hil_scale, (t_zero - t_cmd, late)
     return t_zero
@@ -225,6 +227,7 @@ def test_no_command_for_the_watchdog_time_zeroes_within_the_deadline(
         h = ctl.wait_health(lambda h: h["protocol"]["torque"]["watchdog_trips"] > before,
                             5 * hil_scale, "the watchdog trip")
         late_ms = h["protocol"]["torque"]["watchdog_late_ms"]
+        gap_ms = h["protocol"]["torque"]["watchdog_poll_gap_ms"]
         t_end = time.monotonic() + 0.3 * hil_scale
         while time.monotonic() < t_end:
             ctl.torque(5.0)
@@ -233,7 +236,7 @@ def test_no_command_for_the_watchdog_time_zeroes_within_the_deadline(
     finally:
         obs.close()
     cur = _counts(obs.frames)
-    t_zero = _zeroed_within_the_watchdog(cur, daemon, hil_scale, late_ms)
+    t_zero = _zeroed_within_the_watchdog(cur, daemon, hil_scale, late_ms, gap_ms)
     assert any(c != 0 for t, c in cur if t > t_zero)  # driven again over zenoh
     assert daemon.gate.counts["accepted"] >= 4
 

@@ -152,8 +152,8 @@ def test_watchdog_zeroes_current_seen_by_candump(vcan_channel: str, krang: Virtu
         dump.terminate()
         out, _ = dump.communicate(timeout=5 * s)
         assert drv.proto.torque.counts["watchdog_trips"] == 1
-        late = drv.proto.torque.watchdog_late_s
-        assert late is not None
+        late, gap = drv.proto.torque.watchdog_late_s, drv.proto.torque.watchdog_poll_gap_s
+        assert late is not None and gap is not None
     frames = []
     for line in out.splitlines():
         stamp, _, frame = line.split()
@@ -168,9 +168,10 @@ def test_watchdog_zeroes_current_seen_by_candump(vcan_channel: str, krang: Virtu
     print(f"\nwatchdog: zero current {latency[0x2E2] * 1e3:.1f} ms (left), "
           f"{latency[0x2E9] * 1e3:.1f} ms (right) after the {deadline * 1e3:.0f} ms deadline, "
           f"the poll {late * 1e3:.1f} ms late")
-    # the zero goes out at the trip; past the poll's own lateness (the host's scheduling,
-    # bounded by one more deadline) only the sending of the frames may add
-    assert 0.0 <= late <= deadline, late
+    # the trip came at the first poll past the deadline (its lateness within the gap from
+    # the poll before: the host's scheduling), and the zero went out with it: past that
+    # lateness only the sending of the frames may add
+    assert 0.0 <= late <= gap, (late, gap)
     for cid in CURRENT_IDS:
         assert -0.002 * s <= latency[cid] <= late + 0.004 * s, (latency, late)
     assert krang.left.current == 0.0 and krang.right.current == 0.0

@@ -68,6 +68,7 @@ def test_watchdog_zeroes_after_the_deadline_and_repeats() -> None:
     assert sent_currents(frames) == (0.0, 0.0)
     assert p.counts["watchdog_trips"] == 1 and p.tripped == TripReason.WATCHDOG
     assert p.watchdog_late_s == pytest.approx(1e-4, abs=1e-9)  # how late the poll came
+    assert p.watchdog_poll_gap_s == pytest.approx(0.0011, abs=1e-9)  # since the one before
     assert p.poll(1.055) == []
     assert len(p.poll(1.061)) == 2  # re-sent while tripped
     assert p.counts["watchdog_trips"] == 1
