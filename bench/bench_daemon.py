@@ -3,7 +3,10 @@
 1. Live: ``krang run --sim`` (the virtual Krang in its child process) with the reference
    LQR as a zenoh client (``krang control``, 500 Hz), for ``--seconds``: the daemon
    process's CPU per second of robot time, frame → zenoh-put latency of the state (p50, p99,
-   max), frames/s and drops, MCAP bytes per minute — read from its own ``/health``. Twice:
+   max), frames/s and drops, MCAP bytes per minute — read from its own ``/health``. A
+   frame's stamp is the instant the virtual device's frame was due (as a kernel stamps a
+   real device's on arrival), so a simulator that fell behind on a loaded host adds its
+   lag; "reception → put" is the daemon's part alone. Twice:
    the CAN I/O thread on the normal scheduler (the baseline), then SCHED_FIFO
    (``[daemon] rt_priority``, ``--rt-priority``; needs root or CAP_SYS_NICE).
 2. Per frame, on the frames that run logged: the project's ``Pipeline`` (one frame order,
