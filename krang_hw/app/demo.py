@@ -201,6 +201,14 @@ def run_pipeline_demo(out_dir: str | Path = "demo-out", duration_s: float = 24.0
     print("\nkrang demo — the real pipeline (krang run --sim + krang control over zenoh)")
     for k, v in rows:
         print(f"  {k:<{width}}  {v}")
+    cpu = h_mid.get("cpu", {}).get("percent", 0)
+    if cpu > 80 or (lat.get("p99") or 0) > 0.01:
+        # the three processes (daemon, virtual Krang, controller) share this machine: on one
+        # that has too little for them, the states reach the controller late
+        print(f"\nThis machine is short of CPU for the three processes (daemon {cpu:.0f}% of a "
+              f"core, frame → put p99 {(lat.get('p99') or 0) * 1e3:.0f} ms): the robot's "
+              "daemon has its machine to itself; close other work, or see docs/results.md "
+              "for the daemon's measured cost.")
     print(f"\nOpen the log in Foxglove (every channel has a JSON schema), or: krang replay "
           f"{files[-1]} --report {out / 'report'}")
     return 1 if fallen else 0
