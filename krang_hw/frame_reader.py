@@ -95,10 +95,6 @@ class SocketcanReader:
             return Frame(can_id, cf[8:8 + n], stamp)
 
 
-def _pair_reader(bus: PairBus) -> FrameReader:
-    return bus.recv_frame
-
-
 def _generic_reader(bus: can.BusABC) -> FrameReader:
     def read(timeout: float) -> Frame | NotModelled | None:
         msg = bus.recv(timeout=timeout)
@@ -113,7 +109,7 @@ def _generic_reader(bus: can.BusABC) -> FrameReader:
 def frame_reader(bus: can.BusABC) -> FrameReader:
     """The fastest correct reader for ``bus`` (module docstring)."""
     if isinstance(bus, PairBus):
-        return _pair_reader(bus)
+        return bus.recv_frame
     # a software filter (python-can applies one when the kernel could not) must stay
     if isinstance(bus, SocketcanBus) and (
             bus.filters is None or getattr(bus, "_is_filtered", False)):

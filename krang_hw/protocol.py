@@ -359,9 +359,11 @@ class KrangProtocol:
                                 "events": dict(self.events), "imu": self.imu.counters()}
         if self.torque is not None:
             t = self.torque
-            c["torque"] = {**t.counts, "watchdog_late_max_ms": t.watchdog_late_max_s * 1e3,
-                           "watchdog_late_ms": (None if t.watchdog_late_s is None
-                                                else t.watchdog_late_s * 1e3),
-                           "watchdog_poll_gap_ms": (None if t.watchdog_poll_gap_s is None
-                                                    else t.watchdog_poll_gap_s * 1e3)}
+
+            def ms(s: float | None) -> float | None:
+                return None if s is None else s * 1e3
+
+            c["torque"] = {**t.counts, "watchdog_late_max_ms": ms(t.watchdog_late_max_s),
+                           "watchdog_late_ms": ms(t.watchdog_late_s),
+                           "watchdog_poll_gap_ms": ms(t.watchdog_poll_gap_s)}
         return c
