@@ -564,6 +564,14 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         self.F = self._F = np.eye(N_STATE)
         self._linearize()
 
+    def forget(self) -> None:
+        """Not initialized again (``t`` None), for a new start after divergence: the state
+        of this start (detectors, torques held ahead, gating ring, the adapted encoder
+        timing) is dropped, the run's counters are kept."""
+        cyc.forget(self._fs, self._is, self._stats, self._last_t)
+        self._tc[:] = self._kernel_constants(self.tuning)
+        self._fs[cyc.FS_PUSH_Q] = self._tc[kern.Q_RATE + cyc.PUSH]
+
     def initialize_standing(self, t: float, init: StandingInit) -> None:
         """``initialize`` at ``t`` s from complete standing data: their pitch, gyro bias and
         covariance."""
@@ -626,6 +634,11 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         P[0, 20] = P[20, 0] = 0.25 * (var_z[1] - var_z[0]) / (mc[kern.BR] * mc[kern.BL])
         self.P = _tie_encoder_zero(P)
         self._linearize()
+
+    def wheel_geometry(self) -> tuple[float, float]:
+        """(1/R, L/(2R)): a wheel's angle relative to the body per metre of x (rad/m) and
+        per radian of ψ (rad/rad, + right wheel, - left), as the encoder model uses them."""
+        return float(self._mc[kern.BR]), float(self._mc[kern.BL])
 
     @property
     def state(self) -> Vec:

@@ -514,6 +514,42 @@ HEALTH_STALE = 0  # bits 0-5: sensor slot silent for stale_s
 HEALTH_OFTEN = N_SLOTS  # bits 6-11: gated in more than 20 % of its last RING updates
 HEALTH_DIVERGING = 2 * N_SLOTS  # bit 12
 PHI_VAR_MAX = (2 * (math.pi / 180.0)) ** 2  # rad²: φ's variance beyond (2°)² is diverging
+# a state no balancing Krang reaches: past these the filter has diverged, and its feed starts
+# it anew (``diverged``)
+PHI_LIMIT = 0.5 * math.pi  # rad: the body beyond horizontal
+RATE_LIMIT = 20.0  # rad/s, |ψ̇| and |φ̇| (1,150 °/s)
+SPEED_LIMIT = 10.0  # m/s, |ẋ|
+
+
+@njit(cache=True)
+def diverged(x: Vec, P: Vec) -> bool:
+    """True when the filter is lost for good: a state or variance not finite, a negative
+    variance, or the body's pitch, rates or speed past what the robot can do (PHI_LIMIT,
+    RATE_LIMIT, SPEED_LIMIT). Gating and recovery cannot bring such a filter back; its
+    feed re-initializes it from the sensors (``EstimatorFeed``)."""
+    for i in range(N):
+        if not (math.isfinite(x[i]) and math.isfinite(P[i, i]) and P[i, i] >= 0.0):
+            return True
+    return (abs(x[2]) > PHI_LIMIT or abs(x[3]) > SPEED_LIMIT or abs(x[4]) > RATE_LIMIT
+            or abs(x[5]) > RATE_LIMIT)
+
+
+# ist's counters that add up over a run (kept by ``forget``); the rest is one start's state
+_IS_CUMULATIVE = (IS_PREDICTS, IS_LATE_DROPPED, IS_LATE_APPLIED, IS_PUSH_ALARMS,
+                  *range(IS_RECOVERIES, IS_RECOVERIES + N_SLOTS), IS_SLIPS, IS_SLIPS + 1)
+
+
+def forget(fs: Vec, ist: NDArray[np.int64], stats: NDArray[np.int64], last_t: Vec) -> None:
+    """Back to not initialized, in place, before a new start: the detectors' state (push
+    alarm, gating runs, slips, timing samples), the torques held ahead and the gating ring
+    as ``new_state`` makes them; the counters of the run so far kept."""
+    fresh_fs, fresh_is = new_state()[:2]
+    fs[:] = fresh_fs
+    for i in range(IS_SIZE):
+        if i not in _IS_CUMULATIVE:
+            ist[i] = fresh_is[i]
+    stats[kern.ST_POS:] = 0
+    last_t[:] = math.nan
 
 
 @njit(cache=True)

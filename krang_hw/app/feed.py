@@ -26,6 +26,13 @@ restarted daemon joining a robot that balances or drives: no standstill needed);
 ``"auto"`` uses standing data when the first ``init_s`` are still and the wheels do not
 turn, and starts flying as soon as motion is seen. ``start_kind`` says which was used.
 
+Divergence: after an update that leaves the filter lost (``ekf_cycle.diverged``: a state
+or variance not finite, the body past horizontal, rates or speed the robot cannot reach),
+the filter stops and starts again in flight from the next ``FlyingInit`` window, whatever
+the start mode (a robot that was balancing is not on its stand); x and ψ go on from the
+last update before it, so a controller's position does not jump. ``counts["restarts"]``
+counts them.
+
 Frame timing: each measurement is dated its frame's timestamp minus the tuning's latency
 for that device (``encoder_latency_s`` per drive, ``imu_latency_s``).
 """
@@ -101,6 +108,8 @@ class EstimatorFeed:
             tn.imu_latency_s, MIN_SAMPLE_SPACING_S, tn.stale_s)
         self._v = np.zeros(6)
         self._out = np.empty(kern.OUT_SIZE)
+        self._restarts_seen = 0  # fc[C_RESTARTS] when last restarted
+        self._restarting = False  # diverged: the next start is a flying one
         fk.warm_up(self.ekf.kernel_arrays(), self.torque.ts, self.torque.ti, self.ff, self.fc)
 
     @property
@@ -120,7 +129,7 @@ class EstimatorFeed:
     def ready(self) -> bool:
         """Standing data complete (``init_s`` of still IMU samples, both wheels' positions):
         ``start()`` may be called."""
-        return (self._position(Side.LEFT) is not None
+        return (not self._restarting and self._position(Side.LEFT) is not None
                 and self._position(Side.RIGHT) is not None and self.init.ready)
 
     def start(self, t: float | None = None) -> Estimate:
@@ -128,6 +137,9 @@ class EstimatorFeed:
         on the frames' clock): initialize the filter from the standing data."""
         if self.initialized:
             raise RuntimeError("EstimatorFeed.start: already started")
+        if self._restarting:
+            raise RuntimeError("EstimatorFeed.start: the filter diverged and restarts in "
+                               "flight, not from standing data")
         if not self.ready:
             raise RuntimeError(
                 f"EstimatorFeed.start: standing data incomplete (need {self.init.duration_s} s "
@@ -155,15 +167,43 @@ class EstimatorFeed:
         self.ekf.initialize_flying(t, self.flying, self.imu_params)
         zero = self.flying.angles_at(t)
         self.ff[fk.FF_ZERO], self.ff[fk.FF_ZERO + 1] = float(zero[0]), float(zero[1])
+        if self._restarting:
+            self._restarting = False
+            self._go_on_from_kept()
         self.start_kind = "flying"
         est = self.estimate()
         assert est is not None
         return est
 
+    def _go_on_from_kept(self) -> None:
+        """x and ψ of a restart: those of the last update before the divergence, carried
+        to the new start at their rates then (not 0: the robot drove on during the new
+        start's window). The encoders' zero moves with them, so that their readings say the
+        same pose (each encoder reads BR x ± BL ψ + φ + c relative to its zero, c = -φ at
+        the start)."""
+        ekf, ff = self.ekf, self.ff
+        assert ekf.t is not None
+        dt = ekf.t - ff[fk.FF_KEPT_T] if math.isfinite(ff[fk.FF_KEPT_T]) else 0.0
+        x0 = float(ff[fk.FF_KEPT] + ff[fk.FF_KEPT + 2] * dt)
+        psi0 = float(ff[fk.FF_KEPT + 1] + ff[fk.FF_KEPT + 3] * dt)
+        ekf.x[0], ekf.x[1] = x0, psi0
+        br, bl = ekf.wheel_geometry()
+        self.ff[fk.FF_ZERO] -= br * x0 - bl * psi0
+        self.ff[fk.FF_ZERO + 1] -= br * x0 + bl * psi0
+
+    def _diverged(self) -> None:
+        """feed_event stopped a diverged filter: forget this start and restart in flight."""
+        self._restarts_seen = int(self.fc[fk.C_RESTARTS])
+        self.ekf.forget()
+        self.flying = FlyingInit(window_s=self.flying.window_s)
+        self.start_kind = None
+        self._restarting = True
+
     def _maybe_start(self, t: float) -> None:
-        """Before initialization, after each sample: start as the start mode says."""
+        """Before initialization, after each sample: start as the start mode says (in
+        flight after a divergence)."""
         mode = self.start_mode
-        if mode == "flying":
+        if mode == "flying" or self._restarting:
             if self.flying.ready:
                 self.start_flying()
             return
@@ -223,6 +263,8 @@ class EstimatorFeed:
         ``feed_kernel.feed_event`` returned PRE_INIT for (the filter does not run yet):
         into the standing and flying initialization, which may start the filter. Returns
         False (no update)."""
+        if self.fc[fk.C_RESTARTS] != self._restarts_seen:
+            self._diverged()
         if isinstance(ev, ImuSample):
             return self._imu_before_init(ev)
         return self._position_before_init(ev)
@@ -241,7 +283,7 @@ class EstimatorFeed:
         t = ev.t - self.ff[fk.FF_LAT_ENC + side]
         self.flying.add_wheel(side, t, ev.value)
         self.fc[fk.C_BEFORE_INIT] += 1
-        if self.start_mode != "stand":
+        if self.start_mode != "stand" or self._restarting:
             self._maybe_start(t)
         return False
 

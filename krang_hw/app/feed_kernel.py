@@ -44,11 +44,14 @@ FF_MIN_SPACING = _ff.field()  # s, feed.MIN_SAMPLE_SPACING_S
 FF_OK_BUCKET = _ff.field()  # the OK_EVERY_S bucket the health flag was evaluated in; NaN
 FF_OK = _ff.field()  # 1.0: that flag was ok
 FF_STALE_S = _ff.field()  # s, the tuning's stale_s
+# after the last update that had not diverged: x, ψ, ẋ, ψ̇ (m, rad, m/s, rad/s) and its time
+FF_KEPT = _ff.field(4)
+FF_KEPT_T = _ff.field()  # s
 FF_SIZE = _ff.size
 COUNTS = ("imu_updates", "position_updates", "currents", "commands", "late_dropped",
-          "before_init", "other", "bunched")
-C_IMU, C_POSITION, C_CURRENTS, C_COMMANDS, C_LATE, C_BEFORE_INIT, C_OTHER, C_BUNCHED = range(
-    len(COUNTS))
+          "before_init", "other", "bunched", "restarts")
+(C_IMU, C_POSITION, C_CURRENTS, C_COMMANDS, C_LATE, C_BEFORE_INIT, C_OTHER, C_BUNCHED,
+ C_RESTARTS) = range(len(COUNTS))
 
 _GYRO_ACCEL = (1 << cyc.GYRO) | (1 << cyc.ACCEL)
 
@@ -63,16 +66,27 @@ def new_state(lat_enc: tuple[float, float], lat_imu: float, min_spacing_s: float
     ff[FF_LAST_STAMP:FF_LAST_STAMP + 2] = -math.inf
     ff[FF_MIN_SPACING] = min_spacing_s
     ff[FF_OK_BUCKET] = math.nan
+    ff[FF_KEPT_T] = math.nan
     ff[FF_STALE_S] = stale_s
     return ff, np.zeros(len(COUNTS), dtype=np.int64)
 
 
 @njit(cache=True)
-def _applied(m: int, fc: NDArray[np.int64], counter: int) -> int:
+def _applied(m: int, x: Vec, P: Vec, fs: Vec, ff: Vec, fc: NDArray[np.int64],
+             counter: int) -> int:
     if m == cyc.LATE:  # too old: the EKF dropped it
         fc[C_LATE] += 1
         return IGNORED
     fc[counter] += 1
+    if cyc.diverged(x, P):
+        # lost for good: not initialized any more, this event is the first of a new flying
+        # start (the caller's, as before the first start; x and ψ go on from FF_KEPT)
+        fs[cyc.FS_T] = math.nan
+        fc[C_RESTARTS] += 1
+        return PRE_INIT
+    for i in range(4):
+        ff[FF_KEPT + i] = x[(0, 1, 3, 4)[i]]
+    ff[FF_KEPT_T] = fs[cyc.FS_T]
     return UPDATED
 
 
@@ -81,8 +95,9 @@ def feed_event(e: tuple, ts: Vec, ti: NDArray[np.int64], ff: Vec, fc: NDArray[np
                kind: int, side: int, t: float, v: Vec, out: Vec) -> int:
     """One event (module docstring); UPDATED when it updated the filter (``out`` then
     holds the update's results), PRE_INIT for an IMU sample or position before the filter
-    runs (a position is checked for bunching and kept first; the caller initializes),
-    IGNORED otherwise."""
+    runs (a position is checked for bunching and kept first; the caller initializes) or
+    after which it had diverged (``ekf_cycle.diverged``: it no longer runs, C_RESTARTS
+    counts it), IGNORED otherwise."""
     mc, tc, cc, x, P, tau, lin, F, Q, K, stats, last_t, fs, ist, pend, seen, outs = e
     if kind == EV_POSITION:
         # a position stamped too close after its predecessor was not stamped on arrival
@@ -103,12 +118,12 @@ def feed_event(e: tuple, ts: Vec, ti: NDArray[np.int64], ff: Vec, fc: NDArray[np
                 z[off_a + i] = v[3 + i]
             m = cyc.update(mc, tc, cc, x, P, tau, lin, F, Q, K, stats, last_t, fs, ist, pend,
                            seen, outs, z, _GYRO_ACCEL, t - ff[FF_LAT_IMU], out)
-            return _applied(m, fc, C_IMU)
+            return _applied(m, x, P, fs, ff, fc, C_IMU)
         slot = cyc.ENC_L + side
         z[SENSOR_OFFSETS[slot]] = v[0] - ff[FF_ZERO + side]
         m = cyc.update(mc, tc, cc, x, P, tau, lin, F, Q, K, stats, last_t, fs, ist, pend,
                        seen, outs, z, 1 << slot, t - ff[FF_LAT_ENC + side], out)
-        return _applied(m, fc, C_POSITION)
+        return _applied(m, x, P, fs, ff, fc, C_POSITION)
     if kind == EV_CURRENT:
         fc[C_CURRENTS] += 1
         ff[FF_CURRENT + side] = v[0]

@@ -10,7 +10,6 @@ the kernel drops frames from its full socket buffer (at 1,000 frames/s it got ha
 from __future__ import annotations
 
 import json
-import math
 import signal
 import subprocess
 import sys
@@ -77,11 +76,10 @@ def test_a_played_log_feeds_the_listening_daemon(vcan_channel: str, tmp_path: Pa
     rows = []
     rep.run(read_log(f), on_row=rows.append)
     assert len(rows) == len(states) > 100
-    # the same bits, NaN for NaN (JSON's null): played slowed by the guest's time scale the
-    # log is no longer physical, and at 1/12 of its speed the filter once diverged to NaN
-    # in the daemon and in the replay alike (it has no re-initialization after divergence:
-    # an open gap, said on issue #11)
+    # the same bits. Played slowed by the guest's time scale the log is no longer physical:
+    # at 1/12 of its speed the filter once diverged to NaN, in the daemon and in the replay
+    # alike; now both restart it in flight at the same frames, and no state is null
     for row, st in zip(rows, states, strict=True):
-        online = [math.nan if st[k] is None else st[k]
-                  for k in ("x", "psi", "phi", "xdot", "psidot", "phidot")]
-        assert np.array_equal(online, row.state, equal_nan=True), (online, row.state)
+        online = [st[k] for k in ("x", "psi", "phi", "xdot", "psidot", "phidot")]
+        assert None not in online, st
+        assert np.array_equal(online, row.state), (online, row.state)

@@ -1,0 +1,109 @@
+"""A filter that diverges starts again in flight (``EstimatorFeed``, ``ekf_cycle.diverged``):
+it never publishes a non-finite or impossible state for the rest of a run, x and ψ go on
+where they were, and replay's batched loop does the same bit for bit."""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from estimator import ekf_cycle as cyc
+from estimator.params import DriveTrain, ImuParams, RobotParams
+from krang_hw.app.bus_recorder import Recording
+from krang_hw.app.feed import EstimatorFeed
+from replay.bulk import read_chunks
+from replay.engine import Replay, Row
+from replay.logs import read_log
+from tests.unit.drive_log import DEG, DRIVE_AND_TURN, record, truth_at, write_log
+
+_STAMP = re.compile(r"^\((\d+\.\d+)\)(.*)$")
+
+
+@pytest.fixture(scope="module")
+def rec() -> Recording:
+    return record(2.5, DRIVE_AND_TURN, seed=4)
+
+
+def _rows(rep: Replay, log: Path, poison_at: float | None = None) -> list[Row]:
+    rows: list[Row] = []
+    for lf in read_log(log):
+        if rep.t0 is None:
+            rep.t0 = lf.frame.timestamp
+        if poison_at is not None and lf.frame.timestamp - rep.t0 >= poison_at:
+            rep.feed.ekf.x[3] = math.nan  # ẋ: as a numerical blow-up would leave it
+            poison_at = None
+        row = rep.frame(lf)
+        if row is not None:
+            rows.append(row)
+    return rows
+
+
+def test_a_non_finite_state_restarts_the_filter_in_flight(rec: Recording, tmp_path: Path) -> None:
+    log = write_log(tmp_path / "drive.log", rec.lines)
+    rep = Replay(start="flying")
+    rows = _rows(rep, log, poison_at=1.2)
+    assert rep.feed.counts["restarts"] == 1
+    assert rep.feed.start_kind == "flying"
+    st = np.array([r.state for r in rows])
+    assert np.isfinite(st).all()  # the poisoned update's state is not published
+    t = np.array([r.t_frame for r in rows])
+    k = int(np.searchsorted(t, rep.t0 + 1.2))
+    gap = t[k] - t[k - 1]
+    assert 0.01 <= gap <= 0.03  # the new start's window: FlyingInit's 20 ms
+    # x and ψ go on where they were (the robot drives at up to 1 m/s and turns)
+    assert abs(st[k, 0] - st[k - 1, 0]) < 0.03 and abs(st[k, 1] - st[k - 1, 1]) < 0.03
+    truth = truth_at(rec.truth, t)
+    after = t >= t[k] + 0.5
+    err = st[after] - truth[after]
+    assert np.sqrt(np.mean(err[:, 2] ** 2)) < 0.1 * DEG
+    assert np.sqrt(np.mean(err[:, 3] ** 2)) < 0.02
+    # x's error is what it was before the restart (0.3 mm), and stays so: x went on at its
+    # rate through the new start's window (10 mm of driving)
+    before_err = st[k - 1, 0] - truth[k - 1, 0]
+    assert np.max(np.abs(st[k:, 0] - truth[k:, 0] - before_err)) < 0.003
+
+
+def test_a_standing_start_is_not_taken_after_divergence() -> None:
+    feed = EstimatorFeed(RobotParams.reference(), ImuParams.reference(), DriveTrain.reference())
+    feed._restarting = True  # as ``_diverged`` leaves it
+    assert not feed.ready
+    with pytest.raises(RuntimeError, match="restarts in flight"):
+        feed.start(0.0)
+
+
+def _stretched(lines: list[str], factor: float) -> list[str]:
+    t0 = float(_STAMP.match(lines[0]).group(1))  # type: ignore[union-attr]
+    out = []
+    for ln in lines:
+        m = _STAMP.match(ln)
+        assert m is not None
+        out.append(f"({t0 + (float(m.group(1)) - t0) * factor:.6f}){m.group(2)}")
+    return out
+
+
+def test_a_log_too_slow_to_be_physical_never_gives_an_impossible_state(
+        rec: Recording, tmp_path: Path) -> None:
+    """A log played 48 times slower than recorded (as a HIL test's slowed guest receives
+    it): a robot that falls 48 times too slowly for the model. The filter diverges (it
+    once reached NaN) and restarts; every published state stays possible, and the compiled
+    batched loop makes the same restarts bit for bit."""
+    lines = rec.lines
+    log = write_log(tmp_path / "slow.log", _stretched(lines[len(lines) // 5:][:3000], 48.0))
+    rep = Replay(start="flying")
+    rows = _rows(rep, log)
+    st = np.array([r.state for r in rows])
+    assert rep.feed.counts["restarts"] >= 1
+    assert np.isfinite(st).all()
+    assert np.max(np.abs(st[:, 2])) <= cyc.PHI_LIMIT
+    assert np.max(np.abs(st[:, 3])) <= cyc.SPEED_LIMIT
+    bat = Replay(start="flying")
+    got: list[Row] = []
+    bat.run_batched(read_chunks(log),
+                    on_rows=lambda b: got.extend(b.row(i) for i in range(len(b))))
+    assert bat.feed.counts == rep.feed.counts
+    assert [(r.t, r.state.tobytes(), r.sigma.tobytes()) for r in got] == [
+        (r.t, r.state.tobytes(), r.sigma.tobytes()) for r in rows]
