@@ -132,7 +132,9 @@ class EkfTuning:
     # ... learned online from each encoder's innovations while its wheel turns (ekf_cycle.
     # _adapt_timing) over this many seconds, within the range (0: the spread stays as set)
     encoder_time_adapt_s: float = 5.0  # s
-    encoder_time_sigma_range_s: tuple[float, float] = (3e-5, 5e-4)  # s, floor and cap
+    # the floor is near 0: a drive first in the bus's priority order, stamped by its own
+    # clock, can be 3 µs (krang-drive-1's left); the cap keeps a lost filter from unlearning
+    encoder_time_sigma_range_s: tuple[float, float] = (1e-6, 5e-4)  # s, floor and cap
     # ... and the configured latency's own error δ (states 18-19): its prior spread and walk
     latency_sigma_s: float = 2e-4  # s
     latency_walk: float = 1e-5  # s/√s: a drive's latency may drift

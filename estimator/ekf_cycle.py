@@ -62,7 +62,15 @@ CC_RECOVER_MASK = _cc.field(N_SLOTS * N)  # 1: a recovery of that slot inflates 
 CC_ADAPT_TAU = _cc.field()  # s, time constant of the encoders' timing-spread estimate; 0: off
 CC_ADAPT_VAR = _cc.field(2)  # s², its floor and cap
 CC_SIZE = _cc.size
-ADAPT_MIN_RATE = 2.0  # rad/s: slower wheels say too little about their frames' timing
+# a sample's spread goes as S²/ω⁴: below ADAPT_FULL_RATE it is weighted by (ω/ADAPT_FULL_RATE)⁴
+# (the quantization, not the timing, makes most of S there), below ADAPT_MIN_RATE not used
+# (the wheel moves by few counts a frame: their errors are no longer independent)
+ADAPT_MIN_RATE = 0.5  # rad/s
+ADAPT_FULL_RATE = 2.0  # rad/s
+ADAPT_AFTER_RECOVERY_S = 1.0  # s without learning after a lockout recovery
+# the configured spread weighs as this many samples: the first ones average with it (a
+# running mean), and only after CC_ADAPT_TAU's worth of them does the average forget
+ADAPT_PRIOR_N = 10.0
 
 _fs = _Layout()
 FS_T = _fs.field()  # s, the filter's time; NaN before initialization
@@ -76,6 +84,7 @@ FS_SLIP_SINCE = _fs.field(2)  # s; NaN: no slip under way
 FS_ENC_OFFSET = _fs.field(2)  # rad, each encoder's offset after slips
 FS_LAST_OUT_T = _fs.field(N_SLOTS)  # s; NaN: never updated
 FS_ADAPT_T = _fs.field(2)  # s, each encoder's last timing-spread sample; NaN: none yet
+FS_ADAPT_N = _fs.field(2)  # the number of timing-spread samples so far, per encoder
 FS_SIZE = _fs.size
 
 _is = _Layout()
@@ -219,13 +228,18 @@ def set_torque(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F:
 def _adapt_timing(tc: Vec, cc: Vec, fs: Vec, out: Vec, t: float, i: int) -> None:
     """Learn encoder ``i``'s frame-timing spread σ_t from its innovations: with the wheel
     turning at ω, y² − (H P Hᵀ + σ_q²) is a sample of ω² σ_t² (the part of the innovation
-    the frame's timing makes); averaged over CC_ADAPT_TAU s of such updates, within the
-    floor and cap. A sample's y² is capped at the gate's (a gated update still counts, so a
-    spread estimated too small grows back instead of locking the encoder out)."""
+    the frame's timing makes); averaged over CC_ADAPT_TAU s of such updates (slow wheels'
+    weighted down, ADAPT_FULL_RATE), within the floor and cap. Until that many have come,
+    the average is their running mean with the configured spread as ADAPT_PRIOR_N
+    samples: a drive whose frames trail their sampling by the same time within 3 µs, not
+    the configured 120, would otherwise take 20 s to be trusted (krang-drive-1's left). A
+    sample's y² is capped at the gate's (a gated update still counts, so a spread
+    estimated too small grows back instead of locking the encoder out)."""
     off = SENSOR_OFFSETS[ENC_L + i]
     w = out[kern.OUT_W + i]
     if abs(w) < ADAPT_MIN_RATE:
         return
+    k = min(1.0, (w / ADAPT_FULL_RATE) ** 4)
     S = out[kern.OUT_S + off * kern.N_SENSOR_ROWS + off]
     y = out[kern.OUT_Y + off]
     v = tc[kern.VAR_ENC_TIME + i]
@@ -235,7 +249,9 @@ def _adapt_timing(tc: Vec, cc: Vec, fs: Vec, out: Vec, t: float, i: int) -> None
     fs[FS_ADAPT_T + i] = t
     if math.isnan(last):
         return
-    a = min(1.0, max(0.0, t - last) / cc[CC_ADAPT_TAU])
+    n = fs[FS_ADAPT_N + i] + k
+    fs[FS_ADAPT_N + i] = n
+    a = min(1.0, k * max(max(0.0, t - last) / cc[CC_ADAPT_TAU], 1.0 / (n + ADAPT_PRIOR_N)))
     v += a * (sample - v)
     tc[kern.VAR_ENC_TIME + i] = min(cc[CC_ADAPT_VAR + 1], max(cc[CC_ADAPT_VAR], v))
 
@@ -460,8 +476,11 @@ def update(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F: Vec
             # ahead: the encoder read more than the model in the wheel's own direction
             ahead = out[kern.OUT_Y + SENSOR_OFFSETS[slot]] * out[kern.OUT_W + i] > 0.0
             _slip_detector(fs, ist, outs, t, i, out[kern.OUT_ACCEPTED + slot] != 0.0, ahead)
-            if cc[CC_ADAPT_TAU] > 0.0 and ist[IS_PUSH_ALARM] == 0 and math.isnan(
-                    fs[FS_SLIP_SINCE + i]):
+            # not during a slip or a push alarm, nor for a while after a lockout recovery:
+            # its inflated P is no one's error, and y² − H P Hᵀ would pull σ_t to its floor
+            if (cc[CC_ADAPT_TAU] > 0.0 and ist[IS_PUSH_ALARM] == 0
+                    and math.isnan(fs[FS_SLIP_SINCE + i])
+                    and t - fs[FS_LAST_RECOVERY_T] > ADAPT_AFTER_RECOVERY_S):
                 _adapt_timing(tc, cc, fs, out, t, i)
     return m
 

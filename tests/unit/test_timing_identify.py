@@ -25,10 +25,11 @@ def _gated(log: Path, cfg: KrangConfig) -> dict[str, float]:
     return {n: s[n]["gated_fraction"] for n in ("encoder_left", "encoder_right")}
 
 
-def test_slow_wheels_keep_the_configured_spread(tmp_path: Path) -> None:
-    # 0.3 m/s: the wheels turn at ~1 rad/s, too slow to learn a timing spread from. The
-    # regression this replaced gave its 20 µs floor here, and the replay then gated the
-    # right encoder in 22-29% of its updates.
+def test_slow_wheels_learn_a_spread_that_does_not_gate_them(tmp_path: Path) -> None:
+    # 0.3 m/s: the wheels turn at ~1 rad/s, where the quantization makes most of an
+    # innovation and the samples are weighted down by (ω/2 rad/s)⁴. The regression an
+    # earlier rule used gave its 20 µs floor here, and the replay then gated the right
+    # encoder in 22-29% of its updates.
     rec = record(4.0, Profile(accel=((0.2, 1.0, 0.3),), yaw_rate=((1.0, 10.0, 0.2),)),
                  seed=3, timing=TIMING)
     log = write_log(tmp_path / "slow.log", rec.lines)
@@ -38,7 +39,9 @@ def test_slow_wheels_keep_the_configured_spread(tmp_path: Path) -> None:
     print(f"\nidentified σ_t {[round(s * 1e6) for s in fit.sigma_s]} µs, configured "
           f"{[round(s * 1e6) for s in configured]} µs; latency "
           f"{[round(v * 1e6) for v in fit.latency_s]} µs")
-    assert fit.sigma_s == configured
+    assert fit.sigma_s != configured  # learned from the slow wheels too
+    lo, hi = cfg.ekf_tuning().encoder_time_sigma_range_s
+    assert all(lo <= s <= hi for s in fit.sigma_s)
     gated = _gated(log, with_timing(cfg, fit))
     assert max(gated.values()) < 0.01, gated
 
