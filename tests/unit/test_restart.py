@@ -13,7 +13,11 @@ import pytest
 
 from estimator import ekf_cycle as cyc
 from estimator.params import DriveTrain, ImuParams, RobotParams
+from krang_hw.app import feed_kernel as fk
+from krang_hw.app import frame_kernel as frk
 from krang_hw.app.bus_recorder import Recording
+from krang_hw.app.config import KrangConfig
+from krang_hw.app.estimation import FrameEstimator
 from krang_hw.app.feed import EstimatorFeed
 from replay.bulk import read_chunks
 from replay.engine import Replay, Row
@@ -107,3 +111,28 @@ def test_a_log_too_slow_to_be_physical_never_gives_an_impossible_state(
     assert bat.feed.counts == rep.feed.counts
     assert [(r.t, r.state.tobytes(), r.sigma.tobytes()) for r in got] == [
         (r.t, r.state.tobytes(), r.sigma.tobytes()) for r in rows]
+
+
+def test_the_daemons_frame_path_restarts_at_the_same_frame_as_replay(
+        rec: Recording, tmp_path: Path) -> None:
+    """The daemon's path (``FrameEstimator.frame_code``, no Step built) on the poisoned log
+    publishes the replay's states, bit for bit, and none from the poisoned update."""
+    log = write_log(tmp_path / "drive.log", rec.lines)
+    want = [(r.t_frame, r.state.tobytes()) for r in _rows(Replay(start="flying"), log, 1.2)]
+    est = FrameEstimator(KrangConfig.default(), start="flying")
+    got: list[tuple[float, bytes]] = []
+    t0, poisoned = None, False
+    for lf in read_log(log):
+        t0 = lf.frame.timestamp if t0 is None else t0
+        if not poisoned and lf.frame.timestamp - t0 >= 1.2:
+            est.feed.ekf.x[3] = math.nan
+            poisoned = True
+        r = est.frame_code(lf.frame)
+        updated = (r >= 0 and est.route >= frk.R_DMU and r % 4 == fk.UPDATED) or (
+            r == -1 and est.step.imu_update)
+        if updated:
+            e = est.estimate()
+            assert e is not None
+            got.append((e.t, e.state.tobytes()))
+    assert est.feed.counts["restarts"] == 1
+    assert got == want
