@@ -541,14 +541,22 @@ SPEED_LIMIT = 10.0  # m/s, |ẋ|
 
 
 @njit(cache=True)
+def _not_finite(x: Vec, P: Vec) -> bool:
+    """A state or variance not finite, or a negative variance."""
+    for i in range(N):
+        if not (math.isfinite(x[i]) and math.isfinite(P[i, i]) and P[i, i] >= 0.0):
+            return True
+    return False
+
+
+@njit(cache=True)
 def diverged(x: Vec, P: Vec) -> bool:
     """True when the filter is lost for good: a state or variance not finite, a negative
     variance, or the body's pitch, rates or speed past what the robot can do (PHI_LIMIT,
     RATE_LIMIT, SPEED_LIMIT). Gating and recovery cannot bring such a filter back; its
     feed re-initializes it from the sensors (``EstimatorFeed``)."""
-    for i in range(N):
-        if not (math.isfinite(x[i]) and math.isfinite(P[i, i]) and P[i, i] >= 0.0):
-            return True
+    if _not_finite(x, P):
+        return True
     return (abs(x[2]) > PHI_LIMIT or abs(x[3]) > SPEED_LIMIT or abs(x[4]) > RATE_LIMIT
             or abs(x[5]) > RATE_LIMIT)
 
@@ -582,10 +590,8 @@ def health_bits(x: Vec, P: Vec, stats: NDArray[np.int64], last_t: Vec, now: floa
         fill = stats[kern.ST_FILL + i]
         if fill >= 50 and stats[kern.ST_SUM + i] > 0.2 * fill:
             bits |= 1 << (HEALTH_OFTEN + i)
-    bad = False
-    for i in range(N):
-        if not math.isfinite(x[i]) or P[i, i] < 0.0:
-            bad = True
+    bad = _not_finite(x, P)
+    for i in range(N):  # and the covariances
         for j in range(N):
             if not math.isfinite(P[i, j]):
                 bad = True

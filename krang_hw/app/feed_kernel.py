@@ -84,8 +84,7 @@ def _applied(m: int, x: Vec, P: Vec, fs: Vec, ff: Vec, fc: NDArray[np.int64],
         fs[cyc.FS_T] = math.nan
         fc[C_RESTARTS] += 1
         return PRE_INIT
-    for i in range(4):
-        ff[FF_KEPT + i] = x[(0, 1, 3, 4)[i]]
+    ff[FF_KEPT], ff[FF_KEPT + 1], ff[FF_KEPT + 2], ff[FF_KEPT + 3] = x[0], x[1], x[3], x[4]
     ff[FF_KEPT_T] = fs[cyc.FS_T]
     return UPDATED
 
