@@ -82,6 +82,8 @@ class KrangDriver:
                    "callback_errors": 0, "bus_down": 0, "bus_recoveries": 0}
         self.link = LinkHealth(self.io)  # the interface's up/down, from receives and sends
         self.last_imu: ImuSample | None = None
+        # from the last watchdog trip's deadline until its zero frames' send returned (s)
+        self.watchdog_sent_late_s: float | None = None
         self.error: BaseException | None = None
         self._lock = threading.RLock()
         self._stop = threading.Event()
@@ -191,6 +193,9 @@ class KrangDriver:
         with self._lock:
             c = self.proto.counters()
             c["io"] = dict(self.io)
+            tq, late = c.get("torque"), self.watchdog_sent_late_s
+            if isinstance(tq, dict):
+                tq["watchdog_sent_late_ms"] = None if late is None else late * 1e3
             return c
 
     # --- the I/O thread ---
@@ -221,6 +226,22 @@ class KrangDriver:
                     self.on_event(e)
                 except Exception:
                     self.io["callback_errors"] += 1
+
+    def _poll(self) -> None:
+        """The protocol's timers (watchdog, heartbeats, start-up) at a fresh time: the frame
+        just handled, its callbacks and a wait for the lock may have taken a while."""
+        with self._lock:
+            t = self.proto.torque
+            trips = t.counts["watchdog_trips"] if t is not None else 0
+            now = self.clock()
+            events, out = self.proto.poll(now)
+            self._send(out)
+            if t is not None and t.counts["watchdog_trips"] > trips:
+                assert t.watchdog_late_s is not None
+                # the trip's zero frames have left once send returned: the deadline to here
+                # bounds when the bus saw them, scheduling and the GIL included
+                self.watchdog_sent_late_s = t.watchdog_late_s + self.clock() - now
+        self._dispatch(events)
 
     def _run(self) -> None:
         self.rt_status = fifo_this_thread(self.rt_priority)
@@ -258,10 +279,7 @@ class KrangDriver:
                     draining_since = now
                 if now >= next_poll and (draining_since is None
                                          or now - draining_since >= POLL_BACKLOG_S):
-                    with self._lock:
-                        events, out = self.proto.poll(now)
-                        self._send(out)
-                    self._dispatch(events)
+                    self._poll()
                     next_poll = now + POLL_INTERVAL_S
                 if self.on_poll is not None:
                     try:

@@ -188,23 +188,28 @@ def _counts(frames: list[Frame]) -> list[tuple[float, int]]:
 
 
 def _zeroed_within_the_watchdog(cur: list[tuple[float, int]], daemon: Daemon,
-                                hil_scale: float, late_ms: float, gap_ms: float) -> float:
-    """The first command's currents went to zero at its watchdog deadline plus the lateness
-    the torque path reported for that trip (``late_ms``: how late its I/O thread's poll came,
-    the host's scheduling: 13 and 77 ms once each in an emulated guest on a loaded CI host),
-    plus 2 ms of sending on each side, and never before the deadline. The trip came at the
-    first poll past the deadline: the lateness is within the gap from the poll before it
-    (``gap_ms``), however late the host let that poll be. Returns when, on the bus."""
+                                hil_scale: float, tp: dict[str, float]) -> float:
+    """The first command's currents went to zero on the bus past its watchdog deadline, and
+    no later than the trip's zero frames left the daemon (``watchdog_sent_late_ms``: the
+    deadline to the return of their send, on the daemon's clock). Between them lies the
+    host's scheduling of the I/O thread, the GIL included: the poll's lateness (13 and 77 ms
+    once each in an emulated guest on a loaded CI host) and the send after it (30 ms once).
+    The trip came at the first poll past the deadline: its lateness is within the gap from
+    the poll before it, however late the host let that poll be. Returns when, on the bus."""
+    late_ms, gap_ms = tp["watchdog_late_ms"], tp["watchdog_poll_gap_ms"]
+    sent_ms = tp["watchdog_sent_late_ms"]
     t_cmd = next(t for t, c in cur if c != 0)
     t_zero = next(t for t, c in cur if t > t_cmd and c == 0)
     watchdog = daemon.config.protocol_config().limits.watchdog_s
-    late = late_ms * 1e-3
     print(f"\nwatchdog: zero on the bus {(t_zero - t_cmd - watchdog) * 1e3:.1f} ms after the "
           f"{watchdog * 1e3:.0f} ms deadline, the poll {late_ms:.1f} ms late, "
-          f"{gap_ms:.1f} ms after the one before")
+          f"{gap_ms:.1f} ms after the one before, sent {sent_ms:.1f} ms late")
     assert 0.0 <= late_ms <= gap_ms, (late_ms, gap_ms)
+    assert late_ms <= sent_ms, (late_ms, sent_ms)
     assert watchdog - 0.002 * hil_scale <= t_zero - t_cmd, t_zero - t_cmd
-    assert t_zero - t_cmd <= watchdog + late + 0.004 * hil_scale, (t_zero - t_cmd, late)
+    # the bus stamps the command after the daemon took it and the zero before its send
+    # returned: only the two clocks' reading (a few µs) may add
+    assert t_zero - t_cmd <= watchdog + sent_ms * 1e-3 + 0.001, (t_zero - t_cmd, sent_ms)
     return t_zero
 
 
@@ -226,8 +231,7 @@ def test_no_command_for_the_watchdog_time_zeroes_within_the_deadline(
         ctl.torque(5.0)
         h = ctl.wait_health(lambda h: h["protocol"]["torque"]["watchdog_trips"] > before,
                             5 * hil_scale, "the watchdog trip")
-        late_ms = h["protocol"]["torque"]["watchdog_late_ms"]
-        gap_ms = h["protocol"]["torque"]["watchdog_poll_gap_ms"]
+        tp = h["protocol"]["torque"]
         t_end = time.monotonic() + 0.3 * hil_scale
         while time.monotonic() < t_end:
             ctl.torque(5.0)
@@ -236,7 +240,7 @@ def test_no_command_for_the_watchdog_time_zeroes_within_the_deadline(
     finally:
         obs.close()
     cur = _counts(obs.frames)
-    t_zero = _zeroed_within_the_watchdog(cur, daemon, hil_scale, late_ms, gap_ms)
+    t_zero = _zeroed_within_the_watchdog(cur, daemon, hil_scale, tp)
     assert any(c != 0 for t, c in cur if t > t_zero)  # driven again over zenoh
     assert daemon.gate.counts["accepted"] >= 4
 

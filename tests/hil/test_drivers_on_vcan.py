@@ -153,7 +153,8 @@ def test_watchdog_zeroes_current_seen_by_candump(vcan_channel: str, krang: Virtu
         out, _ = dump.communicate(timeout=5 * s)
         assert drv.proto.torque.counts["watchdog_trips"] == 1
         late, gap = drv.proto.torque.watchdog_late_s, drv.proto.torque.watchdog_poll_gap_s
-        assert late is not None and gap is not None
+        sent = drv.watchdog_sent_late_s
+        assert late is not None and gap is not None and sent is not None
     frames = []
     for line in out.splitlines():
         stamp, _, frame = line.split()
@@ -167,13 +168,13 @@ def test_watchdog_zeroes_current_seen_by_candump(vcan_channel: str, krang: Virtu
     latency = {cid: t - (t_last + deadline) for cid, t in first_zero.items()}
     print(f"\nwatchdog: zero current {latency[0x2E2] * 1e3:.1f} ms (left), "
           f"{latency[0x2E9] * 1e3:.1f} ms (right) after the {deadline * 1e3:.0f} ms deadline, "
-          f"the poll {late * 1e3:.1f} ms late")
+          f"the poll {late * 1e3:.1f} ms late, sent {sent * 1e3:.1f} ms late")
     # the trip came at the first poll past the deadline (its lateness within the gap from
-    # the poll before: the host's scheduling), and the zero went out with it: past that
-    # lateness only the sending of the frames may add
-    assert 0.0 <= late <= gap, (late, gap)
+    # the poll before: the host's scheduling), and the zero frames were on the bus before
+    # their send returned (candump's stamps and the driver's clock: a few µs apart)
+    assert 0.0 <= late <= gap and late <= sent, (late, gap, sent)
     for cid in CURRENT_IDS:
-        assert -0.002 * s <= latency[cid] <= late + 0.004 * s, (latency, late)
+        assert -0.002 * s <= latency[cid] <= sent + 0.001, (latency, sent)
     assert krang.left.current == 0.0 and krang.right.current == 0.0
 
 

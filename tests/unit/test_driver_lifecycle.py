@@ -11,8 +11,10 @@ import time
 import can
 import pytest
 
+from krang_hw.amc_codec import Pdo, parse_current_command, pdo_id
 from krang_hw.app.virtual_krang import VirtualKrang
 from krang_hw.driver import KrangDriver
+from krang_hw.frames import Frame
 from krang_hw.imu_stream import ImuStreamParams
 from krang_hw.protocol import ProtocolConfig
 from krang_hw.startup import StartupParams
@@ -132,3 +134,58 @@ def test_a_stall_of_the_io_thread_is_not_taken_for_a_lost_imu() -> None:
         assert drv.proto.imu.state.value == "streaming"
         assert not any(d.lost for d in drv.proto.drives.values())
     vk.stop()
+
+
+def test_a_trip_held_up_by_the_io_thread_is_reported_as_late_as_it_reached_the_bus() -> None:
+    """The watchdog trips on time, but the I/O thread is held up 100 ms between its two zero
+    frames (here in the tap of the left one; on a host, its scheduling or the GIL): the
+    right drive's zero reaches the bus that much late, past ``watchdog_late_s`` (the poll's
+    lateness) but before ``watchdog_sent_late_s`` (the deadline to the send's return)."""
+    ch = f"late-{random.random()}"
+    vk = VirtualKrang(can.Bus(interface="virtual", channel=ch), imu_rate_hz=200.0,
+                      owns_bus=True).start()
+    cfg = ProtocolConfig(drive_timeout_s=0.5, imu=ImuStreamParams(stall_s=0.5),
+                         limits=TorqueLimits(watchdog_s=0.2))
+    left_id = pdo_id(cfg.left_node, Pdo.CURRENT_COMMAND)
+    right_id = pdo_id(cfg.right_node, Pdo.CURRENT_COMMAND)
+    seen = can.Bus(interface="virtual", channel=ch)
+    stall = {"armed": False, "done": False}
+    drv: KrangDriver
+
+    def on_frame(frame: Frame, direction: str) -> None:
+        t = drv.proto.torque
+        if (stall["armed"] and direction == "tx" and t is not None and t.tripped is not None
+                and frame.can_id == left_id and parse_current_command(frame)[1] == 0):
+            stall["armed"], stall["done"] = False, True
+            time.sleep(0.1)
+
+    drv = KrangDriver(can.Bus(interface="virtual", channel=ch), cfg, owns_bus=True,
+                      on_frame=on_frame)
+    try:
+        with drv:
+            drv.start(timeout_s=10.0)
+            while seen.recv(0.0) is not None:  # what start-up sent
+                pass
+            stall["armed"] = True
+            drv.command(10.0, 10.0)
+            time.sleep(0.6)
+            assert stall["done"]
+            t = drv.proto.torque
+            assert t is not None and t.counts["watchdog_trips"] == 1
+            late, sent = t.watchdog_late_s, drv.watchdog_sent_late_s
+            tq = drv.counters()["torque"]
+            assert isinstance(tq, dict) and sent is not None
+            assert tq["watchdog_sent_late_ms"] == sent * 1e3
+        stamps = []
+        while (m := seen.recv(0.0)) is not None:
+            if m.arbitration_id == right_id:
+                stamps.append((m.timestamp, parse_current_command(Frame(m.arbitration_id,
+                                                                         bytes(m.data)))[1]))
+    finally:
+        seen.shutdown()
+        vk.stop()
+    assert late is not None and late + 0.095 <= sent < 0.2, (late, sent)
+    t_cmd = next(ts for ts, c in stamps if c != 0)
+    t_zero = next(ts for ts, c in stamps if ts > t_cmd and c == 0)
+    # on the bus: past the poll's lateness by the held-up time, before the send returned
+    assert 0.2 + late + 0.095 <= t_zero - t_cmd <= 0.2 + sent + 0.001, (t_zero - t_cmd, sent)
