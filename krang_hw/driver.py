@@ -227,19 +227,20 @@ class KrangDriver:
                 except Exception:
                     self.io["callback_errors"] += 1
 
-    def _poll(self) -> None:
-        """The protocol's timers (watchdog, heartbeats, start-up) at a fresh time: the frame
-        just handled, its callbacks and a wait for the lock may have taken a while."""
+    def _poll(self, now: float) -> None:
+        """The protocol's timers (watchdog, liveness, start-up) at ``now``, the time the
+        loop read its last frame: if handling that frame held the thread up, the frames
+        queued meanwhile are taken before the timers judge (``BACKLOG_LAG_S``)."""
         with self._lock:
             t = self.proto.torque
             trips = t.counts["watchdog_trips"] if t is not None else 0
-            now = self.clock()
             events, out = self.proto.poll(now)
             self._send(out)
             if t is not None and t.counts["watchdog_trips"] > trips:
                 assert t.watchdog_late_s is not None
                 # the trip's zero frames have left once send returned: the deadline to here
-                # bounds when the bus saw them, scheduling and the GIL included
+                # bounds when the bus saw them, scheduling, the GIL and a held-up frame
+                # before the poll included
                 self.watchdog_sent_late_s = t.watchdog_late_s + self.clock() - now
         self._dispatch(events)
 
@@ -279,7 +280,7 @@ class KrangDriver:
                     draining_since = now
                 if now >= next_poll and (draining_since is None
                                          or now - draining_since >= POLL_BACKLOG_S):
-                    self._poll()
+                    self._poll(now)
                     next_poll = now + POLL_INTERVAL_S
                 if self.on_poll is not None:
                     try:
