@@ -60,8 +60,8 @@ bench: $(STAMP)
 bench-accuracy: $(STAMP)
 	$(PY) bench/bench_estimators.py --runs 50 --out bench-out
 
-# numba caches each kernel by its own source file only: a caller's cache outlives an edit
-# of a kernel it calls, so clean removes them all
+# the kernels' cache is .numba-cache/<digest of their sources> (estimator/kernel_cache.py);
+# the find removes what numba kept beside the sources before that
 clean:
-	rm -rf $(VENV) demo-out bench-out .pytest_cache
+	rm -rf $(VENV) demo-out bench-out .pytest_cache .numba-cache
 	find estimator krang_hw replay -name '*.nbi' -delete -o -name '*.nbc' -delete

@@ -24,11 +24,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from estimator import ekf_kernel as kern
 from estimator.ekf_kernel import N_SLOTS, OUT_SIZE, SENSOR_DIMS, SENSOR_OFFSETS, N, _Layout
+from estimator.kernel_cache import njit
 
 Vec = NDArray[np.float64]
 

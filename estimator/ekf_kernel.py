@@ -16,11 +16,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from estimator.imu_kinematics import specific_force_into
 from estimator.kane_kernel import BL, BR, GRAV, KAPPA, qdd_jacobians_into, wheel_rates
+from estimator.kernel_cache import njit
 
 __all__ = ["LIN_SIZE", "N_SENSOR_ROWS", "OUT_SIZE", "SENSORS", "SENSOR_DIMS",
            "SENSOR_OFFSETS", "STATS_SIZE", "TC_SIZE", "linearize", "measure", "predict",

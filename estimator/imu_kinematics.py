@@ -10,8 +10,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
+
+from estimator.kernel_cache import njit
 
 __all__ = ["body_rate", "point_acceleration", "sensor_matrix", "specific_force",
            "specific_force_and_partials", "specific_force_into", "specific_force_partials"]

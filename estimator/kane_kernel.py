@@ -16,9 +16,9 @@ functions to machine code without fast-math, so results are IEEE-exact and repea
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
+from estimator.kernel_cache import njit
 from estimator.params import RobotParams
 
 __all__ = ["model_constants", "qdd_jacobians_into", "solve_acc", "terms", "wheel_rates"]

@@ -19,11 +19,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from estimator import ekf_cycle as cyc
 from estimator import ekf_kernel as kern
+from estimator.kernel_cache import njit
 from krang_hw.app import feed_kernel as fk
 from krang_hw.app.frame_kernel import FAULT, N_IDS, R_PYTHON, ST_MASK, ST_VALUE, decode
 

@@ -25,9 +25,9 @@ from pathlib import Path
 from typing import IO
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
+from estimator.kernel_cache import njit
 from replay.logs import (
     GZIP_ERRORS,
     LogFrame,

@@ -20,11 +20,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from estimator import ekf_cycle as cyc
 from estimator.ekf_kernel import N_SENSOR_ROWS, SENSOR_OFFSETS, _Layout
+from estimator.kernel_cache import njit
 
 Vec = NDArray[np.float64]
 

@@ -18,10 +18,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from estimator import ekf_kernel as kern
+from estimator.kernel_cache import njit
 from krang_hw.amc_codec import Pdo
 from krang_hw.app import feed_kernel as fk
 from krang_hw.dmu_codec import ACCEL_ID, RATE_ID, DmuHalf

@@ -13,10 +13,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from estimator.kane_kernel import solve_acc, wheel_rates
+from estimator.kernel_cache import njit
 
 Vec = NDArray[np.float64]
 
