@@ -102,15 +102,20 @@ class EkfTuning:
 
     # torque disturbance states d_L, d_R (Gauss-Markov): spread and correlation time
     torque_abs_sigma: float = 0.05  # N·m per wheel
-    torque_rel_sigma: float = 0.01  # of the commanded torque
+    # 3 %, not the simulator's 1 %: it also carries the model's own error, a heavier
+    # robot or a higher centre of mass accelerating less per N·m than the model says (the
+    # plant's body 5 % heavier with its centre of mass 5 % higher: ANEES 24 → 9, φ RMSE
+    # 0.038° → 0.027° in accel_brake; on the matched plant within ±0.001°)
+    torque_rel_sigma: float = 0.03  # of the commanded torque
     friction_sigma: float = 0.002  # N·m·s/rad × |wheel rate relative to the body|
     torque_corr_s: float = 0.02  # s
     efficiency_walk: float = 2e-4  # 1/√s (η, b: nearly constant; temperature, wear)
     friction_walk: float = 2e-3  # N·m·s/rad/√s
-    # half of what it was: shoves raise it through the push alarm (below), so quiet
-    # driving is not estimated with a shove's uncertainty (at 3 N the alarm catches a
-    # 60 N push too late: balance_push ANEES 9.9, above its 4-run band; at 5 N 8.3)
-    push_sigma: float = 5.0  # N, stationary spread of the push force
+    # small: shoves raise it through the push alarm (below), so quiet driving is not
+    # estimated with a shove's uncertainty; its average over a few seconds is what φ cannot
+    # be told from (2 N at 0.9 m is 0.18° of tilt), so it bounds a flying start's φ: worst
+    # of 10 runs at 200 Hz 0.114° at 5 N, 0.085° at 2 N (with the alarm's level kept)
+    push_sigma: float = 2.0  # N, stationary spread of the push force
     push_time_s: float = 0.3  # its correlation time
     push_point: tuple[float, float, float] = (0.0, 0.9, 0.0)  # m, x1y1z1
     # small: the model is trusted, which is what makes the accelerometer bias along the
@@ -149,8 +154,8 @@ class EkfTuning:
     # 12.4 at 200 Hz, where fewer samples in the 10 ms smooth it less
     push_alarm_probability: float = 1e-4
     push_alarm_s: float = 0.01  # s, smoothing
-    # 1600 × (5 N)²: the alarm's level, (200 N)² over the correlation time, as before
-    push_alarm_gain: float = 1600.0  # × the push force's process noise during the alarm
+    # 10,000 × (2 N)²: the alarm's level, (200 N)² over the correlation time, as before
+    push_alarm_gain: float = 10000.0  # × the push force's process noise during the alarm
     push_alarm_torque_gain: float = 20.0  # on torque_abs_sigma, during the alarm
     gate_probability: float = 0.99999  # χ² gate: updates with a NIS beyond it are gated
     max_late_s: float = 0.005  # older samples are dropped

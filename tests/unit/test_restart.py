@@ -91,12 +91,13 @@ def _stretched(lines: list[str], factor: float) -> list[str]:
 
 def test_a_log_too_slow_to_be_physical_never_gives_an_impossible_state(
         rec: Recording, tmp_path: Path) -> None:
-    """A log played 48 times slower than recorded (as a HIL test's slowed guest receives
-    it): a robot that falls 48 times too slowly for the model. The filter diverges (it
-    once reached NaN) and restarts; every published state stays possible, and the compiled
-    batched loop makes the same restarts bit for bit."""
+    """A log played 200 times slower than recorded (a HIL test's slowed guest received
+    one 48 times slower, which diverged to NaN then): a robot that falls far too slowly
+    for the model. The filter diverges and restarts (about 40 times; at 48 times slower
+    whether it diverges at all depends on the tuning); every published state stays
+    possible, and the compiled batched loop makes the same restarts bit for bit."""
     lines = rec.lines
-    log = write_log(tmp_path / "slow.log", _stretched(lines[len(lines) // 5:][:3000], 48.0))
+    log = write_log(tmp_path / "slow.log", _stretched(lines[len(lines) // 5:][:3000], 200.0))
     rep = Replay(start="flying")
     rows = _rows(rep, log)
     st = np.array([r.state for r in rows])
