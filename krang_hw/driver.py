@@ -59,6 +59,18 @@ class WheelState:
     age_s: float | None
 
 
+@dataclass(frozen=True)
+class DriverStatus:
+    """What a health report shows of the driver, read at one moment (``KrangDriver.status``)."""
+
+    counters: dict[str, object]
+    wheels: dict[Side, WheelState]
+    lost: dict[Side, bool]
+    imu: str  # the DMU stream's state
+    tripped: str | None  # the torque path's trip reason (name), None when clear
+    latched: bool
+
+
 def to_message(frame: Frame) -> can.Message:
     return can.Message(arbitration_id=frame.can_id, data=frame.data, is_extended_id=False)
 
@@ -188,6 +200,18 @@ class KrangDriver:
             age = None if d.last_feedback is None else self.clock() - d.last_feedback
             return WheelState(d.position, d.velocity, d.current, d.statusword,
                               d.state.value if d.state else None, age)
+
+    def status(self) -> DriverStatus:
+        """Counters, both wheels, the DMU's and the torque path's state under the I/O
+        thread's lock: a report never shows a latch already cleared beside a drive's state
+        from before the reset enabled it (read one by one, a HIL test once saw that)."""
+        with self._lock:
+            tp = self.proto.torque
+            return DriverStatus(self.counters(), {s: self.wheel(s) for s in Side},
+                                {s: self.proto.drives[s].lost for s in Side},
+                                self.proto.imu.state.value,
+                                tp.tripped.name if tp and tp.tripped else None,
+                                bool(tp and tp.latched))
 
     def counters(self) -> dict[str, object]:
         with self._lock:

@@ -207,6 +207,9 @@ class KrangProtocol:
         return out
 
     def _on_startup_done(self, d: _Drive) -> None:
+        sw = d.startup.statusword
+        if sw is not None:  # read back just now: newer than the last TPDO's statusword
+            d.statusword, d.state = sw, state_of(sw)
         if d.scaling is None:
             self._on_drive_ready(d)
         if d.side in self._resetting:

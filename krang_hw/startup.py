@@ -276,6 +276,11 @@ class DriveStartup:
             " ms")
 
     @property
+    def statusword(self) -> int | None:
+        """The statusword read back by the start-up's last step (None before it)."""
+        return self._uploads.get((STATUSWORD, 0))
+
+    @property
     def done(self) -> bool:
         return self.state in (StartupState.DONE, StartupState.FAILED)
 

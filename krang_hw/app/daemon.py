@@ -399,22 +399,18 @@ class Daemon:
                              "bus": bus, "bus_budget_percent": self.budget_percent}
         ok = True
         if drv is not None:
-            c = drv.counters()
-            proto = drv.proto
+            st = drv.status()  # one moment: the latch and the drives' states agree
             drives = {}
             for side in Side:
-                w = drv.wheel(side)
+                w = st.wheels[side]
                 drives[side.value] = {"state": w.state, "statusword": w.statusword,
-                                      "age_s": w.age_s, "lost": proto.drives[side].lost}
-                ok &= w.state == "operation enabled" and not proto.drives[side].lost
-            tp = proto.torque
-            h.update({"drives": drives, "protocol": c,
-                      "imu": proto.imu.state.value,
+                                      "age_s": w.age_s, "lost": st.lost[side]}
+                ok &= w.state == "operation enabled" and not st.lost[side]
+            h.update({"drives": drives, "protocol": st.counters, "imu": st.imu,
                       "link": {"down": drv.link.down, "error": drv.link.error},
                       "io_scheduler": drv.rt_status,
-                      "torque": {"tripped": tp.tripped.name if tp and tp.tripped else None,
-                                 "latched": bool(tp and tp.latched)}})
-            ok &= proto.imu.state.value == "streaming" and not drv.link.down
+                      "torque": {"tripped": st.tripped, "latched": st.latched}})
+            ok &= st.imu == "streaming" and not drv.link.down
         if self.listener is not None:
             lc = self.listener.counts
             h["listen"] = {**lc, "down": self.listener.link.down,

@@ -9,8 +9,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from krang_hw.amc_codec import parse_current_command
-from krang_hw.protocol import DriveFault, ImuLost, ProtocolConfig
+from krang_hw.amc_codec import Pdo, parse_current_command, pdo_id
+from krang_hw.ds402 import DriveState
+from krang_hw.protocol import DriveFault, ImuLost, ProtocolConfig, Side
 from krang_hw.scaling import DriveScaling
 from krang_hw.torque import TorqueLimits, TorquePath, TripReason
 from tests.unit.harness import PureBus
@@ -177,3 +178,26 @@ def test_fault_reset_on_request_restores_torque() -> None:
     _drive(bus, 5)
     assert bus.left.state.value == "operation enabled"
     assert bus.left.current > 10 and bus.right.current > 10
+
+
+def test_the_latch_clears_with_the_drive_state_enabled() -> None:
+    """When the reset's start-up clears the latch, the drive's state is the one its
+    read-back statusword says (operation enabled), not the older one of its last TPDO (here
+    the fault's: the drive's TPDOs held back during the reset, as a busy bus may): a health
+    report never shows the motors free beside a drive that is not enabled."""
+    bus = _running_bus()
+    _drive(bus, 5)
+    bus.left.fault()
+    _drive(bus, 5)
+    tpdo = {pdo_id(bus.config.left_node, k) for k in (Pdo.POSITION, Pdo.VELOCITY,
+                                                      Pdo.CURRENT, Pdo.STATUSWORD)}
+    due = bus.left.due
+    bus.left.due = lambda now: [f for f in due(now) if f.can_id not in tpdo]  # type: ignore
+    bus.send(bus.proto.reset_faults(bus.now))
+    for _ in range(200):
+        bus.step()
+        if not bus.proto.torque.latched:
+            break
+    assert not bus.proto.torque.latched
+    d = bus.proto.drives[Side.LEFT]
+    assert d.state == DriveState.OPERATION_ENABLED and not d.lost
