@@ -7,7 +7,8 @@ Both filters have the same 21 states, noise and measurement models and call the 
 compiled model code for f(x) and h(x); the baseline uses filterpy's own ``update`` (inverse
 of S, no Joseph form) three times per cycle and central finite differences for F and every
 H, where ours uses the analytic Jacobians, one batched Joseph update and the compiled cycle.
-Target (issue 5): median ≤ 60 µs and ≥ 3× faster than the baseline.
+Targets: median ≤ 60 µs and ≥ 3× faster than the baseline (issue 5); median ≤ 40 µs
+(issue 11, with the real-bus states and rules).
 """
 
 from __future__ import annotations
@@ -128,7 +129,8 @@ def main() -> None:
     print(f"  first KrangEkf of the process (loads the compiled kernels): {load_s:.2f} s")
     speedup = np.median(base) / np.median(ours)
     print(f"  speed-up {speedup:.1f}x (target ≥ 3x: {'ok' if speedup >= 3 else 'MISSED'}); "
-          f"median target ≤ 60 µs: {'ok' if np.median(ours) <= 60 else 'MISSED'}")
+          f"median target ≤ 60 µs (issue 5): {'ok' if np.median(ours) <= 60 else 'MISSED'}, "
+          f"≤ 40 µs (issue 11): {'ok' if np.median(ours) <= 40 else 'MISSED'}")
 
 
 if __name__ == "__main__":
