@@ -443,6 +443,9 @@ def update(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F: Vec
         zz[SENSOR_OFFSETS[ENC_R]] = z[SENSOR_OFFSETS[ENC_R]] - fs[FS_ENC_OFFSET + 1]
     if not predict_to(mc, tc, cc, x, P, tau, lin, F, Q, fs, ist, pend, t):
         return LATE
+    # what predict_to left between the filter's time and the sample's (less than
+    # min_predict_s, or late): the encoders' model reads their angles at the sample's time
+    tc[kern.SAMPLE_AHEAD] = t - fs[FS_T]
     for i in range(2):
         slot = ENC_L + i
         if present & (1 << slot) and not math.isnan(fs[FS_SLIP_SINCE + i]):
@@ -456,6 +459,7 @@ def update(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F: Vec
     m = kern.measure(mc, tc, x, P, tau, lin, _rows(zz, present, 0), _rows(zz, present, 1),
                      _rows(zz, present, 2), _rows(zz, present, 3), _rows(zz, present, 4),
                      _rows(zz, present, 5), t, out, K, stats, last_t)
+    tc[kern.SAMPLE_AHEAD] = 0.0
     for slot in range(N_SLOTS):
         if present & (1 << slot):
             fs[FS_LAST_OUT_T + slot] = t

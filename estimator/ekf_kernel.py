@@ -70,6 +70,10 @@ Q_RATE = _tc.field(N)  # process noise per second of each state (diagonal)
 GATES = _tc.field(13)  # χ² gate by measurement dimension 0..12
 VAR_ENC_TIME = _tc.field(2)  # s², left/right timestamp spread of the drives' frames
 ZERO_RATE = _tc.field(2)  # rad/s, left/right wheel rate (to the body) where the zero was taken
+# s, how far the sample being applied lies after the filter's time (set by ekf_cycle.update
+# around the update, 0 otherwise): a sample closer than min_predict_s, or late, is applied
+# without a predict to its own time, and the encoder model reads its angle that far ahead
+SAMPLE_AHEAD = _tc.field()
 TC_SIZE = _tc.size
 
 # the linearization buffer ``lin`` (LIN_SIZE,): J = ∂qdd/∂state (3,21), qdd (3,),
@@ -300,11 +304,13 @@ def _wheel_row(mc: Vec, tc: Vec, x: Vec, row: int, base: int, sign: float, h: Ve
         # zero, read the same way at the wheel rate ω₀ (a flying start), carries -ω₀ δ
         dl = x[18 + side]
         dw = rate - tc[ZERO_RATE + side]
-        h[row] -= dw * dl
+        # and the sample lies SAMPLE_AHEAD after the filter's time: θ + ω·ahead
+        ahead = tc[SAMPLE_AHEAD]
+        h[row] += rate * ahead - dw * dl
         H[row, 18 + side] = -dw
-        H[row, 3] = -dl * mc[BR]
-        H[row, 4] = -dl * sign * mc[BL]
-        H[row, 5] = -dl
+        H[row, 3] = (ahead - dl) * mc[BR]
+        H[row, 4] = (ahead - dl) * sign * mc[BL]
+        H[row, 5] = ahead - dl
         # a frame stamped σ_t off its sampling instant is off by (wheel rate) σ_t
         R[row, row] = tc[VAR_ENC] + rate * rate * tc[VAR_ENC_TIME + side]
     else:
