@@ -220,7 +220,7 @@ class DriveStartup:
         return []
 
     def _finish(self, now: float) -> None:
-        sw = self._uploads.get((STATUSWORD, 0))
+        sw = self.statusword
         kp = self._uploads[K_P]
         ks = self._uploads[SWITCHING_FREQUENCY] / 65536.0 * 1000.0
         ki = self._uploads[K_I]
