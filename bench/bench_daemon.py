@@ -3,10 +3,12 @@
 1. Live: ``krang run --sim`` (the virtual Krang in its child process) with the reference
    LQR as a zenoh client (``krang control``, 500 Hz), for ``--seconds``: the daemon
    process's CPU per second of robot time, frame → zenoh-put latency of the state (p50, p99,
-   max), frames/s and drops, MCAP bytes per minute — read from its own ``/health``. A
-   frame's stamp is the instant the virtual device's frame was due (as a kernel stamps a
-   real device's on arrival), so a simulator that fell behind on a loaded host adds its
-   lag; "reception → put" is the daemon's part alone. Twice:
+   max), frames/s and drops, MCAP bytes per minute — read from its own ``/health``. The
+   latency runs from the frame's arrival at the daemon's socket (the virtual device's send:
+   what a kernel stamps a frame with), so it holds the time the frame waited there for the
+   busy daemon; "reception → put" starts when the daemon's thread took it; "stamp → put"
+   from the frame's stamp, the instant its step was due, adds the simulator's own lag (a
+   Python loop on a loaded host, sending late). Twice:
    the CAN I/O thread on the normal scheduler (the baseline), then SCHED_FIFO
    (``[daemon] rt_priority``, ``--rt-priority``; needs root or CAP_SYS_NICE).
 2. Per frame, on the frames that run logged: the project's ``Pipeline`` (one frame order,
@@ -82,11 +84,13 @@ def live(seconds: float, out: Path, rt_priority: int = 0) -> Path:
           f"CAN thread: {last['io_scheduler']}):")
     print(f"  daemon CPU            {np.median(cpu):5.1f}% of one core (median of 10 Hz "
           f"samples; p90 {np.percentile(cpu, 90):.1f}%)")
-    print(f"  frame → zenoh put     p50 {lat['p50'] * 1e3:.2f} ms  p99 {lat['p99'] * 1e3:.2f} ms"
-          f"  max {lat['max'] * 1e3:.2f} ms  ({lat['n']} states; from the frame's stamp)")
-    pr = last["processing_s"]
-    print(f"  reception → put       p50 {pr['p50'] * 1e3:.2f} ms  p99 {pr['p99'] * 1e3:.2f} ms"
-          f"  max {pr['max'] * 1e3:.2f} ms  (from the daemon's receive thread taking the frame)")
+    def line(name: str, q: dict, what: str) -> None:
+        print(f"  {name:21s} p50 {q['p50'] * 1e3:.2f} ms  p99 {q['p99'] * 1e3:.2f} ms  max "
+              f"{q['max'] * 1e3:.2f} ms  ({what})")
+
+    line("frame → zenoh put", lat, f"{lat['n']} states; from the frame's arrival")
+    line("reception → put", last["processing_s"], "from the daemon's thread taking it")
+    line("stamp → put", last["stamp_latency_s"], "from when the sim's step was due")
     print(f"  frames                {np.median(rates):.0f}/s; dropped: log "
           f"{log['dropped_full'] + log['dropped_error']}, zenoh "
           f"{last['zenoh'].get('put_errors', 0)}; late EKF samples "

@@ -5,9 +5,16 @@ child process (``krang run --sim``) on machines without CAN: in one process thei
 threads would share one GIL, and together they need more than one core (measured: 110% of
 a core, frames 5 ms late).
 
-Datagrams: a CAN frame is ``b"F"`` + f64 timestamp + u16 id + u8 length + 8 data bytes;
-any other first byte is an out-of-band record (the simulator's truth, a release command),
-handed to ``on_record`` and not returned by ``recv``."""
+Datagrams: a CAN frame is ``b"F"`` + f64 timestamp + u16 id + u8 length + 8 data bytes +
+f64 host clock at the send; any other first byte is an out-of-band record (the simulator's
+truth, a release command), handed to ``on_record`` and not returned by ``recv``.
+
+The send instant is what a kernel would stamp the frame with on arrival. The virtual Krang
+stamps its frames with the instant their step was due instead (the EKF's measurement
+times, as a device keeping its schedule gives them), and a Python loop on a loaded host
+sends them late by up to milliseconds; after a receive, ``arrival`` holds the last frame's
+send instant, so that the daemon's latency is measured from its frame's arrival, as on a
+real bus, and the simulator's lag apart from it."""
 
 from __future__ import annotations
 
@@ -24,7 +31,7 @@ from krang_hw.frames import NOT_MODELLED, Frame, NotModelled
 
 __all__ = ["PairBus", "bus_pair"]
 
-_FRAME = struct.Struct("<cdHB8s")
+_FRAME = struct.Struct("<cdHB8sd")
 
 
 class PairBus(can.BusABC):
@@ -37,6 +44,7 @@ class PairBus(can.BusABC):
         self.on_record = on_record
         self.channel_info = f"socket pair '{channel}'"
         self.closed_by_peer = False
+        self.arrival = 0.0  # s, host clock: the last received frame's send instant
         super().__init__(channel=channel, **kwargs)  # type: ignore[arg-type]
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -47,7 +55,8 @@ class PairBus(can.BusABC):
     def send_frame(self, can_id: int, data: bytes, stamp: float) -> None:
         """``send`` without a python-can Message: the virtual Krang's 7,000 frames a second
         (a Message is about a tenth of its sim process's work)."""
-        self._send(_FRAME.pack(b"F", stamp, can_id, len(data), data.ljust(8, b"\0")))
+        self._send(_FRAME.pack(b"F", stamp, can_id, len(data), data.ljust(8, b"\0"),
+                               time.time()))
 
     def send_record(self, record: bytes) -> None:
         """An out-of-band datagram (first byte not ``F``)."""
@@ -92,7 +101,7 @@ class PairBus(can.BusABC):
         d = self._datagram(timeout)
         if d is None:
             return None, False
-        _, ts, cid, n, payload = _FRAME.unpack(d)
+        _, ts, cid, n, payload, self.arrival = _FRAME.unpack(d)
         return can.Message(timestamp=ts, arbitration_id=cid, data=payload[:n],
                            is_extended_id=False, channel=self.channel_info), False
 
@@ -102,7 +111,7 @@ class PairBus(can.BusABC):
         d = self._datagram(timeout)
         if d is None:
             return None
-        _, ts, cid, n, payload = _FRAME.unpack(d)
+        _, ts, cid, n, payload, self.arrival = _FRAME.unpack(d)
         if cid > 0x7FF or n > 8:
             return NOT_MODELLED
         return Frame(cid, payload[:n], ts)

@@ -90,8 +90,14 @@ class Pipeline:
         self.seq = 0
         self.est: FrameEstimator | None = None
         self.bus = BusMonitor(float(config.tables["bus"]["bitrate"]))
-        self.latency = Latency()  # frame's stamp → state out
+        self.latency = Latency()  # frame's kernel stamp (its arrival at the host) → state out
         self.processing = Latency()  # frame's reception here → state out
+        # where a bus's frame stamps are not their arrival (the virtual Krang's socket pair:
+        # when the step was due): the arrival of the frame just read, and the latency from
+        # the stamp apart (it adds the simulator's lag)
+        self.arrival: Callable[[], float] | None = None
+        self.stamp_latency = Latency()
+        self._kernel_t = 0.0
         self.start_requested = False
         self.on_state: Callable[[dict[str, Any]], None] | None = None
         self.on_start: Callable[[], None] | None = None
@@ -128,6 +134,8 @@ class Pipeline:
             est = self.est
             if est is None:
                 return
+            self._kernel_t = (f.timestamp if self.arrival is None or direction != "rx"
+                              else self.arrival())
             try:
                 self._estimate(est, f, seq, arrived)
             except Exception:  # never let the estimator take the CAN path down
@@ -194,10 +202,13 @@ class Pipeline:
         msg = messages.state(e.t, e.state, e.sigma, e.torque_source, est.ok(), time.time_ns())
         data = messages.encode_state(msg)
         if self.publish is not None:
-            self.publish("state", data, frame_t)  # latency measured when it is out
+            self.publish("state", data, self._kernel_t)  # latency measured when it is out
         else:
-            self.latency.add(time.time() - frame_t)
-        self.processing.add(time.time() - arrived)
+            self.latency.add(time.time() - self._kernel_t)
+        now = time.time()
+        self.processing.add(now - arrived)
+        if self.arrival is not None:
+            self.stamp_latency.add(now - frame_t)
         if self.log is not None:
             self.log.write("state", int(e.t * 1e9), data)
         self.counts["states"] += 1
@@ -324,6 +335,7 @@ class Daemon:
         self._sim_bus = bus
         if self.pipe is not None:
             self.pipe.truth = lambda: (truth[0], truth[1])
+            self.pipe.arrival = lambda: bus.arrival
         return bus
 
     def _open_log(self, budget: str) -> McapLog | None:
@@ -442,6 +454,8 @@ class Daemon:
         h["cpu"] = self.cpu.snapshot()
         h["latency_s"] = pipe.latency.percentiles()
         h["processing_s"] = pipe.processing.percentiles()
+        if pipe.arrival is not None:
+            h["stamp_latency_s"] = pipe.stamp_latency.percentiles()
         if self.log is not None:
             st = self.log.status()
             h["log"] = st

@@ -169,6 +169,7 @@ def run_pipeline_demo(out_dir: str | Path = "demo-out", duration_s: float = 24.0
     tp = h.get("protocol", {}).get("torque", {})
     shutdown = 1 if (h.get("torque") or {}).get("tripped") == "SHUTDOWN" else 0
     lat = h.get("latency_s", {})
+    stamp = h.get("stamp_latency_s", {})
     log = h.get("log", {})
     fallen = bool(np.max(np.abs(tr[:n, 3])) > math.radians(30))
     bus = h_mid.get("bus", {})
@@ -190,7 +191,10 @@ def run_pipeline_demo(out_dir: str | Path = "demo-out", duration_s: float = 24.0
                                          "shutdown's zero)"),
         ("frame → zenoh latency", "-" if lat.get("p50") is None else
          f"p50 {lat['p50'] * 1e3:.2f} ms, p99 {lat['p99'] * 1e3:.2f} ms, max "
-         f"{lat['max'] * 1e3:.2f} ms"),
+         f"{lat['max'] * 1e3:.2f} ms (from its arrival)"),
+        ("  from its stamp", "-" if stamp.get("p50") is None else
+         f"p50 {stamp['p50'] * 1e3:.2f} ms, p99 {stamp['p99'] * 1e3:.2f} ms (the step's due "
+         "instant: adds the simulator's lag)"),
         ("MCAP", f"{files[-1]} ({files[-1].stat().st_size / 1e6:.1f} MB, "
                  f"{log.get('written', 0)} records, "
                  f"{log.get('dropped_full', 0) + log.get('dropped_error', 0)} dropped)"),

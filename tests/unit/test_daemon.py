@@ -104,6 +104,12 @@ def test_state_is_published_and_the_robot_balances(run: dict) -> None:
     # stood at its equilibrium)
     assert run["accepted_before_bad"] > 0.8 * run["ctl"]["commands"]
     assert any(s["torque_source"] == "commanded" for s in st)
+    # the latency from each state's frame's arrival, and apart from it the one from its
+    # stamp (when the virtual Krang's step was due), which also holds the simulator's lag
+    h = run["health"]
+    lat, stamp = h["latency_s"], h["stamp_latency_s"]
+    assert lat["n"] > 1500 and stamp["n"] > 1500
+    assert 0.0 < lat["p50"] <= stamp["p50"]
 
 
 def test_only_the_authorized_controller_commands(run: dict) -> None:

@@ -38,3 +38,24 @@ def test_frames_both_ways_stamped_at_send_and_records_kept_apart() -> None:
         b.recv(timeout=1.0)
     assert b.closed_by_peer
     b.shutdown()
+
+
+def test_a_frame_keeps_its_stamp_and_its_arrival_is_the_send_instant() -> None:
+    """The virtual Krang stamps a frame with when its step was due; the daemon's latency
+    starts at the frame's arrival (the send), as a kernel's receive stamp would."""
+    a, b = bus_pair("t")
+    try:
+        due = time.time() - 0.5  # a sender half a second behind its schedule
+        t0 = time.time()
+        a.send_frame(0x2E3, b"\x27\x00\x01\x02\x03\x04", due)
+        t1 = time.time()
+        f = b.recv_frame(1.0)
+        assert f.timestamp == due
+        assert t0 <= b.arrival <= t1
+        a.send(can.Message(timestamp=due, arbitration_id=0x40, data=b"",
+                           is_extended_id=False))
+        m = b.recv(timeout=1.0)
+        assert m.timestamp == due and t1 <= b.arrival <= time.time()
+    finally:
+        a.shutdown()
+        b.shutdown()
