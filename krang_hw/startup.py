@@ -35,8 +35,8 @@ from krang_hw.canopen_codec import (
 from krang_hw.ds402 import OPERATION_ENABLED_MASK, state_of
 from krang_hw.frames import Frame, ProtocolError
 
-__all__ = ["DriveConstants", "DriveStartup", "StartupParams", "StartupState", "Step",
-           "startup_steps"]
+__all__ = ["K_I", "K_P", "SWITCHING_FREQUENCY", "DriveConstants", "DriveStartup",
+           "StartupParams", "StartupState", "Step", "raw_constants", "startup_steps"]
 
 CONTROLWORD, STATUSWORD, MODES_OF_OPERATION = 0x6040, 0x6041, 0x6060
 CURRENT_MODE = 4
@@ -133,6 +133,12 @@ class DriveConstants:
     k_i: int
 
 
+def raw_constants(uploads: dict[tuple[int, int], int]) -> tuple[int, float, int]:
+    """(k_p in 0.1 A, k_s in Hz, k_i) from the uploaded values of K_P,
+    SWITCHING_FREQUENCY (fixed point, value / 65536 = kHz) and K_I, unchecked."""
+    return (uploads[K_P], uploads[SWITCHING_FREQUENCY] / 65536.0 * 1000.0, uploads[K_I])
+
+
 class StartupState(enum.Enum):
     IDLE = "idle"
     RUNNING = "running"
@@ -221,9 +227,7 @@ class DriveStartup:
 
     def _finish(self, now: float) -> None:
         sw = self.statusword
-        kp = self._uploads[K_P]
-        ks = self._uploads[SWITCHING_FREQUENCY] / 65536.0 * 1000.0
-        ki = self._uploads[K_I]
+        kp, ks, ki = raw_constants(self._uploads)
         if sw is None or (sw & OPERATION_ENABLED_MASK[0]) != OPERATION_ENABLED_MASK[1]:
             st = state_of(sw) if sw is not None else None
             self._i = len(self.steps) - 1

@@ -120,6 +120,20 @@ def run(args: argparse.Namespace) -> int:
               f"{info.begin_seq}, start '{start}'"
               + (f" (left the stand after frame {info.start_after_seq})"
                  if info.start_after_seq is not None else ""), file=sys.stderr)
+    else:
+        # a log from the robot's power-up: the constants its drives reported
+        from krang_hw.protocol import Side
+        from replay.startup_scan import logged_constants
+
+        dr = cfg.tables["drives"]
+        nodes = {Side.LEFT: int(dr["left_node_id"]), Side.RIGHT: int(dr["right_node_id"])}
+        try:
+            found = logged_constants((lf.frame for lf in read_log(args.log)), nodes)
+        except LogError as e:
+            print(f"krang replay: {e}", file=sys.stderr)
+            return 2
+        if found:
+            replay_kw["constants"] = found
     # identification is opt-in: the configured timing with the online spread estimate is
     # what the daemon runs, and the latency fit moves the latencies by a few µs at most
     timing = args.timing or "config"
@@ -273,9 +287,16 @@ def _print_summary(s: dict[str, object], stats: LogStats, wall: float) -> None:
         print(f"  skipped: {stats.bad_lines} lines that are not frames, "
               f"{stats.error_frames} error/remote frames, {stats.not_classic} 29-bit or "
               f"CAN FD frames{' (' + ex + ')' if ex else ''}", file=err)
-    if s["assumed_constants"]:
-        print(f"  no start-up in the log: drive constants from the configuration "
-              f"{s['constants']}", file=err)
+    assumed = s["assumed_constants"]
+    dc = s["drive_constants"]
+    if assumed:
+        print(f"  no start-up in the log for the {' and '.join(assumed)} drive"
+              f"{'s' if len(assumed) > 1 else ''}: constants "
+              f"from the configuration {dc[assumed[0]]}", file=err)  # type: ignore[index]
+    for side in dc:  # type: ignore[union-attr]
+        if side not in assumed:  # type: ignore[operator]
+            print(f"  {side} drive: constants from the log's start-up "
+                  f"{dc[side]}", file=err)  # type: ignore[index]
     print(f"  filter start: {s['start_kind']} at {s['started_at_s'] or 0.0:.3f} s; "
           f"{s['rows']} estimates; bus load {s['bus_load_percent']:.1f}% "
           "(worst-case stuffing)", file=err)

@@ -237,9 +237,14 @@ class Replay:
         cfg = config or KrangConfig.default()
         self.config = cfg
         dt = cfg.drivetrain()
-        self.assumed_constants = [] if constants is not None else [Side.LEFT, Side.RIGHT]
-        if constants is None:
-            constants = DriveConstants(dt.k_p, dt.switching_frequency_hz, dt.k_i)
+        assumed = DriveConstants(dt.k_p, dt.switching_frequency_hz, dt.k_i)
+        if isinstance(constants, DriveConstants):
+            constants = {Side.LEFT: constants, Side.RIGHT: constants}
+        given = dict(constants or {})
+        # a drive the caller has no constants for (a log without its start-up) takes the
+        # configuration's
+        self.assumed_constants = [side for side in Side if side not in given]
+        constants = {side: given.get(side, assumed) for side in Side}
         self.est = FrameEstimator(cfg, start=start, constants=constants)
         self.constants = self.est.constants[Side.LEFT]
         self.feed: EstimatorFeed = self.est.feed
@@ -364,6 +369,8 @@ class Replay:
                 "assumed_constants": [s.value for s in self.assumed_constants],
                 "constants": {"k_p": self.constants.k_p, "k_s": self.constants.k_s,
                               "k_i": self.constants.k_i},
+                "drive_constants": {side.value: {"k_p": c.k_p, "k_s": c.k_s, "k_i": c.k_i}
+                                    for side, c in self.est.constants.items()},
                 "sensors": sensors, "ids": ids, "bus_load_percent": self.bus_load_percent(),
                 "frames": dict(self.proto.frames), "malformed": dict(self.proto.malformed),
                 "feed": dict(self.feed.counts), "torque": dict(self.feed.torque.counts),

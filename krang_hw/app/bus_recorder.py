@@ -6,7 +6,8 @@ device-specific moment after its sampling instant (plus a random part), then wai
 bus, where the lowest identifier wins, and is stamped when received plus the host's jitter.
 The host's own current commands are in the log too, queued the same way. The controller is
 the reference LQR on the plant's true state, so the log's estimates can be judged alone.
-The start-up SDO exchange is not logged: the log starts mid-stream, like a robot's log.
+The start-up SDO exchange is logged only when asked (``with_startup``): by default the log
+starts mid-stream, like krang-drive-1.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from estimator.params import DriveTrain, RobotParams
 from krang_hw.amc_codec import Pdo, pdo_id
 from krang_hw.app.virtual_krang import VirtualKrang
 from krang_hw.bus_timing import BusTiming, arbitrate, host_stamps
+from krang_hw.canopen_codec import sdo_tx_id
 from krang_hw.frames import Frame
 from krang_hw.protocol import KrangProtocol, ProtocolConfig
 from krang_hw.sim.control import LqrController, Reference
@@ -36,6 +38,8 @@ __all__ = ["T0", "BusTiming", "Recording", "Slip", "record", "truth_at", "write_
 
 T0 = 1_700_000_000.0  # s, the log's clock at its first step: epoch seconds, as candump's
 LEFT_NODE, RIGHT_NODE = 0x20, 0x21
+# what a start-up log holds besides the host's requests: the drives' SDO answers
+_STARTUP_IDS = frozenset(sdo_tx_id(n) for n in (LEFT_NODE, RIGHT_NODE))
 
 
 @dataclass(frozen=True)
@@ -60,33 +64,48 @@ class Recording(NamedTuple):
 def record(seconds: float, profile: Profile, pushes: tuple[Push, ...] = (), seed: int = 1,
            imu_rate_hz: float = 1000.0, timing: BusTiming | None = None,
            slip: Slip | None = None, plant_robot: RobotParams | None = None,
-           initial_pitch: float = 0.0) -> Recording:
+           initial_pitch: float = 0.0, drives: DriveTrain | None = None,
+           with_startup: bool = False) -> Recording:
     """``seconds`` of driving ``profile`` with ``pushes`` (times s from the log's start);
     ``plant_robot`` the simulated robot when it differs from the reference (the controller
     and every reader assume the reference); ``initial_pitch`` rad: the robot's tilt when
-    the log starts (set after the drives' start-up, which the log does not show)."""
+    the log starts (set after the drives' start-up); ``drives``: the drive train whose
+    constants (k_p, k_i, switching frequency) the drives report at start-up, when they
+    differ from the reference's; ``with_startup``: the log begins with the start-up's NMT
+    and SDO exchange (a log from power-up), 1 ms a frame, before the driving."""
     timing = timing or BusTiming()
     rng = np.random.default_rng(seed)
     robot, drive = RobotParams.reference(), DriveTrain.reference()
     bus = can.Bus(interface="virtual", channel=f"bus-recorder-{seed}-{id(rng)}",
                   receive_own_messages=False)
-    vk = VirtualKrang(bus, seed=seed, imu_rate_hz=imu_rate_hz, robot=plant_robot or robot)
+    vk = VirtualKrang(bus, seed=seed, imu_rate_hz=imu_rate_hz, robot=plant_robot or robot,
+                      drivetrain=drives)
     proto = KrangProtocol(ProtocolConfig())
     ctrl = LqrController(WipModel(robot), drive)
     slip_id = pdo_id(LEFT_NODE if slip is None or slip.side == "left" else RIGHT_NODE,
                      Pdo.POSITION)
     slip_extra, slip_prev = 0.0, None
 
+    startup: list[Frame] = []  # the start-up's frames both ways, in order
+
     def deliver(frames: list[Frame]) -> None:
         for f in frames:
             vk._handle(f)
+            if not proto.drives_ready:
+                startup.append(f)
 
     deliver(proto.start(vk.t))
-    while not proto.drives_ready:  # start-up (not logged)
+    while not proto.drives_ready:  # start-up
         for f in vk.step():
+            if f.can_id in _STARTUP_IDS:
+                startup.append(f)
             deliver(proto.receive(Frame(f.can_id, f.data, vk.t), vk.t)[1])
         deliver(proto.poll(vk.t)[1])
     lines: list[tuple[float, str]] = []
+    if with_startup:
+        for i, f in enumerate(startup):
+            stamp = T0 - 1e-3 * (len(startup) - i)
+            lines.append((stamp, f"({stamp:.6f}) can0 {f.can_id:03X}#{f.data.hex().upper()}"))
     truth: list[tuple[float, ...]] = []
     if initial_pitch:
         vk.plant.set_pitch(initial_pitch)

@@ -74,7 +74,8 @@ def test_flying_start_mid_drive_converges(cut_log: Path, drive: tuple[list[str],
     assert np.mean(z < 3.0) > 0.95
     summary = capsys.readouterr().err
     assert "filter start: flying" in summary
-    assert "no start-up in the log: drive constants from the configuration" in summary
+    assert ("no start-up in the log for the left and right drives: constants from the "
+            "configuration") in summary
 
 
 def test_two_replays_give_identical_csvs(cut_log: Path, tmp_path: Path) -> None:
