@@ -33,6 +33,7 @@ from replay.logs import (
     LogFrame,
     LogStats,
     candump_frame,
+    check_candump_head,
     detect_format,
     read_log,
     warn_gzip_cut,
@@ -293,4 +294,5 @@ def read_chunks(path: str | Path, stats: LogStats | None = None) -> Iterator[Fra
     if fmt != "candump":
         return _stream_chunks(read_log(p, st))
     st.path, st.format = str(p), fmt + (" (gzip)" if gz else "")
+    check_candump_head(p, gz)
     return _candump_chunks(p, gz, st)

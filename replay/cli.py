@@ -17,8 +17,9 @@ __all__ = ["add_parser", "run"]
 HELP = """\
 Re-estimate a log: its frames go through the same protocol decoder and EKF feed as on the
 robot, on the frames' own timestamps, so a replay of a daemon's log reproduces its
-estimates. LOG is a candump -l/-L log, .asc, .blf, .trc, .csv (python-can) or a daemon
-MCAP, plain or .gz. A log may start mid-stream: the drives' constants (k_p, k_i, switching
+estimates. LOG is a candump -l/-L log (or candump's screen format with absolute or
+zero-based stamps: -ta, -tA, -tz), .asc, .blf, .trc, .csv (python-can) or a daemon MCAP,
+plain or .gz. A log may start mid-stream: the drives' constants (k_p, k_i, switching
 frequency) then come from the configuration, and the filter starts in motion.
 
 Outputs: --csv one row per IMU update (t s from the log's first frame, x m, psi rad, phi

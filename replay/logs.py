@@ -16,9 +16,11 @@ read and skipped, and says what went wrong once.
 
 from __future__ import annotations
 
+import datetime
 import gzip
 import io
 import json
+import math
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -99,6 +101,7 @@ def read_log(path: str | Path, stats: LogStats | None = None) -> Iterator[LogFra
     if fmt == "mcap":
         return _read_mcap(p, gz, st)
     if fmt == "candump":
+        check_candump_head(p, gz)
         return _read_candump(p, gz, st)
     return _read_python_can(p, fmt, gz, st)
 
@@ -155,10 +158,13 @@ _NOT_CLASSIC = LogFrame(Frame(0, b"", 0.0))
 
 
 def _parse_candump_line(line: str) -> LogFrame | None:
-    """One candump -l/-L line, or None when it is not one; ``_ERROR_FRAME`` for an error or
-    remote frame, ``_NOT_CLASSIC`` for a frame with a 29-bit ID or a CAN FD frame (no Krang
-    device sends one: skipped and counted)."""
+    """One candump -l/-L line (or one of candump's screen format with absolute or
+    zero-based stamps, ``_parse_candump_screen``), or None when it is not one;
+    ``_ERROR_FRAME`` for an error or remote frame, ``_NOT_CLASSIC`` for a frame with a
+    29-bit ID or a CAN FD frame (no Krang device sends one: skipped and counted)."""
     parts = line.split()
+    if "[" in line:
+        return _parse_candump_screen(parts)
     if len(parts) not in (3, 4) or not (parts[0].startswith("(") and parts[0].endswith(")")):
         return None
     tx: bool | None = None
@@ -186,6 +192,77 @@ def _parse_candump_line(line: str) -> LogFrame | None:
     if t != t:
         return None
     return LogFrame(Frame(can_id, payload, t), tx)
+
+
+def _parse_candump_screen(parts: list[str]) -> LogFrame | None:
+    """A line of candump's screen format, as ``candump -ta can0 > file`` writes it:
+    ``(1765036413.842812)  can0  2E3   [6]  27 00 4A 00 00 00``; also ``-tz`` (from the
+    first frame), ``-tA`` (``(2025-12-06 15:53:33.842812)``, local time), ``-x``
+    (``RX - -`` after the interface) and CAN FD's ``[06]``. Without a stamp, None
+    (``check_candump_head`` says what to record instead)."""
+    if not parts or not parts[0].startswith("("):
+        return None
+    try:
+        if parts[0].endswith(")"):
+            t = float(parts[0][1:-1])
+            rest = parts[2:]
+        else:  # -tA: date and time, two fields
+            stamp = datetime.datetime.strptime(f"{parts[0][1:]} {parts[1][:-1]}",
+                                               "%Y-%m-%d %H:%M:%S.%f")
+            t = stamp.timestamp()
+            rest = parts[3:]
+        tx: bool | None = None
+        if rest[:1] in (["RX"], ["TX"]):  # -x: direction and two flag fields
+            tx = rest[0] == "TX"
+            rest = rest[3:]
+        cid, length = rest[0], rest[1]
+        if not (length.startswith("[") and length.endswith("]")):
+            return None
+        can_id = int(cid, 16)
+        n = int(length[1:-1])
+        if "remote" in rest[2:3] or "ERRORFRAME" in rest or (len(cid) > 3 and can_id & 0x20000000):
+            return _ERROR_FRAME
+        payload = bytes(int(b, 16) for b in rest[2:2 + n])
+    except (ValueError, IndexError):
+        return None
+    if len(payload) != n:
+        return None
+    if can_id > 0x7FF or len(cid) > 3 or n > 8 or len(length) > 3:  # [06]: CAN FD
+        return _NOT_CLASSIC
+    if t != t:
+        return None
+    return LogFrame(Frame(can_id, payload, t), tx)
+
+
+def check_candump_head(p: Path, gz: bool, lines: int = 200) -> None:
+    """LogError when the first ``lines`` lines are candump's screen format without stamps
+    or with stamps relative to the previous frame (``-td``): nothing could date the
+    samples (a stamp that goes back, line after line, is not a clock)."""
+    stamped = unstamped = backwards = 0
+    last = -math.inf
+    with _open_text(p, gz) as f:
+        try:
+            for _, line in zip(range(lines), f, strict=False):
+                parts = line.split()
+                if "[" not in line or len(parts) < 3:
+                    continue
+                if parts[0].startswith("("):
+                    lf = _parse_candump_screen(parts)
+                    if lf is not None and lf is not _ERROR_FRAME and lf is not _NOT_CLASSIC:
+                        stamped += 1
+                        backwards += lf.frame.timestamp < last
+                        last = lf.frame.timestamp
+                else:
+                    unstamped += 1
+        except GZIP_ERRORS:
+            pass
+    if unstamped and not stamped:
+        raise LogError(f"{p}: candump's screen format without timestamps: nothing dates "
+                       "the samples. Record with candump -l can0 (or -ta)")
+    if stamped >= 10 and backwards > stamped // 4:
+        raise LogError(f"{p}: its timestamps go back {backwards} times in {stamped} frames: "
+                       "candump -td (each stamp the time since the previous frame)? Record "
+                       "with candump -l can0 (or -ta)")
 
 
 def _read_python_can(p: Path, fmt: str, gz: bool, st: LogStats) -> Iterator[LogFrame]:
