@@ -22,7 +22,7 @@ from krang_hw.frame_reader import (
     from_message,
 )
 from krang_hw.frames import Frame
-from krang_hw.pair_bus import _FRAME, bus_pair
+from krang_hw.pair_bus import bus_pair
 
 CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
 
@@ -61,7 +61,7 @@ def test_pair_reader_hands_records_on_and_flags_ids_no_classic_frame_has() -> No
     b.on_record = records.append
     try:
         a.send_record(b"Ttruth")
-        a.sock.send(_FRAME.pack(b"F", 1.5, 0x800, 8, bytes(8)))  # 12 bits
+        a.send_frame(0x800, bytes(8), 1.5)  # 12 bits
         a.send(can.Message(arbitration_id=0x050, data=b"\x01", is_extended_id=False))
         read = frame_reader(b)
         assert read(1.0) is NOT_MODELLED
