@@ -5,8 +5,12 @@ that keep a Python process's pauses short enough for a 1 kHz loop:
   (measured in the daemon), long enough to miss the drives' 20 ms liveness deadline. What
   exists after start-up is frozen; ``collect_young`` (well under 1 ms) runs from a thread
   that can afford it, at about 10 Hz;
-- the GIL changes hands every 0.2 ms instead of 5 ms, so a busy thread delays the CAN
-  thread by at most that much."""
+- the GIL changes hands every 1 ms instead of 5 ms, so a busy thread delays the CAN
+  thread by at most that much. (It was 0.2 ms. On a host where the daemon needs most of a
+  core, each forced hand-over between the CAN and MCAP threads costs more than it saves.
+  In six paired `krang run --sim` runs, 1 ms gave the lower frame → put p99 in all six, for
+  example 3.4 against 35 ms and 10 against 40 ms, and the lower CPU in five. A frame's own
+  handling grew by 0.02–0.2 ms at p99.)"""
 
 from __future__ import annotations
 
@@ -17,7 +21,7 @@ import time
 
 __all__ = ["SWITCH_INTERVAL_S", "GcControl"]
 
-SWITCH_INTERVAL_S = 2e-4
+SWITCH_INTERVAL_S = 1e-3
 
 
 class GcControl:

@@ -4,9 +4,9 @@
 
 Thin: no decoding, no policy (``commands.CommandGate`` and the daemon hold those).
 
-A put releases the GIL and takes it back: with the daemon's 0.2 ms switch interval that
-costs the calling (CAN) thread at most that much per message (measured: frame → put p99
-below 1 ms).
+A put releases the GIL and takes it back: with the daemon's switch interval
+(``realtime.SWITCH_INTERVAL_S``, 1 ms) that costs the calling (CAN) thread at most that
+much per message.
 
 Commands: with ``poll_commands`` they wait in a ring channel per key (the newest
 ``COMMAND_RING`` kept; a command older than those is stale anyway) until ``poll`` hands them
