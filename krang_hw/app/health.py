@@ -66,6 +66,12 @@ class Latency:
         self._i = (self._i + 1) % self._v.size
         self.count += 1
 
+    def samples(self) -> np.ndarray:
+        """The latencies kept (s), oldest first."""
+        if self.count < self._v.size:
+            return self._v[:self.count].copy()
+        return np.roll(self._v, -self._i)
+
     def percentiles(self) -> dict[str, float | int | None]:
         now = time.monotonic()
         if self._held is not None and now - self._held[0] < self.every_s:

@@ -105,11 +105,17 @@ def test_state_is_published_and_the_robot_balances(run: dict) -> None:
     assert run["accepted_before_bad"] > 0.8 * run["ctl"]["commands"]
     assert any(s["torque_source"] == "commanded" for s in st)
     # the latency from each state's frame's arrival, and apart from it the one from its
-    # stamp (when the virtual Krang's step was due), which also holds the simulator's lag
+    # stamp (when the virtual Krang's step was due, before the send): state by state, the
+    # second is the first plus the simulator's lag
     h = run["health"]
-    lat, stamp = h["latency_s"], h["stamp_latency_s"]
-    assert lat["n"] > 1500 and stamp["n"] > 1500
-    assert 0.0 < lat["p50"] <= stamp["p50"]
+    assert h["latency_s"]["n"] > 1500 and "p99" in h["stamp_latency_s"]
+    pipe = run["daemon"].pipe
+    lat, stamp = pipe.latency.samples(), pipe.stamp_latency.samples()
+    assert len(lat) == len(stamp) > 1500
+    assert np.all(lat > 0.0)
+    # (1 ms for the wall clock, which the stamps are on, slewing against the monotonic
+    # clock the simulator paces its steps by)
+    assert np.all(stamp >= lat - 1e-3) and np.median(stamp - lat) > 0.0
 
 
 def test_only_the_authorized_controller_commands(run: dict) -> None:
