@@ -189,7 +189,7 @@ def _parse_candump_line(line: str) -> LogFrame | None:
         return None
     if can_id > 0x7FF or len(cid) > 3 or len(payload) > 8:
         return _NOT_CLASSIC
-    if t != t:
+    if not math.isfinite(t):  # nan or inf: no time to date a sample by
         return None
     return LogFrame(Frame(can_id, payload, t), tx)
 
@@ -229,7 +229,7 @@ def _parse_candump_screen(parts: list[str]) -> LogFrame | None:
         return None
     if can_id > 0x7FF or len(cid) > 3 or n > 8 or len(length) > 3:  # [06]: CAN FD
         return _NOT_CLASSIC
-    if t != t:
+    if not math.isfinite(t):  # nan or inf: no time to date a sample by
         return None
     return LogFrame(Frame(can_id, payload, t), tx)
 
@@ -296,6 +296,9 @@ def _read_python_can(p: Path, fmt: str, gz: bool, st: LogStats) -> Iterator[LogF
                 continue
             if m.is_extended_id or m.arbitration_id > 0x7FF or len(m.data) > 8:
                 st.not_classic += 1
+                continue
+            if not math.isfinite(m.timestamp):
+                st.bad_lines += 1
                 continue
             st.frames += 1
             yield LogFrame(Frame(m.arbitration_id, bytes(m.data), float(m.timestamp)),

@@ -107,14 +107,16 @@ def test_garbage_lines_and_foreign_frames_are_counted(drive: tuple[list[str], np
                                                      capsys: pytest.CaptureFixture[str]
                                                      ) -> None:
     lines = [ln for ln in drive[0] if _stamp(ln) >= T0 + 3.0][:6000]
-    lines[100:100] = ["not a frame at all", "(12.5) can0 2E3#ZZ", "(1.0) can0"]
+    lines[100:100] = ["not a frame at all", "(12.5) can0 2E3#ZZ", "(1.0) can0",
+                      "(inf) can0 2E3#27004A000000", "(nan) can0 050#0A00F4FF10270011"]
     lines[200:200] = [f"({_stamp(lines[200]):.6f}) can0 123#0102"]  # another device's
     log = write_log(tmp_path / "noisy.log", lines)
-    rc, _ = _replay(log, tmp_path, "noisy")
-    err = capsys.readouterr().err
-    assert rc == 0
-    assert "skipped: 3 lines that are not frames" in err
-    assert "Traceback" not in err
+    for extra in ((), ("--out", str(tmp_path / "noisy.mcap"))):  # batched, frame by frame
+        rc, _ = _replay(log, tmp_path, "noisy", *extra)
+        err = capsys.readouterr().err
+        assert rc == 0
+        assert "skipped: 5 lines that are not frames" in err
+        assert "Traceback" not in err
 
 
 def test_truncated_gzip_replays_what_is_there(cut_log: Path, tmp_path: Path,
