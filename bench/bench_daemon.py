@@ -15,6 +15,9 @@
    fast JSON writers, the MCAP writer's deque) beside the straightforward pipeline
    (``json.dumps`` of a dict per message, a ``queue.Queue`` to the MCAP writer thread), both
    with the same EKF and decode, publishing into a no-op: µs of CPU per frame.
+3. The same pipeline back to back and at the bus's pace (asleep until each millisecond's
+   frames are due): on a shared virtual machine waking costs more than the work (2.4× here),
+   and the live daemon wakes 1,000 times a second.
 
     python bench/bench_daemon.py [--seconds 20] [--rt-priority 50]
 
@@ -178,6 +181,32 @@ def per_frame(log: Path) -> None:
     print(f"per frame, {len(frames)} frames of that run (decode + EKF + log + publish):")
     for name, (cpu, wall) in results.items():
         print(f"  {name:16s} {cpu:6.1f} µs CPU per frame ({wall:.1f} µs wall)")
+    paced(frames[:30_000], cfg, c)
+
+
+def paced(frames: list, cfg: KrangConfig, c: DriveConstants) -> None:
+    """The project's pipeline (no log, no zenoh) on the same frames back to back, then at
+    the log's own cadence: asleep until each millisecond's frames are due, as the daemon
+    is between the bus's bursts. The difference is what waking costs on this machine
+    (caches that others used meanwhile), which the live daemon pays 1,000 times a second."""
+    def run(pace: bool) -> float:
+        pipe = Pipeline(cfg, None, lambda *a: None)
+        pipe.begin({Side.LEFT: c, Side.RIGHT: c}, "flying")
+        t_log0, w0 = frames[0].frame.timestamp, time.perf_counter()
+        c0 = time.thread_time()
+        for lf in frames:
+            if pace:
+                ahead = (lf.frame.timestamp - t_log0) - (time.perf_counter() - w0)
+                if ahead > 1e-4:
+                    time.sleep(ahead)
+            pipe.frame(lf.frame, "tx" if lf.tx else "rx")
+        return (time.thread_time() - c0) / len(frames) * 1e6
+
+    warm, cold = run(False), run(True)
+    print(f"the pipeline without log and zenoh, {len(frames)} frames:")
+    print(f"  back to back     {warm:6.1f} µs CPU per frame")
+    print(f"  at the bus's pace {cold:5.1f} µs CPU per frame (asleep between the bursts, "
+          f"as live: {cold / warm:.1f}×)")
 
 
 def main() -> int:
