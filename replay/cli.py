@@ -126,8 +126,8 @@ def run(args: argparse.Namespace) -> int:
         from krang_hw.protocol import Side
         from replay.startup_scan import logged_constants
 
-        dr = cfg.tables["drives"]
-        nodes = {Side.LEFT: int(dr["left_node_id"]), Side.RIGHT: int(dr["right_node_id"])}
+        pc = cfg.protocol_config()
+        nodes = {Side.LEFT: pc.left_node, Side.RIGHT: pc.right_node}
         try:
             found = logged_constants((lf.frame for lf in read_log(args.log)), nodes)
         except LogError as e:

@@ -97,7 +97,6 @@ class Pipeline:
         # the stamp apart (it adds the simulator's lag)
         self.arrival: Callable[[], float] | None = None
         self.stamp_latency = Latency()
-        self._kernel_t = 0.0
         self.start_requested = False
         self.on_state: Callable[[dict[str, Any]], None] | None = None
         self.on_start: Callable[[], None] | None = None
@@ -134,8 +133,6 @@ class Pipeline:
             est = self.est
             if est is None:
                 return
-            self._kernel_t = (f.timestamp if self.arrival is None or direction != "rx"
-                              else self.arrival())
             try:
                 self._estimate(est, f, seq, arrived)
             except Exception:  # never let the estimator take the CAN path down
@@ -201,10 +198,13 @@ class Pipeline:
             return
         msg = messages.state(e.t, e.state, e.sigma, e.torque_source, est.ok(), time.time_ns())
         data = messages.encode_state(msg)
+        # a state comes of a received DMU frame, the one just read: its arrival, read only
+        # for the frames that make a state
+        kernel_t = frame_t if self.arrival is None else self.arrival()
         if self.publish is not None:
-            self.publish("state", data, self._kernel_t)  # latency measured when it is out
+            self.publish("state", data, kernel_t)  # latency measured when it is out
         else:
-            self.latency.add(time.time() - self._kernel_t)
+            self.latency.add(time.time() - kernel_t)
         now = time.time()
         self.processing.add(now - arrived)
         if self.arrival is not None:
