@@ -142,7 +142,10 @@ class EkfTuning:
     encoder_time_sigma_range_s: tuple[float, float] = (1e-6, 5e-4)  # s, floor and cap
     # ... and the configured latency's own error δ (states 18-19): its prior spread and walk
     latency_sigma_s: float = 2e-4  # s
-    latency_walk: float = 1e-5  # s/√s: a drive's latency may drift
+    # 0.1 ms/√s: each device times its frames by its own crystal, so which frames a drive's
+    # queue behind drifts and its latency with it; and it keeps δ's σ at the 0.1-0.15 ms by
+    # which δ is off even where latencies are constant (docs/estimator.md, "The latency's walk")
+    latency_walk: float = 1e-4  # s/√s
     # a sensor gated for this long without a break means the filter is wrong, not the
     # sensor: the covariance of the states it sees is inflated until it is accepted again
     recover_after_s: float = 0.03  # s
