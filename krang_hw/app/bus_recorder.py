@@ -4,7 +4,9 @@
 Frames are stamped as on a real bus (``krang_hw.bus_timing.arbitrate``): each is ready a
 device-specific moment after its sampling instant (plus a random part), then waits for the
 bus, where the lowest identifier wins, and is stamped when received plus the host's jitter.
-The host's own current commands are in the log too, queued the same way. The controller is
+The host's own current commands are in the log too, queued the same way, and the drives
+take each when its transmission ends (the plant's step split there,
+``VirtualKrang.step(arrivals)``), so a command never acts before its stamp. The controller is
 the reference LQR on the plant's true state, so the log's estimates can be judged alone.
 The start-up SDO exchange is logged only when asked (``with_startup``): by default the log
 starts mid-stream, like krang-drive-1.
@@ -113,8 +115,15 @@ def record(seconds: float, profile: Profile, pushes: tuple[Push, ...] = (), seed
     vk.plant.pushes = [replace(p, t_start=p.t_start + t_start) for p in pushes]  # log time
     x_ref = psi_ref = 0.0
     bus_free = -math.inf
+    # the host's commands reach the drives at the end of their transmission (the bus's
+    # arbitration below), up to a step or more after the step that computed them: until
+    # then the drives run on the previous current (plant time s, frame)
+    pending: list[tuple[float, Frame]] = []
     while vk.t - t_start < seconds:
-        rx = vk.step()
+        dt = vk.plant.dt
+        arrivals = [(tp - vk.t, f) for tp, f in pending if tp - vk.t < dt]
+        pending = [(tp, f) for tp, f in pending if tp - vk.t >= dt]
+        rx = vk.step(arrivals)
         now = vk.t
         t_rel = now - t_start
         t_log = T0 + t_rel
@@ -135,11 +144,13 @@ def record(seconds: float, profile: Profile, pushes: tuple[Push, ...] = (), seed
         x_ref += v * vk.plant.dt
         psi_ref += r * vk.plant.dt
         tau = ctrl.torques(vk.plant.reduced_state(), Reference(v, r, a, j, s, x_ref, psi_ref))
+        n_sensed = len(on_bus)
         for f in proto.command_torque(float(tau[0]), float(tau[1]), now):
             on_bus.append((f, t_log + timing.command_ready_s))
-            vk._handle(f)
         done, bus_free = arbitrate([(f.can_id, len(f.data), t) for f, t in on_bus],
                                    timing.bitrate, bus_free)
+        pending += [(now + (t_done - t_log), f)
+                    for (f, _), t_done in zip(on_bus[n_sensed:], done[n_sensed:], strict=True)]
         for (f, _), stamp in zip(on_bus, host_stamps(done, timing.host_jitter_s, rng),
                                  strict=True):
             lines.append((stamp, f"({stamp:.6f}) can0 {f.can_id:03X}#{f.data.hex().upper()}"))

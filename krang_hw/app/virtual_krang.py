@@ -121,13 +121,29 @@ class VirtualKrang:
             self.right.handle(frame, now)
             self.dmu.handle(frame)
 
-    def step(self) -> list[Frame]:
-        """One plant step with the drives' currents; returns the frames now due."""
+    def step(self, arrivals: Sequence[tuple[float, Frame]] = ()) -> list[Frame]:
+        """One plant step with the drives' currents; returns the frames now due.
+        ``arrivals``: (offset s into the step, frame) the drives receive within it (an
+        offline recorder's commands, at the end of their transmission): a current command
+        among them changes its wheel's current there, not at the step's start."""
         with self._lock:
             if self.on_stand:
+                for off, f in arrivals:
+                    self.left.handle(f, self.plant.t + off)
+                    self.right.handle(f, self.plant.t + off)
+                    self.dmu.handle(f)
                 self.plant.hold()
             else:
-                self.plant.step((self.left.current, self.right.current))
+                start = (self.left.current, self.right.current)
+                changes, now = [], self.plant.t
+                for off, f in sorted(arrivals, key=lambda a: a[0]):
+                    before = (self.left.current, self.right.current)
+                    self.left.handle(f, now + off)
+                    self.right.handle(f, now + off)
+                    self.dmu.handle(f)
+                    after = (self.left.current, self.right.current)
+                    changes += [(off, w, after[w]) for w in (0, 1) if after[w] != before[w]]
+                self.plant.step(start, changes)
             s, t = self.plant.state, self.plant.t
             xd, psid, phid = (float(v) for v in s[IX.XD:])
             rate_l, rate_r = self.plant.model.wheel_rates(xd, psid, phid)

@@ -132,11 +132,19 @@ class Plant:
         self.last_tau = np.zeros(2)
         self.t += self.dt
 
-    def step(self, currents: Sequence[float] = (0.0, 0.0)) -> None:
-        """Advance one step ``dt`` with motor currents (i_L, i_R) A held constant."""
-        i = np.asarray(currents, dtype=float)
-        if not np.all(np.isfinite(i)):
-            raise ValueError(f"plant currents must be finite, got {currents}")
+    def step(self, currents: Sequence[float] = (0.0, 0.0),
+             changes: Sequence[tuple[float, int, float]] = ()) -> None:
+        """Advance one step ``dt`` with motor currents (i_L, i_R) A held constant; with
+        ``changes`` (offset s into the step, wheel 0 left / 1 right, its new current A),
+        each wheel's current changes where its drive received a command within the step,
+        the step integrated in pieces between them (offsets outside (0, dt) count as 0)."""
+        i = [float(c) for c in currents]
+        if not all(math.isfinite(c) for c in i) or len(i) != 2:
+            raise ValueError(f"plant currents must be two finite numbers, got {currents}")
+        for _, wheel, c in changes:
+            if wheel not in (0, 1) or not math.isfinite(c):
+                raise ValueError(f"plant current change must be (offset, 0|1, finite), "
+                                 f"got {(wheel, c)}")
         d = self.disturbance
         if d is not None and self._rng is not None:
             # held over the step, then drawn anew (the sensors see the new one at its end)
@@ -145,9 +153,23 @@ class Plant:
             self._dist[:] = (d.torque_abs_sigma, d.torque_rel_sigma, u[0], u[1],
                              self._u[0], self._u[1])
         out, qdd, tau = np.empty(10), np.empty(3), np.empty(2)
+        done = 0.0
+        for off, wheel, c in sorted(changes, key=lambda ch: ch[0]):
+            if off >= self.dt:
+                raise ValueError(f"a current change {off} s into a step of {self.dt} s")
+            if off > done:  # the piece before it, the disturbance kept for the rest
+                kept = self._dist.copy()
+                rk4_step(self.model.consts, self.params.R, self.params.L,
+                         self.torque_per_amp, self.friction, self._dist, d is not None,
+                         self._push_rows, self.t + done, off - done, self.state, i[0], i[1],
+                         out, qdd, tau)
+                self._dist[:] = kept
+                self.state = out.copy()
+                done = off
+            i[wheel] = c
         rk4_step(self.model.consts, self.params.R, self.params.L, self.torque_per_amp,
-                 self.friction, self._dist, d is not None, self._push_rows, self.t, self.dt,
-                 self.state, float(i[0]), float(i[1]), out, qdd, tau)
+                 self.friction, self._dist, d is not None, self._push_rows, self.t + done,
+                 self.dt - done, self.state, i[0], i[1], out, qdd, tau)
         self.state = out
         self.t = self.t + self.dt
         # accelerations and torques at the new state, for the sensor models
