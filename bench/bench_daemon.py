@@ -1,16 +1,15 @@
 """The daemon's cost, natively, in one run:
 
-1. Live: ``krang run --sim`` (the virtual Krang in its child process) with the reference
-   LQR as a zenoh client (``krang control``, 500 Hz), for ``--seconds``: the daemon
-   process's CPU per second of robot time, frame → zenoh-put latency of the state (p50, p99,
-   max), frames/s and drops, MCAP bytes per minute — read from its own ``/health``. The
-   latency runs from the frame's arrival at the daemon's socket (the virtual device's send:
-   what a kernel stamps a frame with), so it holds the time the frame waited there for the
-   busy daemon; "reception → put" starts when the daemon's thread took it; "stamp → put"
-   from the frame's stamp, the instant its step was due, adds the simulator's own lag (a
-   Python loop on a loaded host, sending late). Twice:
-   the CAN I/O thread on the normal scheduler (the baseline), then SCHED_FIFO
-   (``[daemon] rt_priority``, ``--rt-priority``; needs root or CAP_SYS_NICE).
+1. Live: ``krang run --sim`` (the virtual Krang in its child process) with the reference LQR as a
+   zenoh client (``krang control``, 500 Hz), for ``--seconds``: the daemon process's CPU per second
+   of robot time (and by thread), frame → zenoh-put latency of the state (p50, p99, max), frames/s
+   and drops, MCAP bytes per minute — read from its own ``/health``. The latency runs from the
+   frame's arrival at the daemon's socket (the virtual device's send: what a kernel stamps a frame
+   with), so it holds the time the frame waited there for the busy daemon; "reception → put" starts
+   when the daemon's thread took it; "stamp → put" from the frame's stamp, the instant its step was
+   due, adds the simulator's own lag (a Python loop on a loaded host, sending late). Twice: the CAN
+   I/O thread on the normal scheduler (the baseline), then SCHED_FIFO (``[daemon] rt_priority``,
+   ``--rt-priority``; needs root or CAP_SYS_NICE).
 2. Per frame, on the frames that run logged: the project's ``Pipeline`` (one frame order,
    fast JSON writers, the MCAP writer's deque) beside the straightforward pipeline
    (``json.dumps`` of a dict per message, a ``queue.Queue`` to the MCAP writer thread), both
@@ -87,6 +86,13 @@ def live(seconds: float, out: Path, rt_priority: int = 0) -> Path:
           f"CAN thread: {last['io_scheduler']}):")
     print(f"  daemon CPU            {np.median(cpu):5.1f}% of one core (median of 10 Hz "
           f"samples; p90 {np.percentile(cpu, 90):.1f}%)")
+    # per thread (the health's split, read once a second): which one to look at first
+    names = sorted({k for h in run[2:] for k in h["cpu"].get("threads", {})})
+    split = {k: float(np.median([h["cpu"]["threads"].get(k, 0.0) for h in run[2:]]))
+             for k in names}
+    top = sorted(split.items(), key=lambda kv: -kv[1])[:5]
+    print("  by thread             " + ", ".join(f"{k} {v:.1f}%" for k, v in top)
+          + "  (median; 'native': zenoh's and foxglove's own threads)")
     def line(name: str, q: dict, what: str) -> None:
         print(f"  {name:21s} p50 {q['p50'] * 1e3:.2f} ms  p99 {q['p99'] * 1e3:.2f} ms  max "
               f"{q['max'] * 1e3:.2f} ms  ({what})")
