@@ -18,14 +18,14 @@ import gzip
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import can
 import numpy as np
 from numpy.typing import NDArray
 
 from estimator.model import WipModel
-from estimator.params import DriveTrain, RobotParams
+from estimator.params import DriveTrain, RobotParams, TorqueDisturbance
 from krang_hw.amc_codec import Pdo, pdo_id
 from krang_hw.app.virtual_krang import VirtualKrang
 from krang_hw.bus_timing import BusTiming, arbitrate, host_stamps
@@ -67,21 +67,28 @@ def record(seconds: float, profile: Profile, pushes: tuple[Push, ...] = (), seed
            imu_rate_hz: float = 1000.0, timing: BusTiming | None = None,
            slip: Slip | None = None, plant_robot: RobotParams | None = None,
            initial_pitch: float = 0.0, drives: DriveTrain | None = None,
-           with_startup: bool = False) -> Recording:
+           with_startup: bool = False,
+           disturbance: TorqueDisturbance | Literal["reference"] | None = "reference"
+           ) -> Recording:
     """``seconds`` of driving ``profile`` with ``pushes`` (times s from the log's start);
     ``plant_robot`` the simulated robot when it differs from the reference (the controller
     and every reader assume the reference); ``initial_pitch`` rad: the robot's tilt when
     the log starts (set after the drives' start-up); ``drives``: the drive train whose
     constants (k_p, k_i, switching frequency) the drives report at start-up, when they
     differ from the reference's; ``with_startup``: the log begins with the start-up's NMT
-    and SDO exchange (a log from power-up), 1 ms a frame, before the driving."""
+    and SDO exchange (a log from power-up), 1 ms a frame, before the driving;
+    ``disturbance``: the plant's wheel-torque disturbance (a real drive train's cogging,
+    ripple and current-loop error, the one the closed-loop Monte Carlo has; None: the
+    model's torques exactly)."""
     timing = timing or BusTiming()
+    if isinstance(disturbance, str):
+        disturbance = TorqueDisturbance.reference()
     rng = np.random.default_rng(seed)
     robot, drive = RobotParams.reference(), DriveTrain.reference()
     bus = can.Bus(interface="virtual", channel=f"bus-recorder-{seed}-{id(rng)}",
                   receive_own_messages=False)
     vk = VirtualKrang(bus, seed=seed, imu_rate_hz=imu_rate_hz, robot=plant_robot or robot,
-                      drivetrain=drives)
+                      drivetrain=drives, disturbance=disturbance)
     proto = KrangProtocol(ProtocolConfig())
     ctrl = LqrController(WipModel(robot), drive)
     slip_id = pdo_id(LEFT_NODE if slip is None or slip.side == "left" else RIGHT_NODE,

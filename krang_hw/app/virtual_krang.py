@@ -18,6 +18,10 @@ on the robot, without scheduling frames to the microsecond. The host's commands 
 arbitration as ready ``command_ready_s`` into each step (the simulator cannot know when
 they are sent); the DMU's signals are not shifted (they change too slowly for 0.1-0.3 ms to
 matter).
+
+``disturbance``: the plant's random wheel-torque disturbance (``TorqueDisturbance``: what a
+real drive train adds beyond the model, drawn from ``seed``); none by default, as the live
+test bed runs; the offline recorder's logs have the reference one.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from collections.abc import Callable, Sequence
 import can
 import numpy as np
 
-from estimator.params import DriveTrain, ImuParams, RobotParams
+from estimator.params import DriveTrain, ImuParams, RobotParams, TorqueDisturbance
 from krang_hw.amc_codec import Pdo, pdo_id
 from krang_hw.bus_timing import BusTiming, arbitrate
 from krang_hw.frame_reader import frame_reader
@@ -55,14 +59,17 @@ class VirtualKrang:
                  dmu_streaming: bool = False, pushes: Sequence[Push] = (),
                  left_node: int = 0x20, right_node: int = 0x21, dt: float = 1e-3,
                  initial_pitch: float = 0.0, owns_bus: bool = False,
-                 frame_timing: BusTiming | None = None) -> None:
+                 frame_timing: BusTiming | None = None,
+                 disturbance: TorqueDisturbance | None = None) -> None:
         if time_scale <= 0:
             raise ValueError("time_scale must be > 0 (1 = real time, 10 = ten times slower)")
         self.bus = bus
         self.owns_bus = owns_bus
         robot = robot or RobotParams.reference()
         drivetrain = drivetrain or DriveTrain.reference()
-        self.plant = Plant(robot, drivetrain, dt=dt, pushes=pushes)
+        self.plant = Plant(robot, drivetrain, dt=dt, pushes=pushes, disturbance=disturbance,
+                           rng=None if disturbance is None
+                           else np.random.default_rng([seed, 1]))
         # load the compiled plant step now: a first step when the robot leaves its stand
         # would stall the frame stream for a moment (drives and DMU "lost")
         Plant(robot, drivetrain, dt=dt).step((0.0, 0.0))
