@@ -178,8 +178,9 @@ def run_pipeline_demo(out_dir: str | Path = "demo-out", duration_s: float = 24.0
         ("φ RMSE vs truth", f"{math.degrees(rmse[2]):.4f}°  (max |φ| "
                             f"{math.degrees(np.max(np.abs(tr[:n, 3]))):.2f}°)"),
         ("ẋ RMSE / ψ̇ RMSE", f"{rmse[3] * 100:.2f} cm/s / {rmse[4]:.4f} rad/s"),
-        ("x, ψ at the end", f"EKF {s[-1, 1]:+.3f} m {s[-1, 2]:+.3f} rad, truth "
-                            f"{tr[n - 1, 1]:+.3f} m {tr[n - 1, 2]:+.3f} rad"),
+        ("x, ψ at the end", f"EKF {s[n - 1, 1]:+.4f} m {s[n - 1, 2]:+.4f} rad, truth "
+                            f"{tr[n - 1, 1]:+.4f} m {tr[n - 1, 2]:+.4f} rad (both at the "
+                            "summary's end)"),
         ("torque commands", f"{run['commands']['accepted']} accepted, "
                             f"{run['commands']['rejected']} rejected"),
         ("bus (mid-run)", f"{sum(bus.get('rates_hz', {}).values()):.0f} frames/s, load "
