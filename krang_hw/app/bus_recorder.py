@@ -126,8 +126,8 @@ def record(seconds: float, profile: Profile, pushes: tuple[Push, ...] = (), seed
     # arbitration below), up to a step or more after the step that computed them: until
     # then the drives run on the previous current (plant time s, frame)
     pending: list[tuple[float, Frame]] = []
+    dt = vk.plant.dt
     while vk.t - t_start < seconds:
-        dt = vk.plant.dt
         arrivals = [(tp - vk.t, f) for tp, f in pending if tp - vk.t < dt]
         pending = [(tp, f) for tp, f in pending if tp - vk.t >= dt]
         rx = vk.step(arrivals)
@@ -148,8 +148,8 @@ def record(seconds: float, profile: Profile, pushes: tuple[Push, ...] = (), seed
             on_bus.append((f, t_log + timing.ready_after_s(f.can_id, rng)))
         deliver(proto.poll(now)[1])
         v, r, a, j, s = profile(t_rel)
-        x_ref += v * vk.plant.dt
-        psi_ref += r * vk.plant.dt
+        x_ref += v * dt
+        psi_ref += r * dt
         tau = ctrl.torques(vk.plant.reduced_state(), Reference(v, r, a, j, s, x_ref, psi_ref))
         n_sensed = len(on_bus)
         for f in proto.command_torque(float(tau[0]), float(tau[1]), now):

@@ -121,12 +121,15 @@ class VirtualKrang:
 
     def _handle(self, frame: Frame) -> None:
         with self._lock:
-            now = self.plant.t
             if self.frame_timing is not None and frame.can_id in self._command_ids:
                 self._commands[frame.can_id] = len(frame.data)
-            self.left.handle(frame, now)
-            self.right.handle(frame, now)
-            self.dmu.handle(frame)
+            self._deliver(frame, self.plant.t)
+
+    def _deliver(self, frame: Frame, now: float) -> None:
+        """``frame`` to every device at plant time ``now`` s (the lock held)."""
+        self.left.handle(frame, now)
+        self.right.handle(frame, now)
+        self.dmu.handle(frame)
 
     def step(self, arrivals: Sequence[tuple[float, Frame]] = ()) -> list[Frame]:
         """One plant step with the drives' currents; returns the frames now due.
@@ -134,22 +137,16 @@ class VirtualKrang:
         offline recorder's commands, at the end of their transmission): a current command
         among them changes its wheel's current there, not at the step's start."""
         with self._lock:
+            start = (self.left.current, self.right.current)
+            changes, now = [], self.plant.t
+            for off, f in sorted(arrivals, key=lambda a: a[0]):
+                before = (self.left.current, self.right.current)
+                self._deliver(f, now + off)
+                after = (self.left.current, self.right.current)
+                changes += [(off, w, after[w]) for w in (0, 1) if after[w] != before[w]]
             if self.on_stand:
-                for off, f in arrivals:
-                    self.left.handle(f, self.plant.t + off)
-                    self.right.handle(f, self.plant.t + off)
-                    self.dmu.handle(f)
                 self.plant.hold()
             else:
-                start = (self.left.current, self.right.current)
-                changes, now = [], self.plant.t
-                for off, f in sorted(arrivals, key=lambda a: a[0]):
-                    before = (self.left.current, self.right.current)
-                    self.left.handle(f, now + off)
-                    self.right.handle(f, now + off)
-                    self.dmu.handle(f)
-                    after = (self.left.current, self.right.current)
-                    changes += [(off, w, after[w]) for w in (0, 1) if after[w] != before[w]]
                 self.plant.step(start, changes)
             s, t = self.plant.state, self.plant.t
             xd, psid, phid = (float(v) for v in s[IX.XD:])

@@ -141,10 +141,10 @@ class Plant:
         i = [float(c) for c in currents]
         if not all(math.isfinite(c) for c in i) or len(i) != 2:
             raise ValueError(f"plant currents must be two finite numbers, got {currents}")
-        for _, wheel, c in changes:
-            if wheel not in (0, 1) or not math.isfinite(c):
-                raise ValueError(f"plant current change must be (offset, 0|1, finite), "
-                                 f"got {(wheel, c)}")
+        for off, wheel, c in changes:  # all checked before anything (the rng) moves
+            if off >= self.dt or wheel not in (0, 1) or not math.isfinite(c):
+                raise ValueError(f"plant current change must be (offset < {self.dt} s, "
+                                 f"0|1, finite), got {(off, wheel, c)}")
         d = self.disturbance
         if d is not None and self._rng is not None:
             # held over the step, then drawn anew (the sensors see the new one at its end)
@@ -155,8 +155,6 @@ class Plant:
         out, qdd, tau = np.empty(10), np.empty(3), np.empty(2)
         done = 0.0
         for off, wheel, c in sorted(changes, key=lambda ch: ch[0]):
-            if off >= self.dt:
-                raise ValueError(f"a current change {off} s into a step of {self.dt} s")
             if off > done:  # the piece before it, the disturbance kept for the rest
                 kept = self._dist.copy()
                 rk4_step(self.model.consts, self.params.R, self.params.L,
