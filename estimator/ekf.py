@@ -145,7 +145,7 @@ class EkfTuning:
     # 0.1 ms/√s: each device times its frames by its own crystal, so which frames a drive's
     # queue behind drifts and its latency with it; and it keeps δ's σ at the 0.1-0.15 ms by
     # which δ is off even where latencies are constant (docs/estimator.md, "The latency's walk")
-    latency_walk: float = 1e-4  # s/√s
+    latency_walk: float = 1e-4  # s/√s: how fast a drive's latency may drift
     # a sensor gated for this long without a break means the filter is wrong, not the
     # sensor: the covariance of the states it sees is inflated until it is accepted again
     recover_after_s: float = 0.03  # s
