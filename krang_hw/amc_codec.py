@@ -11,11 +11,11 @@ import enum
 import struct
 from dataclasses import dataclass
 
-from krang_hw.frames import Frame, ProtocolError
+from krang_hw.frames import Frame, ProtocolError, fast_init
 
 __all__ = [
     "CONTROLWORD_CURRENT_MODE", "Feedback", "Pdo", "build_current_command", "build_feedback",
-    "parse_current_command", "parse_feedback", "pdo_id", "pdo_of",
+    "parse_current_command", "parse_feedback", "pdo_id", "pdo_of", "unpack_feedback",
 ]
 
 
@@ -66,6 +66,7 @@ def parse_current_command(frame: Frame) -> tuple[int, int]:
     return cw, counts
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class Feedback:
     """One decoded TPDO: which one, the statusword (bytes 0-1) and the raw value."""
@@ -81,17 +82,22 @@ _LAYOUT = {Pdo.POSITION: FEEDBACK_I32, Pdo.VELOCITY: FEEDBACK_I32, Pdo.CURRENT: 
 def parse_feedback(pdo: Pdo, data: bytes) -> Feedback:
     """Decode a TPDO's bytes. Longer frames than the layout are accepted (the drive may
     pad to its mapped length); shorter ones are a ProtocolError."""
+    return Feedback(pdo, *unpack_feedback(pdo, data))
+
+
+def unpack_feedback(pdo: Pdo, data: bytes) -> tuple[int, int | None]:
+    """``parse_feedback`` without its object: (statusword, raw value or None)."""
     if pdo == Pdo.STATUSWORD:
         if len(data) < STATUSWORD.size:
             raise ProtocolError(f"statusword TPDO needs 2 bytes, got {len(data)}")
-        return Feedback(pdo, STATUSWORD.unpack_from(data)[0], None)
+        return STATUSWORD.unpack_from(data)[0], None
     layout = _LAYOUT.get(pdo)
     if layout is None:
         raise ProtocolError(f"{pdo.name} is not a feedback TPDO")
     if len(data) < layout.size:
         raise ProtocolError(f"{pdo.name} TPDO needs {layout.size} bytes, got {len(data)}")
     sw, raw = layout.unpack_from(data)
-    return Feedback(pdo, sw, raw)
+    return sw, raw
 
 
 def build_feedback(node_id: int, pdo: Pdo, statusword: int, raw: int | None = None) -> Frame:

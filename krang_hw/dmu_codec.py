@@ -11,7 +11,7 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
-from krang_hw.frames import Frame, ProtocolError
+from krang_hw.frames import Frame, ProtocolError, fast_init
 
 __all__ = [
     "ACCEL_ID",
@@ -31,6 +31,7 @@ TOGGLE_BYTE = 0x0F
 HALF = struct.Struct("<hhhBB")
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class DmuHalf:
     """One of the two frames of a sample: raw i16 x, y, z, status and sequence number."""

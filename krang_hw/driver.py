@@ -107,6 +107,10 @@ class KrangDriver:
         # called on the I/O thread after every frame and every receive timeout (at least
         # every POLL_INTERVAL_S): work that belongs on it, e.g. taking queued commands
         self.on_poll: Callable[[], None] | None = None
+        # called on the I/O thread when its socket is empty and it is about to wait for the
+        # next frame: the moment work of other threads that holds the GIL (a log writer's
+        # drain) delays no frame
+        self.on_idle: Callable[[], None] | None = None
 
     # --- lifecycle ---
     def start(self, timeout_s: float = 30.0, wait_imu: bool = True) -> None:
@@ -276,7 +280,14 @@ class KrangDriver:
         try:
             while not self._stop.is_set():
                 try:
-                    frame = read(POLL_INTERVAL_S)
+                    if self.on_idle is None:
+                        frame = read(POLL_INTERVAL_S)
+                    elif (frame := read(0.0)) is None:  # empty: idle until the next frame
+                        try:
+                            self.on_idle()
+                        except Exception:
+                            self.io["callback_errors"] += 1
+                        frame = read(POLL_INTERVAL_S)
                     self.link.received(frame is not None)
                 except (can.CanError, OSError) as exc:
                     # down (ENETDOWN) or broken: report it and keep trying; the protocol's

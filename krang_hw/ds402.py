@@ -54,12 +54,23 @@ OPERATION_ENABLED_MASK = (0x6F, 0x27)
 _CANONICAL = {state: value for _, value, state in _STATUS_TABLE}
 
 
-def state_of(statusword: int) -> DriveState | None:
-    """The state a statusword reports, or None for a pattern outside the table."""
+def _state_by_table(statusword: int) -> DriveState | None:
     for mask, value, state in _STATUS_TABLE:
         if statusword & mask == value:
             return state
     return None
+
+
+# every mask of the table lies within 0x6F: the state is a function of those 7 bits, looked
+# up once per feedback frame (6,000 a second) instead of walking the table
+_STATE_BITS = 0x6F
+_STATE_OF_BITS = tuple(_state_by_table(b) for b in range(_STATE_BITS + 1))
+assert all(mask & ~_STATE_BITS == 0 for mask, _, _ in _STATUS_TABLE)
+
+
+def state_of(statusword: int) -> DriveState | None:
+    """The state a statusword reports, or None for a pattern outside the table."""
+    return _STATE_OF_BITS[statusword & _STATE_BITS]
 
 
 def statusword_of(state: DriveState) -> int:

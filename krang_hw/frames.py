@@ -16,13 +16,45 @@ Exception tree::
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Final
+from dataclasses import MISSING, dataclass, fields
+from typing import Any, Final, TypeVar
 
 __all__ = ["NOT_MODELLED", "BusError", "Frame", "KrangError", "NotModelled", "ProtocolError",
-           "SdoAbort", "StartupError"]
+           "SdoAbort", "StartupError", "fast_init"]
+
+T = TypeVar("T")
 
 
+def fast_init(cls: type[T]) -> type[T]:
+    """A frozen slots dataclass with an ``__init__`` of the same signature that sets each
+    slot through its descriptor, where the generated one calls ``object.__setattr__`` per
+    field (frozen ``__setattr__`` refuses): 0.37 against 0.72 µs a ``Frame``, 0.5 against
+    1.1 µs a ``WheelFeedback``, and the receive path makes one of each per frame, 7,000 a
+    second. Still frozen: assignment after ``__init__`` raises as before."""
+    fs = fields(cls)  # type: ignore[arg-type]
+    ns: dict[str, Any] = {}
+    params, body = ["self"], []
+    for f in fs:
+        if f.default_factory is not MISSING:
+            raise TypeError(f"fast_init: {cls.__name__}.{f.name} has a default factory")
+        ns[f"_set_{f.name}"] = cls.__dict__[f.name].__set__
+        if f.default is MISSING:
+            params.append(f.name)
+        else:
+            ns[f"_default_{f.name}"] = f.default
+            params.append(f"{f.name}=_default_{f.name}")
+        body.append(f"    _set_{f.name}(self, {f.name})")
+    if hasattr(cls, "__post_init__"):
+        body.append("    self.__post_init__()")
+    exec(f"def __init__({', '.join(params)}):\n" + "\n".join(body), ns)
+    init = ns["__init__"]
+    init.__qualname__ = f"{cls.__qualname__}.__init__"
+    init.__doc__ = cls.__init__.__doc__  # type: ignore[misc]
+    cls.__init__ = init  # type: ignore[misc]
+    return cls
+
+
+@fast_init
 @dataclass(frozen=True, slots=True)
 class Frame:
     """A classic CAN frame: 11-bit ``can_id``, 0-8 data bytes, receive time in s (kernel

@@ -12,7 +12,7 @@ import enum
 from dataclasses import dataclass, field
 
 from krang_hw.dmu_codec import ACCEL_ID, RATE_ID, DmuHalf, build_toggle, parse_half
-from krang_hw.frames import Frame
+from krang_hw.frames import Frame, fast_init
 from krang_hw.scaling import ImuScaling
 
 __all__ = [
@@ -67,6 +67,7 @@ class ImuStreamParams:
     stall_s: float = 0.05  # 50 samples at 1 kHz; as the drives' liveness (protocol.py)
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class ImuSample:
     """One paired DMU sample in sensor axes: rad/s and m/s²; ``t`` is the kernel receive

@@ -17,11 +17,11 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass, field
 
-from krang_hw.amc_codec import Pdo, build_current_command, parse_current_command, parse_feedback
+from krang_hw.amc_codec import Pdo, build_current_command, parse_current_command, unpack_feedback
 from krang_hw.canopen_codec import NMT_ID, build_sdo_download, sdo_rx_id, sdo_tx_id
 from krang_hw.dmu_codec import ACCEL_ID, RATE_ID, TOGGLE_ID
 from krang_hw.ds402 import DriveState, state_of
-from krang_hw.frames import Frame, ProtocolError
+from krang_hw.frames import Frame, ProtocolError, fast_init
 from krang_hw.imu_stream import ImuSample, ImuStream, ImuStreamParams, StreamState
 from krang_hw.scaling import DriveScaling
 from krang_hw.startup import DriveConstants, DriveStartup, StartupParams, StartupState
@@ -44,6 +44,7 @@ class Side(enum.Enum):
     RIGHT = "right"
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class WheelFeedback:
     """One feedback TPDO of one wheel, decoded to SI in robot signs. ``value`` is rad
@@ -56,6 +57,7 @@ class WheelFeedback:
     statusword: int
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class DriveFault:
     side: Side
@@ -63,17 +65,20 @@ class DriveFault:
     statusword: int
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class DriveLost:
     side: Side
     age_s: float
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class ImuLost:
     age_s: float
 
 
+@fast_init
 @dataclass(frozen=True, slots=True)
 class CurrentCommandSeen:
     """A current command (RPDO 0x2E2/0x2E9) seen on the bus: in a log, the host's own
@@ -118,6 +123,9 @@ class _Drive:
     velocity: float | None = None
     current: float | None = None
     lost: bool = False
+    # rad, rad/s or A per raw unit of each feedback TPDO, robot signs: ``scaling``'s (sign ·
+    # signal factor; ±1 is exact, so the same bits as its decode_* methods)
+    factors: dict[Pdo, float] = field(default_factory=dict)
 
 
 class KrangProtocol:
@@ -225,6 +233,10 @@ class KrangProtocol:
         d.scaling = DriveScaling(c.k_p, c.k_s, c.k_i, sign=1 if d.side == Side.LEFT else -1,
                                  counts_per_rev=cfg.counts_per_rev, gear_ratio=cfg.gear_ratio,
                                  torque_constant=cfg.torque_constant)
+        sc = d.scaling
+        d.factors = {Pdo.POSITION: sc.sign * sc.position.factor,
+                     Pdo.VELOCITY: sc.sign * sc.velocity.factor,
+                     Pdo.CURRENT: sc.sign * sc.current_feedback.factor}
         left, right = self.drives[Side.LEFT], self.drives[Side.RIGHT]
         if left.scaling is not None and right.scaling is not None and self.torque is None:
             self.torque = TorquePath(left.node, right.node, left.scaling, right.scaling,
@@ -276,35 +288,28 @@ class KrangProtocol:
 
     def _feedback(self, d: _Drive, pdo: Pdo, frame: Frame,
                   now: float) -> tuple[list[Event], list[Frame]]:
-        fb = parse_feedback(pdo, frame.data)
-        sc = d.scaling
-        value: float | None = None
-        if sc is not None and fb.raw is not None:
-            if pdo == Pdo.POSITION:
-                value = sc.decode_position(fb.raw)
-            elif pdo == Pdo.VELOCITY:
-                value = sc.decode_velocity(fb.raw)
-            else:
-                value = sc.decode_current(fb.raw)
+        sw, raw = unpack_feedback(pdo, frame.data)
+        factor = d.factors.get(pdo)  # none before the drive's constants are known
+        value = None if raw is None or factor is None else raw * factor
         self.frames["drive_feedback"] += 1
         d.last_feedback = now
         d.lost = False
-        d.statusword = fb.statusword
-        prev, d.state = d.state, state_of(fb.statusword)
+        d.statusword = sw
+        prev, d.state = d.state, state_of(sw)
         if pdo == Pdo.POSITION:
             d.position = value
         elif pdo == Pdo.VELOCITY:
             d.velocity = value
         elif pdo == Pdo.CURRENT:
             d.current = value
-        events: list[Event] = [WheelFeedback(d.side, pdo, frame.timestamp, value,
-                                             fb.statusword)]
+        events: list[Event] = [WheelFeedback(d.side, pdo, frame.timestamp, value, sw)]
+        if d.state != DriveState.FAULT or prev == DriveState.FAULT:
+            return events, []
         out: list[Frame] = []
-        if d.state == DriveState.FAULT and prev != DriveState.FAULT:
-            self.events["drive_faults"] += 1
-            events.append(DriveFault(d.side, frame.timestamp, fb.statusword))
-            if self.torque is not None:
-                out += self.torque.trip(TripReason.DRIVE_FAULT, now)
+        self.events["drive_faults"] += 1
+        events.append(DriveFault(d.side, frame.timestamp, sw))
+        if self.torque is not None:
+            out += self.torque.trip(TripReason.DRIVE_FAULT, now)
         return events, out
 
     # --- time ---

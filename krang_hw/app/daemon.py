@@ -43,7 +43,7 @@ from krang_hw.app.commands import CommandGate, Rejection
 from krang_hw.app.config import KrangConfig
 from krang_hw.app.estimation import FrameEstimator
 from krang_hw.app.health import BusMonitor, CpuMonitor, Latency
-from krang_hw.app.mcap_log import McapLog
+from krang_hw.app.mcap_log import IDLE_WAIT_S, McapLog
 from krang_hw.app.realtime import GcControl
 from krang_hw.driver import KrangDriver
 from krang_hw.frames import Frame, StartupError
@@ -272,6 +272,7 @@ class Daemon:
         self.shutdown_times: dict[str, float] = {}
         self._prev_handlers: dict[int, Any] = {}
         self.gc = GcControl()
+        self._io_idle = threading.Event()  # the CAN I/O thread just found its socket empty
         self.cpu = CpuMonitor()
         self._sim_bus: Any = None
         self._sim_cfg: Path | None = None
@@ -542,6 +543,7 @@ class Daemon:
                                   rt_priority=int(cfg.tables["daemon"]["rt_priority"]))
         if self.link is not None:
             self.driver.on_poll = self.link.poll
+        self.driver.on_idle = self._on_io_idle
         self.driver.start(timeout_s=float(cfg.tables["daemon"]["startup_timeout_s"]))
         constants = {}
         for side in Side:
@@ -549,6 +551,14 @@ class Daemon:
             assert c is not None
             constants[side] = c
         self.pipe.begin(constants, str(cfg.tables["daemon"]["start"]))
+
+    def _on_io_idle(self) -> None:
+        """The I/O thread waits for its next frame: the MCAP writer's drain and the health
+        report, which hold the GIL for 0.1-1 ms, run now, between the bus's bursts, rather
+        than while a frame waits for the GIL (bench/bench_daemon.py)."""
+        if self.log is not None:
+            self.log.idle()
+        self._io_idle.set()
 
     def _release_sim(self) -> None:
         if self._sim_bus is not None:
@@ -583,6 +593,9 @@ class Daemon:
                 self.exit_reason = "duration"
                 break
             if now >= next_health:
+                if self.driver is not None:  # in the I/O thread's next pause (_on_io_idle)
+                    self._io_idle.clear()
+                    self._io_idle.wait(IDLE_WAIT_S)
                 self.gc.collect_young()
                 h = self.health()
                 if self.opt.status_line:

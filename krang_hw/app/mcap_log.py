@@ -37,6 +37,10 @@ __all__ = ["McapLog"]
 # ("FoxgloveError: MCAP error: I/O error ...")
 _WRITE_ERRORS = (OSError, RuntimeError)
 DRAIN_S = 0.005  # the writer drains the queue this often
+# ... and, once its producer says when it is idle (``idle``), right after that, waiting at
+# most this long for it: a drain holds the GIL for 0.1-0.3 ms, which a frame arriving
+# meanwhile waited for
+IDLE_WAIT_S = 0.003
 ROTATE_CHECK_EVERY = 256
 
 
@@ -57,6 +61,8 @@ class McapLog:
         self._q: collections.deque[Any] = collections.deque()
         self._max_queue = queue_size
         self._stop = threading.Event()
+        self._idle = threading.Event()
+        self._paced = False  # idle() has been called: drains wait for it
         self._thread: threading.Thread | None = None
         self._fh: IO[bytes] | None = None
         # foxglove-sdk's writer (Rust): 1.0 µs a record against the mcap package's 3.6 µs
@@ -84,6 +90,13 @@ class McapLog:
         self.counts["queued"] += 1
         return True
 
+    def idle(self) -> None:
+        """The producer (the CAN I/O thread) has nothing to do until its next frame: a
+        drain due runs now. From then on the writer drains only after such a call (or
+        ``IDLE_WAIT_S`` past due, when none comes)."""
+        self._paced = True
+        self._idle.set()
+
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """A metadata record now (in order with the messages) and in every later file."""
         self.metadata[name] = dict(data)
@@ -105,6 +118,7 @@ class McapLog:
             return
         self._close_by = time.monotonic() + timeout_s
         self._stop.set()
+        self._idle.set()
         self._thread.join(timeout=timeout_s + 1.0)
         self._thread = None
 
@@ -129,6 +143,9 @@ class McapLog:
                 if stopping:
                     break
                 self._stop.wait(DRAIN_S)
+                if self._paced:
+                    self._idle.clear()
+                    self._idle.wait(IDLE_WAIT_S)
         finally:
             self._finish()
 

@@ -52,6 +52,10 @@ MAX_CATCH_UP_S = 0.5  # s the sim loop may be behind and still send every step's
 _yield = getattr(os, "sched_yield", lambda: time.sleep(0))
 
 
+def _can_id(f: Frame) -> int:
+    return f.can_id
+
+
 class VirtualKrang:
     def __init__(self, bus: can.BusABC, *, robot: RobotParams | None = None,
                  drivetrain: DriveTrain | None = None, imu: ImuParams | None = None,
@@ -213,7 +217,10 @@ class VirtualKrang:
         send_frame = getattr(self.bus, "send_frame", None)  # the socket pair's, no Message
         while not self._stop.is_set():
             self.step_stamp = stamp = next_t + wall_minus_mono
-            for f in self.step():
+            # all of a step's frames are queued at once: the bus's arbitration delivers
+            # them lowest ID first (the DMU's 0x40/0x41 before the drives' TPDOs), not in
+            # the order the devices were stepped
+            for f in sorted(self.step(), key=_can_id):
                 try:
                     if send_frame is not None:
                         send_frame(f.can_id, f.data, stamp)

@@ -161,3 +161,63 @@ def test_frame_validates() -> None:
     with pytest.raises(ValueError, match="at most 8"):
         Frame(0x1, bytes(9))
     assert str(Frame(0x2E2, b"\x8f\x00")) == "2E2#8F00"
+
+
+def test_fast_init_keeps_the_dataclass_contract() -> None:
+    """``frames.fast_init``'s ``__init__``: the same signature and defaults, the same
+    validation (``__post_init__``), still frozen, equal and hashable as before."""
+    import dataclasses
+    import inspect
+
+    from krang_hw.frames import fast_init
+    from krang_hw.protocol import Side, WheelFeedback
+
+    assert str(inspect.signature(Frame.__init__)) == "(self, can_id, data, timestamp=0.0)"
+    f = Frame(can_id=0x181, data=b"\x01")
+    assert (f.can_id, f.data, f.timestamp) == (0x181, b"\x01", 0.0)
+    assert f == Frame(0x181, b"\x01", 0.0) and hash(f) == hash(Frame(0x181, b"\x01"))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        f.can_id = 1  # type: ignore[misc]
+    w = WheelFeedback(Side.LEFT, Pdo.POSITION, 1.5, -2.0, 0x627)
+    assert dataclasses.astuple(w) == (Side.LEFT, Pdo.POSITION, 1.5, -2.0, 0x627)
+    assert dataclasses.replace(w, t=2.0).t == 2.0
+
+    @dataclasses.dataclass(frozen=True, slots=True)
+    class WithFactory:
+        xs: list[int] = dataclasses.field(default_factory=list)
+
+    with pytest.raises(TypeError, match="default factory"):
+        fast_init(WithFactory)
+
+
+def test_state_of_by_its_bits_is_the_table_walk() -> None:
+    from krang_hw import ds402
+
+    assert all(ds402.state_of(sw) == ds402._state_by_table(sw) for sw in range(1 << 16))
+
+
+@given(st.integers(-(2**31), 2**31 - 1), st.integers(0, 0xFFFF),
+       st.sampled_from([Pdo.POSITION, Pdo.VELOCITY, Pdo.CURRENT]))
+def test_the_protocols_feedback_values_are_the_scalings_decode(raw: int, sw: int,
+                                                             pdo: Pdo) -> None:
+    """KrangProtocol decodes with a factor per TPDO (sign · signal factor): the same bits
+    as DriveScaling.decode_*, both sides."""
+    from krang_hw.protocol import KrangProtocol, Side, WheelFeedback
+    from krang_hw.startup import DriveConstants
+
+    if pdo == Pdo.CURRENT:
+        raw = max(-(2**15), min(2**15 - 1, raw))
+    p = KrangProtocol()
+    p.assume_constants(DriveConstants(600, 20000.0, 1))
+    for side in Side:
+        d = p.drives[side]
+        layout = amc_codec._LAYOUT[pdo]
+        evs, _ = p.receive(Frame(pdo_id(d.node, pdo), layout.pack(sw, raw), 1.0), 1.0)
+        ev = evs[0]  # (a fault statusword adds a DriveFault)
+        assert isinstance(ev, WheelFeedback)
+        sc = d.scaling
+        assert sc is not None
+        want = {Pdo.POSITION: sc.decode_position, Pdo.VELOCITY: sc.decode_velocity,
+                Pdo.CURRENT: sc.decode_current}[pdo](raw)
+        assert ev.value is not None and ev.value.hex() == want.hex()
+        assert ev.statusword == sw
