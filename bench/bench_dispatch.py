@@ -6,10 +6,12 @@ costs on the daemon's own kernels, over krang-drive-1's frames:
 
 1. ``frame_kernel.decode`` alone (11 arguments; decoding only, on a protocol state of its
    own): µs per call, dispatcher vs entry point;
-2. ``FrameEstimator.frame_code``, the daemon's per-frame estimator call (``estimate_frame``,
-   17 arguments of which one is the EKF's tuple of 17 arrays), as built (entry point) and
-   with the dispatcher put back: µs per frame, and a hash of every estimate, which must be
-   the same.
+2. ``FrameEstimator.frame_code``, the daemon's per-frame estimator call, as built (the
+   entry point of ``estimate_frame_held``: the frame's bytes and one object holding the
+   other 12 arrays and the EKF's tuple of 17, ``frame_kernel.frame_args``), with the
+   dispatcher put back, and as it was before the arrays were held (``estimate_frame``'s
+   entry point with all 17 arguments unboxed per call, the bytes through
+   ``np.frombuffer``): µs per frame, and a hash of every estimate, which must be the same.
 
     python bench/bench_dispatch.py [--frames 120000] [--log LOG]
 
@@ -64,12 +66,29 @@ def _decode(frames: list[Frame], cfg: KrangConfig, use_direct: bool) -> float:
     return (time.perf_counter() - t0) / len(routed) * 1e6
 
 
-def _estimate(frames: list[Frame], cfg: KrangConfig, use_direct: bool) -> tuple[float, str]:
+class _Unpacked(estimation.FrameEstimator):
+    """The per-frame call before ``frame_args``: every array an argument of its own."""
+
+    def _estimate(self, route: int, t: float, data: bytes) -> int:
+        ps, feed = self.ps, self.feed
+        e = feed.ekf.kernel_arrays()
+        args = (route, t, len(data), np.frombuffer(data, np.uint8), ps.scales, ps.pi, ps.pf,
+                frk.ST_MASK, frk.ST_VALUE, frk.FAULT, e, feed.torque.ts, feed.torque.ti,
+                feed.ff, feed.fc, self._v, self._out)
+        if e is not self._e:
+            self._fast = direct(frk.estimate_frame, *args)
+            self._ok = direct(fk.ok_flag, e, feed.ff)
+            self._e = e
+        return int(self._fast(*args))
+
+
+def _estimate(frames: list[Frame], cfg: KrangConfig, how: str) -> tuple[float, str]:
     saved = estimation.direct
-    if not use_direct:  # the dispatcher itself where FrameEstimator would take the entry
+    if how == "dispatcher":  # the dispatcher itself where FrameEstimator takes the entry
         estimation.direct = lambda dispatcher, *args: dispatcher  # type: ignore[assignment]
     try:
-        est = estimation.FrameEstimator(cfg, start="flying")
+        cls = _Unpacked if how == "unpacked" else estimation.FrameEstimator
+        est = cls(cfg, start="flying")
         h = hashlib.sha256()
         t0 = time.perf_counter()
         states = []
@@ -100,16 +119,20 @@ def main() -> None:
         args.log = str(write_log(Path(tempfile.mkdtemp()) / "drive.log", rec.lines))
     frames = [lf.frame for lf in itertools.islice(read_log(args.log), args.frames)]
     cfg = KrangConfig.default()
-    _estimate(frames[:2000], cfg, True)  # kernels loaded before any timing
+    for how in ("held", "unpacked"):  # kernels loaded before any timing
+        _estimate(frames[:2000], cfg, how)
     print(f"{len(frames)} frames of {Path(args.log).name}:")
     d = [_decode(frames, cfg, u) for u in (False, True, False, True)]
     print(f"  frame_kernel.decode      dispatcher {min(d[0::2]):6.2f} µs per call   "
           f"entry point {min(d[1::2]):6.2f} µs")
-    runs = [_estimate(frames, cfg, u) for u in (False, True, False, True)]
-    hashes = {h for _, h in runs}
-    print(f"  FrameEstimator per frame dispatcher {min(r[0] for r in runs[0::2]):6.2f} µs"
-          f"            entry point {min(r[0] for r in runs[1::2]):6.2f} µs   "
-          f"(estimates {'identical' if len(hashes) == 1 else 'DIFFERENT'}: {sorted(hashes)})")
+    hows = ("dispatcher", "unpacked", "held")
+    runs = {how: [_estimate(frames, cfg, how) for _ in range(2)] for how in hows}
+    hashes = {h for rs in runs.values() for _, h in rs}
+    best = {how: min(r[0] for r in rs) for how, rs in runs.items()}
+    print(f"  FrameEstimator per frame dispatcher {best['dispatcher']:6.2f} µs   entry point, "
+          f"arrays unpacked {best['unpacked']:6.2f} µs   entry point, arrays held (the "
+          f"daemon's) {best['held']:6.2f} µs")
+    print(f"  estimates {'identical' if len(hashes) == 1 else 'DIFFERENT'}: {sorted(hashes)}")
 
 
 if __name__ == "__main__":

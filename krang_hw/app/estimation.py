@@ -70,7 +70,8 @@ class FrameEstimator:
         self.route = frk.R_PYTHON  # the last compiled frame's route (frame_code)
         self.step = Step([], [], False, False)  # the last Python-decoded frame's (frame_code)
         self._e: tuple | None = None  # the EKF's arrays the entry points below were found for
-        self._fast: Callable[..., Any] = frk.estimate_frame
+        self._fast: Callable[..., Any] = frk.estimate_frame_held
+        self._held: Any = None  # frame_kernel.frame_args of the EKF's arrays self._e
         self._ok: Callable[..., Any] = fk.ok_flag
         # the compiled path loaded now (compiled, the first time on a machine), not on the
         # first frame: there, a compile held the GIL for seconds while the drives ran, and
@@ -124,20 +125,27 @@ class FrameEstimator:
 
     def _estimate(self, route: int, t: float, data: bytes) -> int:
         """``frame_kernel.estimate_frame`` on this estimator's state: its result. Called
-        through its entry point (``estimator.direct``: the dispatcher's type lookup of these
-        17 arguments was 1.3 of the 7.8 µs per frame), found again whenever the EKF's
-        arrays are not those of the last frame."""
-        ps, feed = self.ps, self.feed
+        through its entry point (``estimator.direct``: the dispatcher's type lookup was 1.3
+        of the 7.8 µs per frame) with its arrays held in one object
+        (``frame_kernel.frame_args``), both found again whenever the EKF's arrays are not
+        those of the last frame (the protocol state's, the torque input's and the feed's
+        are allocated once, with their owners)."""
+        feed = self.feed
         e = feed.ekf.kernel_arrays()
-        d = np.frombuffer(data, np.uint8)
-        args = (route, t, len(data), d, ps.scales, ps.pi, ps.pf, frk.ST_MASK, frk.ST_VALUE,
-                frk.FAULT, e, feed.torque.ts, feed.torque.ti, feed.ff, feed.fc, self._v,
-                self._out)
         if e is not self._e:
-            self._fast = direct(frk.estimate_frame, *args)
+            ps = self.ps
+            held = frk.frame_args(ps.scales, ps.pi, ps.pf, frk.ST_MASK, frk.ST_VALUE,
+                                  frk.FAULT, e, feed.torque.ts, feed.torque.ti, feed.ff,
+                                  feed.fc, self._v, self._out)
+            if isinstance(held, tuple):  # numba's JIT disabled: the plain function
+                self._fast = lambda r, t, n, d, a: frk.estimate_frame(
+                    r, t, n, np.frombuffer(d, np.uint8), *a)
+            else:
+                self._fast = direct(frk.estimate_frame_held, route, t, len(data), data, held)
+            self._held = held
             self._ok = direct(fk.ok_flag, e, feed.ff)
             self._e = e
-        return int(self._fast(*args))
+        return int(self._fast(route, t, len(data), data, self._held))
 
     def _compiled_step(self, route: int, t: float, r: int) -> Step:
         """The Step of a frame ``estimate_frame`` decoded (result ``r``)."""

@@ -17,7 +17,10 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
+from numba import types
+from numba.experimental import structref
 from numpy.typing import NDArray
 
 from estimator import ekf_kernel as kern
@@ -29,7 +32,8 @@ from krang_hw.ds402 import _STATUS_TABLE, DriveState
 from krang_hw.imu_stream import ImuSample, StreamState
 from krang_hw.protocol import CurrentCommandSeen, Event, KrangProtocol, Side, WheelFeedback
 
-__all__ = ["N_IDS", "R_PYTHON", "ProtocolState", "decode", "estimate_frame", "event_of"]
+__all__ = ["N_IDS", "R_PYTHON", "FrameArgs", "ProtocolState", "decode", "estimate_frame",
+           "estimate_frame_held", "event_of", "frame_args"]
 
 I64 = NDArray[np.int64]
 F64 = NDArray[np.float64]
@@ -325,6 +329,45 @@ def estimate_frame(route: int, t: float, dlc: int, data: NDArray[np.uint8], sc: 
         return code
     r = fk.feed_event(e, ts, ti, ff, fc, code % 8, code // 8, t, v, out)
     return 4 * code + r
+
+
+# --- the per-frame call with its arrays held in one object ---
+@structref.register
+class _FrameArgsType(types.StructRef):
+    def preprocess_fields(self, fields):  # type: ignore[no-untyped-def]
+        return tuple((name, types.unliteral(typ)) for name, typ in fields)
+
+
+class FrameArgs(structref.StructRefProxy):
+    """What ``estimate_frame`` takes besides the frame, in one object (``frame_args``):
+    numba unboxes it as one argument, where the 29 arrays it holds (12 and the EKF's tuple
+    of 17) were unboxed one by one on every call (1.45 against 0.25 µs in a test of 30
+    arrays), and the frame's bytes go as they are, not through ``np.frombuffer`` (0.4 µs).
+    The daemon's per-frame estimator call on krang-drive-1: 6.72 → 4.96 µs a frame, the
+    estimates identical (bench/bench_dispatch.py)."""
+
+
+_ARG_FIELDS = ("sc", "pi", "pf", "st_mask", "st_value", "fault", "e", "ts", "ti", "ff", "fc",
+               "v", "out")
+structref.define_proxy(FrameArgs, _FrameArgsType, list(_ARG_FIELDS))
+
+
+def frame_args(sc: F64, pi: I64, pf: F64, st_mask: I64, st_value: I64, fault: int, e: tuple,
+               ts: F64, ti: I64, ff: F64, fc: I64, v: F64, out: F64) -> FrameArgs | tuple:
+    """``estimate_frame``'s arguments after the frame's, held (the arrays themselves, not
+    copies: the kernel works on them in place). A tuple where numba's JIT is disabled."""
+    args = (sc, pi, pf, st_mask, st_value, fault, e, ts, ti, ff, fc, v, out)
+    if numba.config.DISABLE_JIT:
+        return args
+    return FrameArgs(*args)
+
+
+@njit(cache=True)
+def estimate_frame_held(route: int, t: float, dlc: int, data: bytes, a: FrameArgs) -> int:
+    """``estimate_frame`` with the arguments ``frame_args`` holds; ``data`` the frame's
+    bytes. Same code, same results, bit for bit."""
+    return estimate_frame(route, t, dlc, data, a.sc, a.pi, a.pf, a.st_mask, a.st_value,  # type: ignore[arg-type]
+                          a.fault, a.e, a.ts, a.ti, a.ff, a.fc, a.v, a.out)
 
 
 _SIDES = (Side.LEFT, Side.RIGHT)

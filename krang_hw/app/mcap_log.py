@@ -42,6 +42,10 @@ DRAIN_S = 0.005  # the writer drains the queue this often
 # meanwhile waited for
 IDLE_WAIT_S = 0.003
 ROTATE_CHECK_EVERY = 256
+# zstd level 1: the daemon's own records (150,000 of a `krang run --sim` log with `krang control`,
+# logged one by one as the writer does) 2.60 µs and 45.1 bytes a record, against 3.80 µs and
+# 47.5 bytes at foxglove's default level (lz4 2.95 µs and 68 bytes, none 2.86 µs and 171)
+ZSTD_LEVEL = 1
 
 
 class McapLog:
@@ -224,7 +228,8 @@ class McapLog:
             self.directory.mkdir(parents=True, exist_ok=True)
             fh = self._open_file(path)
             w = foxglove.open_mcap(fh, context=self._ctx, writer_options=MCAPWriteOptions(
-                compression=MCAPCompression.Zstd, compression_threads=0))
+                compression=MCAPCompression.Zstd, compression_level=ZSTD_LEVEL,
+                compression_threads=0))
             for name, data in self.metadata.items():
                 w.write_metadata(name, data)
             fh.flush()
