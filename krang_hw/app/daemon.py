@@ -193,10 +193,9 @@ class Pipeline:
             self.publish(topic, data)
 
     def _state(self, est: FrameEstimator, frame_t: float, arrived: float) -> None:
-        e = est.estimate()
-        if e is None:
+        msg = est.state_message(time.time_ns())
+        if msg is None:
             return
-        msg = messages.state(e.t, e.state, e.sigma, e.torque_source, est.ok(), time.time_ns())
         data = messages.encode_state(msg)
         # a state comes of a received DMU frame, the one just read: its arrival, read only
         # for the frames that make a state
@@ -210,7 +209,7 @@ class Pipeline:
         if self.arrival is not None:
             self.stamp_latency.add(now - frame_t)
         if self.log is not None:
-            self.log.write("state", int(e.t * 1e9), data)
+            self.log.write("state", int(msg["t"] * 1e9), data)
         self.counts["states"] += 1
         self.last_state = msg
         if self.truth is not None:

@@ -23,8 +23,10 @@ import numpy as np
 from estimator import ekf_kernel as kern
 from estimator.direct import direct
 from estimator.ekf import UpdateResults
+from estimator.ekf_cycle import SOURCES
 from krang_hw.app import feed_kernel as fk
 from krang_hw.app import frame_kernel as frk
+from krang_hw.app import messages
 from krang_hw.app.config import KrangConfig
 from krang_hw.app.feed import Estimate, EstimatorFeed
 from krang_hw.app.feed_kernel import OK_EVERY_S
@@ -72,6 +74,8 @@ class FrameEstimator:
         self._e: tuple | None = None  # the EKF's arrays the entry points below were found for
         self._fast: Callable[..., Any] = frk.estimate_frame_held
         self._held: Any = None  # frame_kernel.frame_args of the EKF's arrays self._e
+        self._row = np.zeros(frk.ROW_SIZE)
+        self._state_row: Callable[..., Any] = frk.state_row
         self._ok: Callable[..., Any] = fk.ok_flag
         # the compiled path loaded now (compiled, the first time on a machine), not on the
         # first frame: there, a compile held the GIL for seconds while the drives ran, and
@@ -142,6 +146,7 @@ class FrameEstimator:
                     r, t, n, np.frombuffer(d, np.uint8), *a)
             else:
                 self._fast = direct(frk.estimate_frame_held, route, t, len(data), data, held)
+                self._state_row = direct(frk.state_row, held, self._row)
             self._held = held
             self._ok = direct(fk.ok_flag, e, feed.ff)
             self._e = e
@@ -183,6 +188,25 @@ class FrameEstimator:
 
     def estimate(self) -> Estimate | None:
         return self.feed.estimate()
+
+    def state_message(self, stamp_ns: int) -> dict[str, Any] | None:
+        """``messages.state`` of ``estimate()`` and ``ok()`` (None before the filter runs),
+        its numbers from one compiled call (``frame_kernel.state_row``): the same values,
+        9.6 → 3 µs a state."""
+        held = self._held
+        if (held is None or isinstance(held, tuple)  # no frame compiled yet, or no JIT
+                or self.feed.ekf.kernel_arrays() is not self._e):  # arrays replaced since
+            e = self.estimate()
+            if e is None:
+                return None
+            return messages.state(e.t, e.state, e.sigma, e.torque_source, self.ok(),
+                                  stamp_ns)
+        if not self._state_row(held, self._row):
+            return None
+        v = self._row.tolist()
+        return messages.state(v[frk.ROW_T], v[frk.ROW_X:frk.ROW_SIGMA],
+                              v[frk.ROW_SIGMA:frk.ROW_OK], SOURCES[int(v[frk.ROW_SOURCE])],
+                              v[frk.ROW_OK] != 0.0, stamp_ns)
 
     def ok(self) -> bool:
         """The filter's health flag, held per ``OK_EVERY_S`` of the frames' time

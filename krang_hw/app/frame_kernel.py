@@ -23,6 +23,7 @@ from numba import types
 from numba.experimental import structref
 from numpy.typing import NDArray
 
+from estimator import ekf_cycle as cyc
 from estimator import ekf_kernel as kern
 from estimator.kernel_cache import njit
 from krang_hw.amc_codec import Pdo
@@ -33,7 +34,7 @@ from krang_hw.imu_stream import ImuSample, StreamState
 from krang_hw.protocol import CurrentCommandSeen, Event, KrangProtocol, Side, WheelFeedback
 
 __all__ = ["N_IDS", "R_PYTHON", "FrameArgs", "ProtocolState", "decode", "estimate_frame",
-           "estimate_frame_held", "event_of", "frame_args"]
+           "estimate_frame_held", "event_of", "frame_args", "state_row"]
 
 I64 = NDArray[np.int64]
 F64 = NDArray[np.float64]
@@ -368,6 +369,32 @@ def estimate_frame_held(route: int, t: float, dlc: int, data: bytes, a: FrameArg
     bytes. Same code, same results, bit for bit."""
     return estimate_frame(route, t, dlc, data, a.sc, a.pi, a.pf, a.st_mask, a.st_value,  # type: ignore[arg-type]
                           a.fault, a.e, a.ts, a.ti, a.ff, a.fc, a.v, a.out)
+
+
+# state_row's layout: the filter's time, the six states, their σ, the health flag, the
+# torque source (``ekf_cycle.SOURCES`` index)
+ROW_T, ROW_X, ROW_SIGMA, ROW_OK, ROW_SOURCE = 0, 1, 7, 13, 14
+ROW_SIZE = 15
+
+
+@njit(cache=True)
+def state_row(a: FrameArgs, row: F64) -> bool:
+    """The numbers of a state message into ``row`` (ROW_*): ``EstimatorFeed.estimate``'s
+    time, state and σ (√ of P's diagonal), ``feed_kernel.ok_flag`` and the torque source, in
+    one call for the 1,000 states a second (9.6 µs in Python objects, an ``Estimate`` and
+    its arrays). False, ``row`` untouched, before the filter runs."""
+    e = a.e
+    x, P, fs = e[3], e[4], e[12]
+    t = fs[cyc.FS_T]
+    if math.isnan(t):
+        return False
+    row[ROW_T] = t
+    for i in range(6):
+        row[ROW_X + i] = x[i]
+        row[ROW_SIGMA + i] = math.sqrt(P[i, i])
+    row[ROW_OK] = 1.0 if fk.ok_flag(e, a.ff) else 0.0
+    row[ROW_SOURCE] = a.ti[cyc.TI_SOURCE]
+    return True
 
 
 _SIDES = (Side.LEFT, Side.RIGHT)

@@ -82,11 +82,13 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 }
 
 
-def state(t: float, x: np.ndarray, sigma: np.ndarray, torque_source: str, ok: bool,
-          stamp_ns: int) -> dict[str, Any]:
-    """``x`` and ``sigma``: (x, ψ, φ, ẋ, ψ̇, φ̇) in m, rad, rad, m/s, rad/s, rad/s."""
+def state(t: float, x: np.ndarray | list[float], sigma: np.ndarray | list[float],
+          torque_source: str, ok: bool, stamp_ns: int) -> dict[str, Any]:
+    """``x`` and ``sigma``: (x, ψ, φ, ẋ, ψ̇, φ̇) in m, rad, rad, m/s, rad/s, rad/s (arrays
+    or lists of floats)."""
     msg: dict[str, Any] = {"t": t, "stamp_ns": stamp_ns}
-    xs, ss = x.tolist(), sigma.tolist()
+    xs = x.tolist() if isinstance(x, np.ndarray) else x
+    ss = sigma.tolist() if isinstance(sigma, np.ndarray) else sigma
     for i, n in enumerate(STATE_FIELDS):
         msg[n] = xs[i]
     for i, n in enumerate(SIGMA_FIELDS):

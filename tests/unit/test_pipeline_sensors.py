@@ -66,11 +66,14 @@ def test_sensor_messages_and_states_match_the_event_path(tmp_path: Path) -> None
         if step.imu_update:
             e = ref.estimate()
             assert e is not None
-            ref_states.append((e.t, *e.state.tolist(), *e.sigma.tolist()))
+            ref_states.append((e.t, *e.state.tolist(), *e.sigma.tolist(), e.torque_source,
+                               ref.ok()))
 
     assert len(expected) > 5_000
     assert {t for t, _ in expected} == {"sensors/wheels", "sensors/imu"}
     assert sink.records == expected
     got = [json.loads(s) for s in states]
-    assert [(g["t"], *(g[k] for k in (*messages.STATE_FIELDS, *messages.SIGMA_FIELDS)))
-            for g in got] == ref_states
+    # the states' numbers of one compiled call (FrameEstimator.state_message): the same
+    assert [(g["t"], *(g[k] for k in (*messages.STATE_FIELDS, *messages.SIGMA_FIELDS)),
+             g["torque_source"], g["ok"]) for g in got] == ref_states
+    assert {g["torque_source"] for g in got} == {"commanded"} and any(g["ok"] for g in got)
