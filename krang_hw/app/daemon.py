@@ -59,6 +59,8 @@ _PDO_QUANTITY = {Pdo.POSITION: "position", Pdo.VELOCITY: "velocity", Pdo.CURRENT
 _ROUTE_QUANTITY = {frk.R_POSITION: "position", frk.R_VELOCITY: "velocity",
                    frk.R_CURRENT: "current", frk.R_STATUSWORD: "statusword"}
 _SIDE_NAMES = (Side.LEFT.value, Side.RIGHT.value)  # frame_kernel's side index
+# while frames come without a pause (a backlog), zenoh's commands are taken this often
+COMMAND_POLL_S = 5e-4
 
 
 @dataclass
@@ -272,6 +274,7 @@ class Daemon:
         self._prev_handlers: dict[int, Any] = {}
         self.gc = GcControl()
         self._io_idle = threading.Event()  # the CAN I/O thread just found its socket empty
+        self._next_command_poll = 0.0  # monotonic s (_poll_commands)
         self.cpu = CpuMonitor()
         self._sim_bus: Any = None
         self._sim_cfg: Path | None = None
@@ -541,7 +544,7 @@ class Daemon:
                                   owns_bus=True,
                                   rt_priority=int(cfg.tables["daemon"]["rt_priority"]))
         if self.link is not None:
-            self.driver.on_poll = self.link.poll
+            self.driver.on_poll = self._poll_commands
         self.driver.on_idle = self._on_io_idle
         self.driver.start(timeout_s=float(cfg.tables["daemon"]["startup_timeout_s"]))
         constants = {}
@@ -551,10 +554,23 @@ class Daemon:
             constants[side] = c
         self.pipe.begin(constants, str(cfg.tables["daemon"]["start"]))
 
+    def _poll_commands(self) -> None:
+        """After each frame (the driver's ``on_poll``): the commands zenoh holds, at most
+        every COMMAND_POLL_S while frames keep coming without a pause; the pause after each
+        burst takes them at once (``_on_io_idle``). Polled after every frame, the three
+        empty rings were 3 % of the I/O thread's samples."""
+        if self.link is not None and time.monotonic() >= self._next_command_poll:
+            self._next_command_poll = time.monotonic() + COMMAND_POLL_S
+            self.link.poll()
+
     def _on_io_idle(self) -> None:
-        """The I/O thread waits for its next frame: the MCAP writer's drain and the health
-        report, which hold the GIL for 0.1-1 ms, run now, between the bus's bursts, rather
-        than while a frame waits for the GIL (bench/bench_daemon.py)."""
+        """The I/O thread waits for its next frame: the commands that came meanwhile go
+        out, and the MCAP writer's drain and the health report, which hold the GIL for
+        0.1-1 ms, run now, between the bus's bursts, rather than while a frame waits for the
+        GIL (bench/bench_daemon.py)."""
+        if self.link is not None:
+            self._next_command_poll = time.monotonic() + COMMAND_POLL_S
+            self.link.poll()
         if self.log is not None:
             self.log.idle()
         self._io_idle.set()
