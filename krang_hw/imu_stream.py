@@ -139,7 +139,8 @@ class ImuStream:
         sample it completes, if any. Raises ProtocolError for a malformed frame (the caller
         counts it)."""
         half = parse_half(frame)
-        if self.state != StreamState.IDLE:
+        # (STREAMING, DATA) stays STREAMING: no table lookup (enum hashing) per frame
+        if self.state is not StreamState.STREAMING and self.state != StreamState.IDLE:
             self._go(StreamEvent.DATA)
         self.last_data_t = now
         other_kind = ACCEL_ID if half.kind == RATE_ID else RATE_ID

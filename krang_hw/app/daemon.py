@@ -33,7 +33,6 @@ from types import FrameType
 from typing import Any
 
 import can
-import numpy as np
 
 from krang_hw.amc_codec import Pdo
 from krang_hw.app import feed_kernel as fk
@@ -217,7 +216,7 @@ class Pipeline:
         if self.truth is not None:
             t_sim, s = self.truth()
             tr = {"t": time.time(), "t_sim": t_sim,
-                  **dict(zip(messages.STATE_FIELDS, s.tolist(), strict=True))}
+                  **dict(zip(messages.STATE_FIELDS, s, strict=True))}
             data = messages.encode(tr)
             if self.log is not None:
                 self.log.write("sim/truth", time.time_ns(), data)
@@ -327,12 +326,13 @@ class Daemon:
             cmd.append("--on-stand")
         self.sim = subprocess.Popen(cmd, pass_fds=[theirs.fileno()])
         theirs.close()
-        truth = self._truth = [0.0, np.zeros(6)]
+        truth: list[Any] = [0.0, [0.0] * 6]  # the newest record's (plant time s, 6 states)
+        self._truth = truth
 
-        def on_record(rec: bytes) -> None:
+        def on_record(rec: bytes) -> None:  # 1,000 a second, on the CAN I/O thread
             if rec[:1] == b"T" and len(rec) == TRUTH.size:
-                _, _wall, t_sim, *s = TRUTH.unpack(rec)
-                truth[0], truth[1] = t_sim, np.array(s)
+                r = TRUTH.unpack(rec)
+                truth[0], truth[1] = r[2], r[3:]
 
         bus = PairBus(ours, "krang-sim", on_record=on_record)
         self._sim_bus = bus
