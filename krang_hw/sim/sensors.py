@@ -20,10 +20,16 @@ from estimator.params import DriveTrain, ImuParams, RobotParams
 from estimator.readings import G0, EncoderReading, ImuReading
 from krang_hw.sim.plant import IX, Plant
 
-__all__ = ["G0", "EncoderModel", "EncoderReading", "FrameTiming", "ImuModel", "ImuReading"]
+__all__ = ["G0", "SIM_JITTER_S", "EncoderModel", "EncoderReading", "FrameTiming", "ImuModel",
+           "ImuReading"]
 
 Vec = NDArray[np.float64]
 DEG = math.pi / 180.0
+
+
+# s: the simulated frames' timestamp jitter, as this Monte Carlo has always drawn it (the
+# 0.2-0.6 ms of frame latency taken as spread from frame to frame, σ 0.4/√12 ms)
+SIM_JITTER_S = 1.2e-4
 
 
 @dataclass(frozen=True)
@@ -39,12 +45,12 @@ class FrameTiming:
     @classmethod
     def drawn(cls, rng: np.random.Generator, latency_sigma_s: float | None = None,
               jitter_s: float | None = None) -> FrameTiming:
-        """Each drive's latency error drawn N(0, latency_sigma_s²); by default the spreads
-        the estimator's tuning assumes (``EkfTuning.latency_sigma_s``, the mean of
-        ``encoder_time_sigma_s``)."""
+        """Each drive's latency error drawn N(0, latency_sigma_s²); by default the spread the
+        estimator's tuning assumes (``EkfTuning.latency_sigma_s``) and a timestamp jitter of
+        SIM_JITTER_S, a world more jittery than the estimator's prior (which it learns)."""
         tn = EkfTuning()
         sigma = tn.latency_sigma_s if latency_sigma_s is None else latency_sigma_s
-        jit = float(np.mean(tn.encoder_time_sigma_s)) if jitter_s is None else jitter_s
+        jit = SIM_JITTER_S if jitter_s is None else jitter_s
         e = rng.normal(0.0, sigma, 2)
         return cls((float(e[0]), float(e[1])), jit)
 
