@@ -192,7 +192,8 @@ class FrameEstimator:
     def state_message(self, stamp_ns: int) -> dict[str, Any] | None:
         """``messages.state`` of ``estimate()`` and ``ok()`` (None before the filter runs),
         its numbers from one compiled call (``frame_kernel.state_row``): the same values,
-        9.6 → 3 µs a state."""
+        10.0 → 3.2 µs a state. The objects' path where the held arrays are not the EKF's
+        (none compiled yet, JIT disabled, arrays replaced since the last compiled frame)."""
         held = self._held
         if (held is None or isinstance(held, tuple)  # no frame compiled yet, or no JIT
                 or self.feed.ekf.kernel_arrays() is not self._e):  # arrays replaced since
