@@ -28,9 +28,10 @@ T = TypeVar("T")
 def fast_init(cls: type[T]) -> type[T]:
     """A frozen slots dataclass with an ``__init__`` of the same signature that sets each
     slot through its descriptor, where the generated one calls ``object.__setattr__`` per
-    field (frozen ``__setattr__`` refuses): 0.37 against 0.72 µs a ``Frame``, 0.5 against
-    1.1 µs a ``WheelFeedback``, and the receive path makes one of each per frame, 7,000 a
-    second. Still frozen: assignment after ``__init__`` raises as before."""
+    field (frozen ``__setattr__`` refuses): 0.44 against 0.72 µs a ``Frame`` (its
+    ``__post_init__`` check included), 0.69 against 1.09 µs a ``WheelFeedback``, and the
+    receive path makes one of each per frame, 7,000 a second. Still frozen: assignment
+    after ``__init__`` raises as before."""
     fs = fields(cls)  # type: ignore[arg-type]
     ns: dict[str, Any] = {}
     params, body = ["self"], []

@@ -560,8 +560,12 @@ class Daemon:
         burst takes them at once (``_on_io_idle``). Polled after every frame, the three
         empty rings were 3 % of the I/O thread's samples."""
         if self.link is not None and time.monotonic() >= self._next_command_poll:
-            self._next_command_poll = time.monotonic() + COMMAND_POLL_S
-            self.link.poll()
+            self._take_commands()
+
+    def _take_commands(self) -> None:
+        assert self.link is not None
+        self._next_command_poll = time.monotonic() + COMMAND_POLL_S
+        self.link.poll()
 
     def _on_io_idle(self) -> None:
         """The I/O thread waits for its next frame: the commands that came meanwhile go
@@ -569,8 +573,7 @@ class Daemon:
         0.1-1 ms, run now, between the bus's bursts, rather than while a frame waits for the
         GIL (bench/bench_daemon.py)."""
         if self.link is not None:
-            self._next_command_poll = time.monotonic() + COMMAND_POLL_S
-            self.link.poll()
+            self._take_commands()
         if self.log is not None:
             self.log.idle()
         self._io_idle.set()

@@ -381,7 +381,7 @@ ROW_SIZE = 15
 def state_row(a: FrameArgs, row: F64) -> bool:
     """The numbers of a state message into ``row`` (ROW_*): ``EstimatorFeed.estimate``'s
     time, state and σ (√ of P's diagonal), ``feed_kernel.ok_flag`` and the torque source, in
-    one call for the 1,000 states a second (9.6 µs in Python objects, an ``Estimate`` and
+    one call for the 1,000 states a second (10.0 µs in Python objects, an ``Estimate`` and
     its arrays). False, ``row`` untouched, before the filter runs."""
     e = a.e
     x, P, fs = e[3], e[4], e[12]

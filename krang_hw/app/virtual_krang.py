@@ -218,7 +218,7 @@ class VirtualKrang:
         while not self._stop.is_set():
             self.step_stamp = stamp = next_t + wall_minus_mono
             # all of a step's frames are queued at once: the bus's arbitration delivers
-            # them lowest ID first (the DMU's 0x40/0x41 before the drives' TPDOs), not in
+            # them lowest ID first (the DMU's 0x40/0x50 before the drives' TPDOs), not in
             # the order the devices were stepped
             for f in sorted(self.step(), key=_can_id):
                 try:
