@@ -1,7 +1,9 @@
 """Monte Carlo of the estimator on a real bus: the virtual Krang driving in closed loop,
 recorded as candump logs with real-bus frame timing (each frame ready 0.15/0.3 ms after its
-sampling instant per drive plus a random 0–0.2 ms, queued by CAN-ID priority on the 1 Mbit/s
-bus, stamped with 20 µs of host jitter: ``krang_hw.app.bus_recorder``), then replayed
+sampling instant per drive, queued by CAN-ID priority on the 1 Mbit/s bus, stamped with
+20 µs of host jitter: ``krang_hw.app.bus_recorder``, the bus of docs/krang-hardware.md;
+``--ready-spread S`` adds a random 0–S s to each frame's ready time, a stress the
+documented bus does not have), then replayed
 through the daemon's own path (``replay.engine.Replay``: protocol → EstimatorFeed → EKF,
 flying start) and compared with the truth.
 
@@ -134,14 +136,14 @@ def _replay(log: Path, cfg: KrangConfig, truth: np.ndarray, p: dict) -> dict:
     return out
 
 
-def one_run(job: tuple[str, float, int, dict, bool]) -> dict:
+def one_run(job: tuple[str, float, int, dict, bool, float]) -> dict:
     """One log, replayed with the configured frame timing (what the daemon does online)
     and, with ``identify``, with the timing identified from the log (`krang replay
     --timing identify`). ``overrides``: [estimator] keys changed from the defaults."""
-    scen, rate, seed, overrides, identify = job
+    scen, rate, seed, overrides, identify, spread = job
     p = plan(scen, seed)
     rec = record(p["duration"], p["profile"], p["pushes"], seed=seed, imu_rate_hz=rate,
-                 timing=BusTiming(ready_spread_s=2e-4), slip=p["slip"],
+                 timing=BusTiming(ready_spread_s=spread), slip=p["slip"],
                  initial_pitch=p["phi0"])
     cfg = KrangConfig.default()
     cfg.tables["estimator"].update(overrides)
@@ -235,6 +237,9 @@ def main() -> None:
                     help="an [estimator] key changed from the defaults (repeatable)")
     ap.add_argument("--no-identify", action="store_true",
                     help="only the configured timing (no identified-timing replay)")
+    ap.add_argument("--ready-spread", type=float, default=0.0, metavar="S",
+                    help="each frame ready a further uniform 0..S s late (default 0: the "
+                         "documented bus; 2e-4 is the stress variant of docs/results.md)")
     args = ap.parse_args()
     overrides = {}
     for kv in args.set:
@@ -243,8 +248,9 @@ def main() -> None:
         overrides[k] = list(val) if isinstance(val, tuple | list) else float(val)
     out = Path(args.out)
     (out / "real_bus_runs").mkdir(parents=True, exist_ok=True)
-    jobs = [(s, float(r), seed, overrides, not args.no_identify) for seed in range(args.runs)
-            for s in args.scenarios.split(",") for r in args.rates.split(",")]
+    jobs = [(s, float(r), seed, overrides, not args.no_identify, args.ready_spread)
+            for seed in range(args.runs) for s in args.scenarios.split(",")
+            for r in args.rates.split(",")]
 
     def path_of(job: tuple) -> Path:
         return out / "real_bus_runs" / f"{job[0]}_{int(job[1])}_{job[2]}.pkl"
@@ -259,7 +265,8 @@ def main() -> None:
         print(f"[estimator] overrides: {overrides}")
     results = [pickle.loads(path_of(j).read_bytes()) for j in jobs]
     lines = [f"# Real-bus Monte Carlo, {args.runs} runs per scenario "
-             f"({time.perf_counter() - t0:.0f} s)"]
+             f"({time.perf_counter() - t0:.0f} s), frames' ready spread "
+             f"{args.ready_spread * 1e3:g} ms"]
     for variant, title in (("online", "configured frame timing (the daemon, online)"),
                            ("identified", "timing identified from each log (krang replay "
                                           "--timing identify)")):

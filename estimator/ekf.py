@@ -133,7 +133,7 @@ class EkfTuning:
     # spread times the wheel rate adds to the quantization (σ² = σ_q² + (θ̇ σ_t)²)
     encoder_latency_s: tuple[float, float] = (4e-4, 4e-4)  # s, left and right drive
     imu_latency_s: float = 4e-4  # s
-    encoder_time_sigma_s: tuple[float, float] = (1.2e-4, 1.2e-4)  # s, left and right
+    encoder_time_sigma_s: tuple[float, float] = (2e-5, 2e-5)  # s, left and right
     # ... learned online from each encoder's innovations while its wheel turns (ekf_cycle.
     # _adapt_timing) over this many seconds, within the range (0: the spread stays as set)
     encoder_time_adapt_s: float = 5.0  # s

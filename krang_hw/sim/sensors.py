@@ -27,9 +27,12 @@ Vec = NDArray[np.float64]
 DEG = math.pi / 180.0
 
 
-# s: the simulated frames' timestamp jitter, as this Monte Carlo has always drawn it (the
-# 0.2-0.6 ms of frame latency taken as spread from frame to frame, σ 0.4/√12 ms)
-SIM_JITTER_S = 1.2e-4
+# s: the simulated frames' timestamp jitter: the host's, as docs/krang-hardware.md gives it
+# ("tens of µs") and krang-drive-1 shows it (its 1 kHz IDs' intervals spread by 28 µs,
+# √2 × 20 µs, and its drives' angles fit a regular sampling grid within 1 µs). Until
+# 2026-12-18 it was 120 µs, the 0.2-0.6 ms of frame latency taken as spread from frame to
+# frame; that latency is constant per drive (FrameTiming.latency_error_s)
+SIM_JITTER_S = 2.0e-5
 
 
 @dataclass(frozen=True)
@@ -47,7 +50,7 @@ class FrameTiming:
               jitter_s: float | None = None) -> FrameTiming:
         """Each drive's latency error drawn N(0, latency_sigma_s²); by default the spread the
         estimator's tuning assumes (``EkfTuning.latency_sigma_s``) and a timestamp jitter of
-        SIM_JITTER_S, a world more jittery than the estimator's prior (which it learns)."""
+        SIM_JITTER_S."""
         tn = EkfTuning()
         sigma = tn.latency_sigma_s if latency_sigma_s is None else latency_sigma_s
         jit = SIM_JITTER_S if jitter_s is None else jitter_s

@@ -14,7 +14,7 @@ from estimator.imu_kinematics import body_rate, point_acceleration, specific_for
 from estimator.params import DriveTrain, ImuParams, RobotParams
 from estimator.readings import G0
 from krang_hw.sim.plant import IX, Plant
-from krang_hw.sim.sensors import EncoderModel, FrameTiming, ImuModel
+from krang_hw.sim.sensors import SIM_JITTER_S, EncoderModel, FrameTiming, ImuModel
 
 REF = RobotParams.reference()
 IMU = ImuParams.reference()
@@ -137,7 +137,7 @@ def test_frame_timing_reads_each_wheel_where_its_frame_was_sampled() -> None:
     sd = np.sqrt(abs(w[1] * 1e-4) ** 2 + k * k / 6)  # jitter and two quantizations
     assert np.std(err[:, 1]) == pytest.approx(sd, rel=0.1)
     a = FrameTiming.drawn(np.random.default_rng(7))
-    assert a == FrameTiming.drawn(np.random.default_rng(7)) and a.jitter_s == 1.2e-4
+    assert a == FrameTiming.drawn(np.random.default_rng(7)) and a.jitter_s == SIM_JITTER_S
 
 
 def test_specific_force_partials_match_finite_differences() -> None:
