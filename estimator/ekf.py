@@ -160,6 +160,14 @@ class EkfTuning:
     # 10,000 × (2 N)²: the alarm's level, (200 N)² over the correlation time, as before
     push_alarm_gain: float = 10000.0  # × the push force's process noise during the alarm
     push_alarm_torque_gain: float = 20.0  # on torque_abs_sigma, during the alarm
+    # ... and no update moves the biases, η and b while it is raised (a Schmidt update):
+    # 1 s after a flying start, a shove otherwise went into η (0.94 -> 1.71) and φ stayed
+    # 0.18-0.27° off for seconds (krang-drive-1 from 23 s, docs/estimator.md "Shoves")
+    push_alarm_holds_parameters: bool = True  # biases, η and b not updated during a shove
+    # s: ... and that long after it was last raised (it flickers off within a 0.2-s shove
+    # once the raised noise lets the push state follow, and the rest of the shove went
+    # into η and the biases); the raised noise itself follows the alarm only
+    push_alarm_hold_s: float = 0.1  # s, they stay held after the alarm fell
     gate_probability: float = 0.99999  # χ² gate: updates with a NIS beyond it are gated
     max_late_s: float = 0.005  # older samples are dropped
     min_predict_s: float = 2e-4  # closer samples are applied without a predict
@@ -440,6 +448,9 @@ _INIT_IX = [2, 6, 7, 8, 9, 10, 11]  # φ, gyro bias, accel bias: StandingInit.co
 # the states whose covariance a lockout recovery inflates, per sensor slot: what the sensor
 # sees, except the pitch for the encoders (the IMU holds φ; a slipping wheel must not move it)
 _ENC_STATES = np.array([0, 1, 3, 4, 15, 16, 17])
+# what no update moves while the push alarm is raised (push_alarm_holds_parameters): the
+# gyro and accelerometer biases, η and b
+_HELD_IN_SHOVE = (6, 7, 8, 9, 10, 11, 12, 13)
 _RECOVER_STATES = (_ENC_STATES, _ENC_STATES, np.array([4, 5, 6, 7, 8]),
                    np.array([2, 5, 9, 10, 11, 14]), _ENC_STATES, _ENC_STATES)
 # the largest spread a recovery may inflate each state to (SI units, the state order
@@ -546,6 +557,8 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         q[13] = tn.friction_walk**2
         q[14] = 2.0 * tn.push_sigma**2 / tn.push_time_s
         q[18:20] = tn.latency_walk**2
+        tc[kern.HOLD + np.array(_HELD_IN_SHOVE, dtype=np.int64)] = (
+            1.0 if tn.push_alarm_holds_parameters else 0.0)
         tc[kern.GATES] = math.inf
         for k in range(1, N_SENSOR_ROWS + 1):
             tc[kern.GATES + k] = chi2_quantile(tn.gate_probability, k)

@@ -56,6 +56,7 @@ CC_PUSH_ALARM_S = _cc.field()  # s
 CC_PUSH_ALARM_Z = _cc.field()  # the normal quantile of 1 - push_alarm_probability
 CC_PUSH_ALARM_GAIN = _cc.field()
 CC_PUSH_ALARM_TORQUE_GAIN = _cc.field()
+CC_PUSH_ALARM_HOLD = _cc.field()  # s
 CC_TORQUE_ABS = _cc.field()  # N·m, the tuning's torque_abs_sigma
 CC_RECOVER_MAX_SIGMA = _cc.field(N)  # SI per state
 CC_RECOVER_MASK = _cc.field(N_SLOTS * N)  # 1: a recovery of that slot inflates the state
@@ -76,6 +77,7 @@ _fs = _Layout()
 FS_T = _fs.field()  # s, the filter's time; NaN before initialization
 FS_IMU_T = _fs.field()  # s, the last IMU update (push alarm); NaN: none yet
 FS_NIS_AVG = _fs.field()  # the push alarm's smoothed IMU NIS
+FS_ALARM_UNTIL = _fs.field()  # s, the parameters are held until then (the push alarm's)
 FS_PUSH_Q = _fs.field()  # N²/s, the push force's own process noise
 FS_LAST_RECOVERY_T = _fs.field()  # s
 FS_GATED_SINCE = _fs.field(N_SLOTS)  # s; NaN: the last update was accepted
@@ -111,6 +113,7 @@ def new_state() -> tuple[Vec, NDArray[np.int64], Vec, Vec, Vec]:
     fs = np.zeros(FS_SIZE)
     fs[FS_T] = math.nan
     fs[FS_IMU_T] = math.nan
+    fs[FS_ALARM_UNTIL] = -math.inf
     fs[FS_LAST_RECOVERY_T] = -math.inf
     fs[FS_GATED_SINCE:FS_GATED_SINCE + N_SLOTS] = math.nan
     fs[FS_SLIP_SINCE:FS_SLIP_SINCE + 2] = math.nan
@@ -132,6 +135,7 @@ def constants(tuning: object, recover_states: tuple[NDArray[np.int64], ...],
     cc[CC_PUSH_ALARM_Z] = push_alarm_z(tuning.push_alarm_probability)  # type: ignore[attr-defined]
     cc[CC_PUSH_ALARM_GAIN] = tuning.push_alarm_gain  # type: ignore[attr-defined]
     cc[CC_PUSH_ALARM_TORQUE_GAIN] = tuning.push_alarm_torque_gain  # type: ignore[attr-defined]
+    cc[CC_PUSH_ALARM_HOLD] = tuning.push_alarm_hold_s  # type: ignore[attr-defined]
     cc[CC_TORQUE_ABS] = tuning.torque_abs_sigma  # type: ignore[attr-defined]
     cc[CC_RECOVER_MAX_SIGMA:CC_RECOVER_MAX_SIGMA + N] = recover_max_sigma
     cc[CC_ADAPT_TAU] = tuning.encoder_time_adapt_s  # type: ignore[attr-defined]
@@ -398,7 +402,9 @@ def _push_detector(tc: Vec, cc: Vec, fs: Vec, ist: NDArray[np.int64], t: float,
     larger of the accelerometer's and the gyro's NIS, smoothed over push_alarm_s, against
     the threshold its push_alarm_probability gives at this IMU rate (fewer samples in the
     smoothing window spread the average wider: ``push_alarm_threshold``). Writes both into
-    ``tc``."""
+    ``tc``, and the time until which ``update`` holds the parameters: push_alarm_hold_s
+    after the alarm last was raised (the raised noise lets the states follow a shove, which
+    brings the NIS down, and the alarm off, while the shove goes on)."""
     alarm_s = cc[CC_PUSH_ALARM_S]
     dt = alarm_s if math.isnan(fs[FS_IMU_T]) else max(0.0, t - fs[FS_IMU_T])
     fs[FS_IMU_T] = t
@@ -406,6 +412,8 @@ def _push_detector(tc: Vec, cc: Vec, fs: Vec, ist: NDArray[np.int64], t: float,
     nis = min(nis, 1e4) if math.isfinite(nis) else 1e4
     fs[FS_NIS_AVG] += a * (nis - fs[FS_NIS_AVG])
     alarm = fs[FS_NIS_AVG] > push_alarm_threshold(max(a, 1e-3), cc[CC_PUSH_ALARM_Z])
+    if alarm:
+        fs[FS_ALARM_UNTIL] = t + cc[CC_PUSH_ALARM_HOLD]
     was = ist[IS_PUSH_ALARM] != 0
     if alarm and not was:
         ist[IS_PUSH_ALARMS] += 1
@@ -456,10 +464,15 @@ def update(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F: Vec
         if present & (1 << slot) and not math.isnan(since) and t - since >= cc[
                 CC_RECOVER_AFTER]:
             _recover(cc, P, fs, ist, t, slot)
+    # during a shove, and push_alarm_hold_s after, the biases and the drive train's
+    # parameters hold: the push state and the torque disturbances carry it, and a filter
+    # not yet converged (a flying start) would otherwise put it into η and the biases
+    tc[kern.HOLD_ON] = 1.0 if t <= fs[FS_ALARM_UNTIL] else 0.0
     m = kern.measure(mc, tc, x, P, tau, lin, _rows(zz, present, 0), _rows(zz, present, 1),
                      _rows(zz, present, 2), _rows(zz, present, 3), _rows(zz, present, 4),
                      _rows(zz, present, 5), t, out, K, stats, last_t)
     tc[kern.SAMPLE_AHEAD] = 0.0
+    tc[kern.HOLD_ON] = 0.0
     for slot in range(N_SLOTS):
         if present & (1 << slot):
             fs[FS_LAST_OUT_T + slot] = t

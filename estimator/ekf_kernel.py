@@ -74,6 +74,11 @@ ZERO_RATE = _tc.field(2)  # rad/s, left/right wheel rate (to the body) where the
 # around the update, 0 otherwise): a sample closer than min_predict_s, or late, is applied
 # without a predict to its own time, and the encoder model reads its angle that far ahead
 SAMPLE_AHEAD = _tc.field()
+# 1 for each state an update must not move while HOLD_ON (set by ekf_cycle.update around the
+# update during a push alarm, 0 otherwise): its gain row is zeroed, a Schmidt ("consider")
+# update, exact in Joseph form for any gain
+HOLD = _tc.field(N)
+HOLD_ON = _tc.field()
 TC_SIZE = _tc.size
 
 # the linearization buffer ``lin`` (LIN_SIZE,): J = ∂qdd/∂state (3,21), qdd (3,),
@@ -479,10 +484,11 @@ def _recount_as_gated(stats: Vec, slot: int) -> None:
 
 
 @njit(cache=True)
-def _joint_update(x: Vec, P: Vec, Hs: Vec, Rs: Vec, PHt: Vec, y_out: Vec, rows: Vec, m: int,
-                  K: Vec) -> bool:
-    """The accepted rows ``rows[:m]`` together: K = P Hᵀ S⁻¹, x += K y, P in Joseph form,
-    symmetrized. False (nothing applied) when their joint S is not positive definite."""
+def _joint_update(tc: Vec, x: Vec, P: Vec, Hs: Vec, Rs: Vec, PHt: Vec, y_out: Vec, rows: Vec,
+                  m: int, K: Vec) -> bool:
+    """The accepted rows ``rows[:m]`` together: K = P Hᵀ S⁻¹ (with HOLD_ON, zero on the
+    HOLD states), x += K y, P in Joseph form, symmetrized. False (nothing applied) when their
+    joint S is not positive definite."""
     S = np.empty((m, m))
     HPHt = np.empty((m, m))
     for a in range(m):
@@ -500,8 +506,9 @@ def _joint_update(x: Vec, P: Vec, Hs: Vec, Rs: Vec, PHt: Vec, y_out: Vec, rows: 
         for a in range(m):
             col[a] = PHt[i, rows[a]]
         _chol_solve(S, m, col)
+        held = tc[HOLD_ON] != 0.0 and tc[HOLD + i] != 0.0
         for a in range(m):
-            K[i, a] = col[a]
+            K[i, a] = 0.0 if held else col[a]
     for i in range(N):
         v = 0.0
         for a in range(m):
@@ -587,7 +594,7 @@ def measure(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, enc: Vec, rate
                 m += 1
     if m == 0:
         return 0
-    if not _joint_update(x, P, Hs, Rs, PHt, y_out, rows, m, K):
+    if not _joint_update(tc, x, P, Hs, Rs, PHt, y_out, rows, m, K):
         # the blocks were SPD, the whole is not: nothing applied, all counted as gated
         for slot in range(N_SLOTS):
             if accepted[slot]:

@@ -320,3 +320,50 @@ def test_a_command_ahead_of_the_filter_waits_for_its_time() -> None:
         return np.concatenate([ekf.x, ekf.P.ravel()])
 
     np.testing.assert_array_equal(run("command first"), run("in time order"))
+
+
+def _imu_sample(ekf: KrangEkf, t: float, accel_offset: float = 0.0):
+    """The gyro and accelerometer the filter predicts at ``t`` s, the accelerometer's x
+    axis ``accel_offset`` m/s² off (a shove the model does not know of)."""
+    assert ekf.predict_to(t)
+    gyro = ekf.measurement_model("gyro")[0]
+    accel = ekf.measurement_model("accel")[0] + np.array([accel_offset, 0.0, 0.0])
+    return ekf.update_imu(t, gyro, accel)
+
+
+def test_a_push_alarm_holds_the_parameters_through_the_shove() -> None:
+    """While the alarm is raised, and push_alarm_hold_s after, no update moves the biases,
+    η or b (a Schmidt update: the shove is the push state's and the torque disturbances'),
+    though the alarm itself may have fallen; then they learn again."""
+    ekf = KrangEkf(ROBOT, IMU)
+    ekf.initialize(0.0, 0.0, np.zeros(3))
+    t = 0.0
+    for _ in range(50):  # quiet: the model and the IMU agree
+        t += 1e-3
+        _imu_sample(ekf, t)
+    assert not ekf.push_alarm
+    while not ekf.push_alarm:  # 0.2 m/s² the model cannot explain (4 σ, not gated)
+        t += 1e-3
+        _imu_sample(ekf, t, 0.2)
+        assert t < 0.1
+    held = ekf.x[6:14].copy()
+    f0 = ekf.x[14]
+    t_alarm = t
+    for _ in range(30):
+        t += 1e-3
+        _imu_sample(ekf, t, 0.2)
+        if ekf.push_alarm:
+            t_alarm = t
+    assert abs(ekf.x[14] - f0) > 1.0  # the push force took the shove (N)
+    assert np.linalg.eigvalsh(ekf.P).min() > -1e-15  # still a covariance (Joseph form)
+    hold = ekf.tuning.push_alarm_hold_s
+    moved_at = None
+    while moved_at is None:  # small disagreements, no alarm: held, then learning
+        t += 1e-3
+        _imu_sample(ekf, t, 0.05)
+        if ekf.push_alarm:
+            t_alarm = t
+        if np.any(ekf.x[6:14] != held):
+            moved_at = t
+        assert t < 1.0
+    assert t_alarm + hold < moved_at <= t_alarm + hold + 2e-3
