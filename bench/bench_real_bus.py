@@ -15,6 +15,9 @@ Scenarios (random per run, seeded):
 - ``turn``        driving at up to 1 m/s and turning at ±1.5 rad/s;
 - ``flying``      driving at up to 2 m/s and turning at up to ±1.5 rad/s; the log cut at a
                   random 3–6 s, the replay starts on the cut's first frame;
+- ``flying_shove`` the ``flying`` start, then a shove as in ``shove`` 1–2 s after the cut
+                  (a filter not yet converged: krang-drive-1's case of docs/estimator.md,
+                  "The parameters hold through a shove");
 - ``slip``        the ``quiet`` drive with one wheel slipping (its encoder 20–50% fast for
                   0.2–0.5 s at 4–8 s);
 
@@ -56,7 +59,7 @@ from replay.logs import read_log  # noqa: E402
 from replay.timing import identify_timing, with_timing  # noqa: E402
 
 DEG = math.pi / 180.0
-SCENARIOS = ("quiet", "shove", "turn", "flying", "slip", *LIBRARY)
+SCENARIOS = ("quiet", "shove", "turn", "flying", "flying_shove", "slip", *LIBRARY)
 RATES = (1000.0, 200.0)
 DURATION = 12.0
 SENSORS = ("gyro", "accel", "encoder_left", "encoder_right")
@@ -86,9 +89,10 @@ def plan(scen: str, seed: int) -> dict:
         p["profile"], p["v"], p["r"] = _drive(rng, 2.0, 1.5)
         p["cut"] = float(rng.uniform(3.0, 6.0))
         p["duration"] = p["cut"] + 4.0
-    if scen == "shove":
+    if scen in ("shove", "flying_shove"):
         f, d, a = rng.uniform(50, 100), rng.uniform(0.1, 0.3), rng.uniform(0, 2 * math.pi)
-        p["pushes"] = (Push(float(rng.uniform(4, 8)), float(d),
+        at = rng.uniform(4, 8) if scen == "shove" else p["cut"] + rng.uniform(1.0, 2.0)
+        p["pushes"] = (Push(float(at), float(d),
                             (float(f * math.cos(a)), float(f * math.sin(a)), 0.0)),)
         p["shove"] = (float(f), float(d), math.degrees(float(a)))
     if scen == "slip":

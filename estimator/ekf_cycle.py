@@ -263,12 +263,16 @@ def _adapt_timing(tc: Vec, cc: Vec, fs: Vec, out: Vec, t: float, i: int) -> None
 
 @njit(cache=True)
 def _recover(cc: Vec, P: Vec, fs: Vec, ist: NDArray[np.int64], t: float, slot: int) -> None:
-    """Lockout recovery: ``slot`` has been gated for recover_after_s. Scale the covariance
-    of the states it sees (P := D P D, D = √λ on them, so P stays positive definite and
-    keeps its correlations) by λ ≈ its last NIS over its dimension, which makes that
-    innovation about one σ: the sensor is trusted again and pulls the states back instead of
-    being rejected for good. No state is inflated beyond its cap (CC_RECOVER_MAX_SIGMA) and
-    none is shrunk."""
+    """Lockout recovery: ``slot`` has been gated for recover_after_s. Add to the variance of
+    each state it sees (P_ii := λ P_ii, the rest of P as it was: a positive semidefinite
+    diagonal added, so P stays positive definite) with λ ≈ its last NIS over its dimension,
+    which makes that innovation about one σ: the sensor is trusted again and pulls the states
+    back instead of being rejected for good. The added part is independent of everything
+    else, an unforeseen kick: scaling P's rows and columns instead (D P D, until
+    2026-12-18) kept the correlations the filter had built when it was right, and the next
+    precise update turned them into certainty (φ's σ 0.075° → 0.002° after a gyro recovery
+    in a side shove, its error 0.10°). No state is inflated beyond its cap
+    (CC_RECOVER_MAX_SIGMA) and none is shrunk."""
     m = SENSOR_DIMS[slot]
     nis = fs[FS_LAST_NIS + slot]
     lam = min(1e6, max(4.0, nis / m if math.isfinite(nis) else 1e6))
@@ -279,8 +283,7 @@ def _recover(cc: Vec, P: Vec, fs: Vec, ist: NDArray[np.int64], t: float, slot: i
             scale = max(1.0, min(lam, (s * s) / max(P[i, i], 1e-300)))
             d[i] = math.sqrt(scale)
     for i in range(N):
-        for j in range(N):
-            P[i, j] = P[i, j] * (d[i] * d[j])
+        P[i, i] = P[i, i] * (d[i] * d[i])
     ist[IS_RECOVERIES + slot] += 1
     fs[FS_LAST_RECOVERY_T] = t
     fs[FS_GATED_SINCE + slot] = math.nan
