@@ -159,7 +159,11 @@ class EkfTuning:
     push_alarm_s: float = 0.01  # s, smoothing
     # 10,000 × (2 N)²: the alarm's level, (200 N)² over the correlation time, as before
     push_alarm_gain: float = 10000.0  # × the push force's process noise during the alarm
-    push_alarm_torque_gain: float = 20.0  # on torque_abs_sigma, during the alarm
+    # 60 × 0.05 N·m = 3 N·m a wheel: a side shove of 80 N at the push point with the body 5°
+    # forward is a yaw moment of about 6 N·m; at 20 a side shove locked the gyro out for the
+    # 30 ms until its recovery (bench_real_bus shove: 0.29 -> 0.15 % gated, 2 -> 0
+    # recoveries; flying_shove 12 -> 0)
+    push_alarm_torque_gain: float = 60.0  # on torque_abs_sigma, during the alarm
     # ... and no update moves the biases, η and b while it is raised (a Schmidt update):
     # 1 s after a flying start, a shove otherwise went into η (0.94 -> 1.71) and φ stayed
     # 0.18-0.27° off for seconds (krang-drive-1 from 23 s, docs/estimator.md "Shoves")
