@@ -367,3 +367,30 @@ def test_a_push_alarm_holds_the_parameters_through_the_shove() -> None:
             moved_at = t
         assert t < 1.0
     assert t_alarm + hold < moved_at <= t_alarm + hold + 2e-3
+
+
+def test_a_lockout_recovery_adds_independent_variance() -> None:
+    """The recovery grows the variances of the states the locked-out sensor sees by λ (its
+    last NIS over its dimension) and leaves every covariance between states as it was: an
+    unforeseen kick, independent of what the filter knew, so a precise update afterwards
+    cannot turn old correlations into certainty."""
+    from estimator import ekf_cycle as cyc
+
+    ekf = moving_ekf(3)
+    P = ekf.P + 1e-4 * np.ones((N_STATE, N_STATE)) + 1e-3 * np.eye(N_STATE)  # correlated
+    slot = 2  # the gyro (ekf_kernel.SENSORS)
+    ekf._fs[cyc.FS_LAST_NIS + slot] = 3.0 * 40.0  # λ = 40
+    before = P.copy()
+    cyc._recover(ekf._cc, P, ekf._fs, ekf._is, 1.0, slot)
+    mask = ekf._cc[cyc.CC_RECOVER_MASK + slot * N_STATE:
+                   cyc.CC_RECOVER_MASK + (slot + 1) * N_STATE] != 0.0
+    cap = ekf._cc[cyc.CC_RECOVER_MAX_SIGMA:cyc.CC_RECOVER_MAX_SIGMA + N_STATE] ** 2
+    off = ~np.eye(N_STATE, dtype=bool)
+    np.testing.assert_array_equal(P[off], before[off])
+    d, d0 = np.diag(P), np.diag(before)
+    np.testing.assert_array_equal(d[~mask], d0[~mask])
+    grown = np.maximum(d0[mask], np.minimum(40.0 * d0[mask], cap[mask]))
+    np.testing.assert_allclose(d[mask], grown)
+    assert mask.sum() >= 3 and np.all(d[mask] > d0[mask])
+    assert np.linalg.eigvalsh(P).min() > 0.0
+    assert ekf._is[cyc.IS_RECOVERIES + slot] == 1
