@@ -60,6 +60,9 @@ from replay.timing import identify_timing, with_timing  # noqa: E402
 
 DEG = math.pi / 180.0
 SCENARIOS = ("quiet", "shove", "turn", "flying", "flying_shove", "slip", *LIBRARY)
+# each scenario's random stream, as when its runs in docs/results.md were drawn (slip's since
+# 2026-12-14, flying_shove's on 2026-12-18: the two share one, each uses it its own way)
+_RNG_KEY = {"quiet": 0, "shove": 1, "turn": 2, "flying": 3, "flying_shove": 4, "slip": 4}
 RATES = (1000.0, 200.0)
 DURATION = 12.0
 SENSORS = ("gyro", "accel", "encoder_left", "encoder_right")
@@ -74,7 +77,7 @@ def _drive(rng: np.random.Generator, v_max: float, r_max: float, r_min: float = 
 
 
 def plan(scen: str, seed: int) -> dict:
-    rng = np.random.default_rng([seed, SCENARIOS.index(scen)])
+    rng = np.random.default_rng([seed, _RNG_KEY[scen]])
     p: dict = {"pushes": (), "slip": None, "cut": 0.0, "duration": DURATION, "phi0": 0.0}
     if scen in LIBRARY:  # the closed-loop library's, unchanged (its noise seeds differ)
         sc = LIBRARY[scen]
