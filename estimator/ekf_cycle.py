@@ -276,14 +276,10 @@ def _recover(cc: Vec, P: Vec, fs: Vec, ist: NDArray[np.int64], t: float, slot: i
     m = SENSOR_DIMS[slot]
     nis = fs[FS_LAST_NIS + slot]
     lam = min(1e6, max(4.0, nis / m if math.isfinite(nis) else 1e6))
-    d = np.ones(N)
     for i in range(N):
         if cc[CC_RECOVER_MASK + slot * N + i] != 0.0:
             s = cc[CC_RECOVER_MAX_SIGMA + i]
-            scale = max(1.0, min(lam, (s * s) / max(P[i, i], 1e-300)))
-            d[i] = math.sqrt(scale)
-    for i in range(N):
-        P[i, i] = P[i, i] * (d[i] * d[i])
+            P[i, i] *= max(1.0, min(lam, (s * s) / max(P[i, i], 1e-300)))
     ist[IS_RECOVERIES + slot] += 1
     fs[FS_LAST_RECOVERY_T] = t
     fs[FS_GATED_SINCE + slot] = math.nan
