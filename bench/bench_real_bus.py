@@ -77,13 +77,13 @@ def _drive(rng: np.random.Generator, v_max: float, r_max: float, r_min: float = 
 
 
 def plan(scen: str, seed: int) -> dict:
-    rng = np.random.default_rng([seed, _RNG_KEY[scen]])
     p: dict = {"pushes": (), "slip": None, "cut": 0.0, "duration": DURATION, "phi0": 0.0}
     if scen in LIBRARY:  # the closed-loop library's, unchanged (its noise seeds differ)
         sc = LIBRARY[scen]
         p.update(profile=sc.profile, pushes=sc.pushes, duration=sc.duration, phi0=sc.phi0,
                  v=0.0, r=0.0)
         return p
+    rng = np.random.default_rng([seed, _RNG_KEY[scen]])
     if scen in ("quiet", "shove", "slip"):
         p["profile"], p["v"], p["r"] = _drive(rng, 1.5, 1.2)
     elif scen == "turn":

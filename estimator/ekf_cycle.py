@@ -36,12 +36,12 @@ MAX_PENDING_TORQUES = 256  # torque commands held ahead of the filter's time
 PEND_CAP = MAX_PENDING_TORQUES + 1
 SEEN_CAP = 256  # innovations kept per wheel during a slip
 # wheel slip: gated updates in a row, while the other encoder was accepted within
-# SLIP_OTHER_RECENT_S; the slip ends when the encoder's innovation changes by less than
-# SLIP_RATE_END rad/s over SLIP_SETTLE_S, or after SLIP_MAX_S
+# SLIP_OTHER_RECENT_S; the slip ends when the least-squares slope of the encoder's innovations
+# over SLIP_SETTLE_S is under SLIP_RATE_END rad/s, or after SLIP_MAX_S
 SLIP_STREAK = 10  # 10 ms at 1 kHz: 3 let stamp jitter start phantom slips
 SLIP_OTHER_RECENT_S = 0.005
 SLIP_SETTLE_S = 0.03
-SLIP_RATE_END = 0.05
+SLIP_RATE_END = 0.01
 SLIP_MAX_S = 1.0
 ENC_L, ENC_R = 4, 5  # the single-encoder slots (SENSORS)
 GYRO, ACCEL = 2, 3
@@ -286,6 +286,26 @@ def _recover(cc: Vec, P: Vec, fs: Vec, ist: NDArray[np.int64], t: float, slot: i
 
 
 @njit(cache=True)
+def _seen_slope(seen: Vec, i: int, head: int, n: int) -> float:
+    """rad/s, the least-squares slope of wheel ``i``'s innovations in the ring (n ≥ 2
+    entries from ``head``): a third of the two end points' noise over 30 samples."""
+    t0 = seen[i, head, 0]
+    st = sy = 0.0
+    for j in range(n):
+        k = (head + j) % SEEN_CAP
+        st += seen[i, k, 0] - t0
+        sy += seen[i, k, 1]
+    mt, my = st / n, sy / n
+    stt = sty = 0.0
+    for j in range(n):
+        k = (head + j) % SEEN_CAP
+        dt = seen[i, k, 0] - t0 - mt
+        stt += dt * dt
+        sty += dt * (seen[i, k, 1] - my)
+    return sty / stt if stt > 0.0 else 0.0
+
+
+@njit(cache=True)
 def _slipping(mc: Vec, tc: Vec, x: Vec, tau: Vec, lin: Vec, fs: Vec, ist: NDArray[np.int64],
               seen: Vec, t: float, i: int, z: float) -> None:
     """During a slip of wheel ``i``: watch the encoder's innovation against the model's
@@ -315,7 +335,7 @@ def _slipping(mc: Vec, tc: Vec, x: Vec, tau: Vec, lin: Vec, fs: Vec, ist: NDArra
         last = (head + n - 1) % SEEN_CAP
         span = seen[i, last, 0] - seen[i, head, 0]
         settled = (span >= 0.8 * SLIP_SETTLE_S
-                   and abs(seen[i, last, 1] - seen[i, head, 1]) / span < SLIP_RATE_END)
+                   and abs(_seen_slope(seen, i, head, n)) < SLIP_RATE_END)
     if settled or t - since > SLIP_MAX_S:
         fs[FS_ENC_OFFSET + i] += y
         fs[FS_SLIP_SINCE + i] = math.nan

@@ -12,6 +12,7 @@ import pytest
 
 from krang_hw.app.bus_recorder import Slip
 from krang_hw.app.config import KrangConfig
+from krang_hw.sim.scenarios import Profile
 from replay.engine import Replay
 from replay.logs import read_log
 from tests.unit.drive_log import DRIVE_AND_TURN, T0, record, truth_at, write_log
@@ -58,3 +59,27 @@ def test_phi_and_x_do_not_follow_the_spinning_wheel(runs: dict) -> None:
     x0 = err[0, 0]
     assert np.max(np.abs(err[during | after, 0] - x0)) < 0.01
     assert np.max(np.abs(err[after, 3])) < 0.02  # ẋ within 2 cm/s once it rejoined
+
+
+# the inner wheel of a tight turn (about 0.18 m/s at 0.6 rad/s: its contact point rolls at
+# 2.5 cm/s, 0.1 rad/s) slipping: its encoder gains 40% of that, 0.04 rad/s. With the end
+# points of the slip's innovations under a 0.05 rad/s threshold, the slip ended while it went
+# on, restarted and ended again 9 times, and each restart let a few slipping samples into ψ,
+# which no other sensor takes out again: 16 σ off at the end
+TIGHT_TURN = Profile(accel=((0.2, 1.2, 0.5),), yaw_rate=((1.0, 10.0, 0.6),))
+
+
+def test_a_slow_slip_is_one_slip_and_x_psi_stay_consistent(tmp_path) -> None:
+    lines, truth = record(5.0, TIGHT_TURN, seed=5, slip=Slip(3.0, 0.4, 0.4, "left"))
+    rep = Replay(KrangConfig.default(), start="flying")
+    rows = []
+    rep.run(read_log(write_log(tmp_path / "slow.log", lines)), t_from=2.0, on_row=rows.append)
+    t = np.array([r.t_frame for r in rows])
+    err = np.array([r.state for r in rows]) - truth_at(truth, t)
+    assert rep.feed.ekf.slips == {"encoder_left": 1, "encoder_right": 0}
+    assert not rep.feed.ekf.slipping
+    # x and ψ (relative to where the filter started) within 3 σ at the end: the filter
+    # says what it knows
+    e = err[-1, :2] - err[0, :2]
+    sigma = np.sqrt(np.diag(rep.feed.ekf.P)[:2])
+    assert np.all(np.abs(e) < 3.0 * sigma), (e, sigma)
