@@ -889,14 +889,14 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
 
     def encoder_time_sigma(self) -> tuple[float | None, float | None]:
         """Each drive's frame-timing spread σ_t (s, left and right) as learned so far from
-        its innovations (``EkfTuning.encoder_time_adapt_s``); None for a drive whose wheel
-        has not turned fast enough to learn from yet, or when learning is off."""
-        if self.tuning.encoder_time_adapt_s <= 0.0:
-            return None, None
+        its innovations (``EkfTuning.encoder_time_adapt_s``), or from the other drive's
+        while its own wheel has turned too slowly to learn from (``ekf_cycle._adapt_timing``);
+        None while neither has, or when learning is off."""
         fs, v = self._fs, self._tc[kern.VAR_ENC_TIME:kern.VAR_ENC_TIME + 2]
-        left, right = (None if math.isnan(fs[cyc.FS_ADAPT_T + i]) else math.sqrt(v[i])
-                       for i in range(2))
-        return left, right
+        if (self.tuning.encoder_time_adapt_s <= 0.0
+                or np.all(np.isnan(fs[cyc.FS_ADAPT_T:cyc.FS_ADAPT_T + 2]))):
+            return None, None
+        return math.sqrt(v[0]), math.sqrt(v[1])
 
     def health_bits(self, now: float) -> int:
         """The health flags at ``now`` s as ``ekf_cycle.health_bits`` packs them (0: ok)."""

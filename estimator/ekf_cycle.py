@@ -257,7 +257,14 @@ def _adapt_timing(tc: Vec, cc: Vec, fs: Vec, out: Vec, t: float, i: int) -> None
     fs[FS_ADAPT_N + i] = n
     a = min(1.0, k * max(max(0.0, t - last) / cc[CC_ADAPT_TAU], 1.0 / (n + ADAPT_PRIOR_N)))
     v += a * (sample - v)
-    tc[kern.VAR_ENC_TIME + i] = min(cc[CC_ADAPT_VAR + 1], max(cc[CC_ADAPT_VAR], v))
+    v = min(cc[CC_ADAPT_VAR + 1], max(cc[CC_ADAPT_VAR], v))
+    tc[kern.VAR_ENC_TIME + i] = v
+    # the two drives' frames queue on one bus behind the same frames: until the other
+    # drive has learned its own (the inner wheel of a turn rolls too slowly to learn from),
+    # it takes this one's rather than the configured prior (a 200 Hz DMU's pair delays
+    # every fifth drive frame 0.26 ms: a spread of about 0.1 ms, not 20 µs)
+    if fs[FS_ADAPT_N + 1 - i] < ADAPT_PRIOR_N:
+        tc[kern.VAR_ENC_TIME + 1 - i] = v
 
 
 
