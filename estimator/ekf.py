@@ -544,6 +544,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         tc[kern.TORQUE_REL] = tn.torque_rel_sigma
         tc[kern.FRICTION] = tn.friction_sigma
         tc[kern.TORQUE_CORR] = tn.torque_corr_s
+        tc[kern.TORQUE_DECAY] = tn.torque_corr_s
         tc[kern.PUSH_TIME] = tn.push_time_s
         tc[kern.PUSH_POINT:kern.PUSH_POINT + 3] = tn.push_point
         tc[kern.R_IMU:kern.R_IMU + 3] = self.r_imu

@@ -58,6 +58,10 @@ TORQUE_ABS = _tc.field()  # N·m
 TORQUE_REL = _tc.field()  # of |τ_cmd|
 FRICTION = _tc.field()  # N·m·s/rad
 TORQUE_CORR = _tc.field()  # s
+# s, the time the torque disturbances' means and covariances decay with: TORQUE_CORR, and
+# PUSH_TIME while the push alarm is raised (ekf_cycle._push_detector; their process noise
+# stays that of TORQUE_CORR): a shove's yaw moment lasts as long as the shove
+TORQUE_DECAY = _tc.field()
 PUSH_TIME = _tc.field()  # s
 PUSH_POINT = _tc.field(3)  # m, x1y1z1
 R_IMU = _tc.field(3)  # m, x1y1z1
@@ -275,12 +279,13 @@ def predict(mc: Vec, tc: Vec, x: Vec, P: Vec, tau: Vec, dt: float, n: int, F: Ve
     acc = np.empty(3)
     A = np.empty((N, N))
     decay = 1.0 - dt / tc[PUSH_TIME]
-    a_d = math.exp(-dt / tc[TORQUE_CORR])
+    a_d = math.exp(-dt / tc[TORQUE_DECAY])
+    a_q = math.exp(-dt / tc[TORQUE_CORR])
     for _ in range(n):
         _qdd_now(mc, tc, x, tau, lin, acc)
         _transition(J, dt, decay, a_d, F)
         _advance_mean(x, acc, dt, decay, a_d)
-        _process_noise(mc, tc, x, tau, dt, a_d, Q)
+        _process_noise(mc, tc, x, tau, dt, a_q, Q)
         _propagate_covariance(F, P, Q, A)
         linearize(mc, tc, x, tau, lin)
 

@@ -369,6 +369,35 @@ def test_a_push_alarm_holds_the_parameters_through_the_shove() -> None:
     assert t_alarm + hold < moved_at <= t_alarm + hold + 2e-3
 
 
+def test_the_torque_disturbances_hold_through_a_shove() -> None:
+    """A shove's yaw moment (carried by d_L, d_R) lasts as long as the shove: while the push
+    alarm is raised the disturbances decay with the push's correlation time, not their own
+    20 ms."""
+    def decay_over(ekf: KrangEkf, t: float, dt: float) -> float:
+        ekf.x[16:18] = (1.0, -1.0)  # N·m
+        ekf.predict_to(t + dt)
+        return float(ekf.x[16])
+
+    tn = KrangEkf(ROBOT, IMU).tuning
+    calm = KrangEkf(ROBOT, IMU)
+    calm.initialize(0.0, 0.0, np.zeros(3))
+    t_calm = 0.0
+    for _ in range(50):
+        t_calm += 1e-3
+        _imu_sample(calm, t_calm)
+    shoved = KrangEkf(ROBOT, IMU)
+    shoved.initialize(0.0, 0.0, np.zeros(3))
+    t = 0.0
+    while not shoved.push_alarm:
+        t += 1e-3
+        _imu_sample(shoved, t, 0.0 if t < 0.05 else 0.2)
+        assert t < 0.2
+    d_calm = decay_over(calm, t_calm, 1e-3)
+    d_shoved = decay_over(shoved, t, 1e-3)
+    assert d_calm == pytest.approx(math.exp(-1e-3 / tn.torque_corr_s), rel=1e-9)
+    assert d_shoved == pytest.approx(math.exp(-1e-3 / tn.push_time_s), rel=1e-9)
+
+
 def test_a_lockout_recovery_adds_independent_variance() -> None:
     """The recovery grows the variances of the states the locked-out sensor sees by λ (its
     last NIS over its dimension) and leaves every covariance between states as it was: an
