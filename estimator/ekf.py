@@ -159,11 +159,14 @@ class EkfTuning:
     push_alarm_s: float = 0.01  # s, smoothing
     # 10,000 × (2 N)²: the alarm's level, (200 N)² over the correlation time, as before
     push_alarm_gain: float = 10000.0  # × the push force's process noise during the alarm
-    # 60 × 0.05 N·m = 3 N·m a wheel: a side shove of 80 N at the push point with the body 5°
-    # forward is a yaw moment of about 6 N·m; at 20 a side shove locked the gyro out for the
-    # 30 ms until its recovery (bench_real_bus shove: 0.29 -> 0.15 % gated, 2 -> 0
-    # recoveries; flying_shove 12 -> 0)
-    push_alarm_torque_gain: float = 60.0  # on torque_abs_sigma, during the alarm
+    # 300 × 0.05 N·m = 15 N·m a wheel, a yaw moment of 15 × L / R ≈ 42 N·m between the two:
+    # a 100-N side shove at the push point 0.2-0.4 m ahead of or behind the axle (the body
+    # leaning). At 20 a side shove locked the gyro out for the 30 ms until its recovery; at
+    # 60 (3 N·m) the gyro was still gated in 1.13 % of one flying_shove@200 run's updates as
+    # the yaw rate left the model (bench_real_bus, 10 runs: worst 1.13 -> 0.75 %,
+    # flying_shove@200 NEES 9.15 -> 8.25; 120: 1.00 %, 200: 0.88 %, 500: 0.63 % with φ and
+    # ẋ a little worse; quiet driving unchanged, the alarm being down)
+    push_alarm_torque_gain: float = 300.0  # on torque_abs_sigma, during the alarm
     # ... and no update moves the biases, η and b while it is raised (a Schmidt update):
     # 1 s after a flying start, a shove otherwise went into η (0.94 -> 1.71) and φ stayed
     # 0.18-0.27° off for seconds (krang-drive-1 from 23 s, docs/estimator.md "Shoves")
