@@ -37,21 +37,29 @@ def schedule(frames: Iterable[LogFrame], speed: float = 1.0,
 
 def play(bus: object, frames: Iterable[LogFrame], speed: float = 1.0,
          rx_only: bool = False, clock=time.monotonic, sleep=time.sleep) -> dict[str, int]:
-    """Send ``frames`` on the python-can ``bus`` on their schedule; returns counts."""
+    """Send ``frames`` on the python-can ``bus`` on their schedule; returns counts.
+
+    Each frame is stamped with the host-clock instant it was due (``time.time()`` at the
+    start + its schedule), as devices keeping their schedule would have had it stamped: a bus
+    that carries the sender's stamp (the socket pair of ``--sim`` and the tests) then hands
+    the receiver the log's timing shifted, however late a loaded host let this loop send;
+    SocketCAN stamps on arrival and ignores it. (Stamped when sent, a listening daemon in a
+    test was 0.09-0.26° RMS in φ off the replay of the same log on a busy 2-core host.)"""
     import can
 
-    from krang_hw.driver import to_message
-
     counts = {"sent": 0, "errors": 0, "late": 0}
-    start = clock()
+    start, wall0 = clock(), time.time()
     for at, lf in schedule(frames, speed, rx_only):
         delay = start + at - clock()
         if delay > 0:
             sleep(delay)
         elif delay < -0.01:
             counts["late"] += 1
+        f = lf.frame
+        msg = can.Message(timestamp=wall0 + at, arbitration_id=f.can_id, data=f.data,
+                          is_extended_id=False)
         try:
-            bus.send(to_message(lf.frame))  # type: ignore[attr-defined]
+            bus.send(msg)  # type: ignore[attr-defined]
             counts["sent"] += 1
         except (can.CanError, OSError):
             counts["errors"] += 1

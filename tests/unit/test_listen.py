@@ -143,12 +143,13 @@ def test_the_listening_daemon_estimates_as_replay_does(played: tuple[Path, Path,
     r = np.column_stack([np.interp(t_states[keep], t_rows, [row.state[j] for row in rows])
                          for j in (2, 3, 4)])
     diff = np.abs(d - r)
-    # the player's own sleeps put its frames some 0.1 ms off their schedule: that is what
-    # separates the two
+    # the player stamps each frame when it was due (replay.play): the stamps are the log's
+    # shifted, whatever the host's load did to the sends, and only their rounding at the
+    # shift separates the two
     rms = np.sqrt(np.mean(diff**2, axis=0))
     ekf = feed.ekf
-    assert rms[0] < math.radians(0.05), math.degrees(rms[0])
-    assert rms[1] < 0.03 and rms[2] < 0.03, (rms, ekf.slips, feed.counts)
+    assert rms[0] < math.radians(1e-6), math.degrees(rms[0])
+    assert rms[1] < 1e-6 and rms[2] < 1e-6, (rms, ekf.slips, feed.counts)
 
 
 def test_replaying_the_listening_daemons_log_reproduces_it(played: tuple[Path, Path, Daemon]
