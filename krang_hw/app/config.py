@@ -49,7 +49,8 @@ _PROTOCOL_DEFAULTS: dict[str, dict[str, Any]] = {
     "daemon": {"start": "stand", "start_on_first_torque": False, "health_hz": 10.0,
                "sensors_every": 10, "startup_timeout_s": 30.0, "rt_priority": 0},
     "zenoh": {"prefix": "krang", "config_file": "", "mode": "peer", "connect": [],
-              "listen": [], "multicast_scouting": True, "username": "", "password": ""},
+              "listen": [], "multicast_scouting": True, "shared_memory": False,
+              "username": "", "password": ""},
     "log": {"enabled": True, "dir": "logs", "flush_s": 1.0, "rotate_mb": 1024.0,
             "rotate_s": 3600.0, "queue": 50000},
     "sim": {"frame_timing": False, "drive_ready_s": [1.5e-4, 3.0e-4], "imu_ready_s": 1.0e-4,
@@ -107,6 +108,10 @@ _DOCS: dict[str, dict[str, str]] = {
               "connect": "endpoints to connect to, e.g. [\"tcp/192.168.1.10:7447\"]",
               "listen": "endpoints to listen on, e.g. [\"tcp/0.0.0.0:7447\"]",
               "multicast_scouting": "find peers by UDP multicast",
+              "shared_memory": "zenoh's shared-memory transport (off: every payload here is "
+                               "a few hundred bytes, under the size zenoh would move "
+                               "through shared memory, and with it on each put checks "
+                               "for a provider and two watchdog threads run)",
               "username": "user name to authenticate with (zenoh usrpwd; a daemon with the ACL "
                           "of docs/zenoh/krang-acl.json5 lets only 'controller' command)",
               "password": "its password"},

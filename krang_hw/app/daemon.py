@@ -43,7 +43,7 @@ from krang_hw.app.config import KrangConfig
 from krang_hw.app.estimation import FrameEstimator
 from krang_hw.app.health import BusMonitor, CpuMonitor, Latency
 from krang_hw.app.mcap_log import IDLE_WAIT_S, McapLog
-from krang_hw.app.realtime import GcControl
+from krang_hw.app.realtime import GcControl, PauseSignal
 from krang_hw.driver import KrangDriver
 from krang_hw.frames import Frame, StartupError
 from krang_hw.imu_stream import ImuSample
@@ -272,7 +272,7 @@ class Daemon:
         self.shutdown_times: dict[str, float] = {}
         self._prev_handlers: dict[int, Any] = {}
         self.gc = GcControl()
-        self._io_idle = threading.Event()  # the CAN I/O thread just found its socket empty
+        self._io_idle = PauseSignal()  # the CAN I/O thread just found its socket empty
         self._next_command_poll = 0.0  # monotonic s (_poll_commands)
         self.cpu = CpuMonitor()
         self._sim_bus: Any = None
@@ -612,7 +612,6 @@ class Daemon:
                 break
             if now >= next_health:
                 if self.driver is not None:  # in the I/O thread's next pause (_on_io_idle)
-                    self._io_idle.clear()
                     self._io_idle.wait(IDLE_WAIT_S)
                 self.gc.collect_young()
                 h = self.health()

@@ -30,6 +30,7 @@ import foxglove
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
 from krang_hw.app import messages
+from krang_hw.app.realtime import PauseSignal
 
 __all__ = ["McapLog"]
 
@@ -65,7 +66,7 @@ class McapLog:
         self._q: collections.deque[Any] = collections.deque()
         self._max_queue = queue_size
         self._stop = threading.Event()
-        self._idle = threading.Event()
+        self._idle = PauseSignal()
         self._paced = False  # idle() has been called: drains wait for it
         self._thread: threading.Thread | None = None
         self._fh: IO[bytes] | None = None
@@ -122,7 +123,7 @@ class McapLog:
             return
         self._close_by = time.monotonic() + timeout_s
         self._stop.set()
-        self._idle.set()
+        self._idle.wake()
         self._thread.join(timeout=timeout_s + 1.0)
         self._thread = None
 
@@ -148,7 +149,6 @@ class McapLog:
                     break
                 self._stop.wait(DRAIN_S)
                 if self._paced:
-                    self._idle.clear()
                     self._idle.wait(IDLE_WAIT_S)
         finally:
             self._finish()

@@ -19,7 +19,7 @@ import sys
 import threading
 import time
 
-__all__ = ["SWITCH_INTERVAL_S", "GcControl"]
+__all__ = ["SWITCH_INTERVAL_S", "GcControl", "PauseSignal"]
 
 SWITCH_INTERVAL_S = 1e-3
 
@@ -65,3 +65,39 @@ class GcControl:
 
     def stats(self) -> dict[str, float]:
         return {"collections": self.collections, "max_ms": self.max_ms}
+
+
+class PauseSignal:
+    """A busy thread's "I am pausing now" to a thread that waits for such a pause (the CAN
+    I/O thread's empty socket, for the MCAP writer's drain and the health report).
+
+    ``set`` costs an attribute read unless a waiter is armed: ``threading.Event.set`` takes
+    its condition's lock and notifies each time, and the I/O thread pauses 1,000 times a
+    second (``Condition.notify`` was 3 % of its GIL-holding samples, py-spy --gil). A set
+    that comes before ``wait`` armed is not kept: the waiter then waits for the next pause,
+    at most its ``timeout``."""
+
+    __slots__ = ("_armed", "_event")
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+        self._armed = False
+
+    def wait(self, timeout: float) -> bool:
+        """Until the next ``set``, at most ``timeout`` s; True if it came."""
+        self._event.clear()
+        self._armed = True
+        try:
+            return self._event.wait(timeout)
+        finally:
+            self._armed = False
+
+    def set(self) -> None:
+        if self._armed:
+            self._armed = False
+            self._event.set()
+
+    def wake(self) -> None:
+        """End a wait now, armed or not (closing)."""
+        self._armed = False
+        self._event.set()

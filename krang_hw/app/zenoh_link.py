@@ -34,7 +34,7 @@ COMMAND_RING = 64  # commands kept per key between two polls
 
 def zenoh_config(table: dict[str, Any]) -> zenoh.Config:
     """From ``[zenoh]``: a config file when ``config_file`` is set, else mode, connect and
-    listen endpoints and multicast scouting. Errors name the key."""
+    listen endpoints, multicast scouting and shared memory. Errors name the key."""
     if table.get("config_file"):
         try:
             return zenoh.Config.from_file(str(table["config_file"]))
@@ -48,6 +48,8 @@ def zenoh_config(table: dict[str, Any]) -> zenoh.Config:
         conf.insert_json5("listen/endpoints", json.dumps(list(table["listen"])))
     conf.insert_json5("scouting/multicast/enabled",
                       json.dumps(bool(table.get("multicast_scouting", True))))
+    conf.insert_json5("transport/shared_memory/enabled",
+                      json.dumps(bool(table.get("shared_memory", False))))
     if table.get("username"):
         conf.insert_json5("transport/auth/usrpwd", json.dumps(
             {"user": table["username"], "password": table.get("password", "")}))

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 from krang_hw.app.mcap_log import McapLog
+from krang_hw.app.realtime import PauseSignal
 from krang_hw.app.virtual_krang import VirtualKrang
 from krang_hw.driver import KrangDriver
 from krang_hw.frames import Frame
@@ -102,6 +103,31 @@ def test_a_paced_log_drains_on_idle_and_without_it_too(tmp_path: Path) -> None:
     finally:
         log.close()
     assert log.counts["dropped_full"] == 0 and log.error is None
+
+
+def test_a_pause_signal_ends_an_armed_wait_and_keeps_no_set_from_before() -> None:
+    sig = PauseSignal()
+    sig.set()  # nobody waits: not kept (an Event would be)
+    t0 = time.monotonic()
+    assert not sig.wait(0.05)
+    assert time.monotonic() - t0 >= 0.04
+    got: list[bool] = []
+    th = threading.Thread(target=lambda: got.append(sig.wait(5.0)))
+    th.start()
+    deadline = time.monotonic() + 5.0
+    while not sig._armed and time.monotonic() < deadline:  # the waiter is armed
+        time.sleep(0.001)
+    t0 = time.monotonic()
+    sig.set()
+    th.join(5.0)
+    assert got == [True] and time.monotonic() - t0 < 1.0
+    th = threading.Thread(target=lambda: got.append(sig.wait(5.0)))
+    th.start()
+    while not sig._armed and time.monotonic() < deadline + 5.0:
+        time.sleep(0.001)
+    sig.wake()  # closing: ends the wait
+    th.join(5.0)
+    assert got == [True, True]
 
 
 def test_the_virtual_krang_sends_a_steps_frames_lowest_id_first() -> None:
