@@ -360,6 +360,20 @@ class FlyingInit:
             out[i] = float(tc @ (a - a.mean()) / (tc @ tc))
         return out
 
+    def timing_spreads(self) -> list[float | None]:
+        """s, each wheel's frame-timing spread σ_t from its samples' stamps alone: the
+        drives sample on a regular clock, so a stamp's deviation from that grid is the
+        timing error the encoder model needs, and an interval between two stamps carries
+        two of them (σ_t = std of the intervals / √2). Intervals over 1.5 times the median
+        (a lost frame) are left out; None with fewer than 8 intervals."""
+        out: list[float | None] = []
+        for w in self._wheels:
+            d = np.diff(np.array([p[0] for p in w]))
+            if d.size:
+                d = d[d <= 1.5 * float(np.median(d))]
+            out.append(float(np.std(d) / math.sqrt(2.0)) if d.size >= 8 else None)
+        return out
+
     def angle_variances(self, t: float, sample_var: Vec) -> Vec:
         """Variances (rad²) of ``angles_at(t)``: a newest sample of variance
         ``sample_var`` (2,) plus the window's rate (its least-squares slope) over the
@@ -622,6 +636,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         gyro, accel = init.imu_mean()
         rl, rr = init.wheel_rates()
         mc = self._mc
+        tn = self.tuning
         # body rates from the gyro, bias 0: S ω_B with ω_B = (φ̇, ψ̇ cos q, ψ̇ sin q)
         w_b = self.S_imu.T @ gyro
         phid = float(w_b[0])
@@ -631,6 +646,14 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         phi = self.robot.phi_from_q_imu(math.atan2(f1[2], f1[1]))
         self.initialize(t, phi, np.zeros(3))
         self.x[3], self.x[4], self.x[5] = xd, psid, phid
+        if tn.encoder_time_adapt_s > 0.0:
+            # the timing spread's prior from the window's stamps rather than the configured
+            # one: with the DMU at 200 Hz the bus's is about 110 µs, not 20, and learning it
+            # from the innovations takes seconds (and a wheel that turns)
+            lo, hi = tn.encoder_time_sigma_range_s
+            for i, s in enumerate(init.timing_spreads()):
+                if s is not None:
+                    self._tc[kern.VAR_ENC_TIME + i] = min(hi, max(lo, s)) ** 2
         # the feed extrapolates the encoders' zero to t at these rates, with the configured
         # latency: a drive's latency error δ leaves the zero off by -ω₀ δ (the model's term)
         self._tc[kern.ZERO_RATE], self._tc[kern.ZERO_RATE + 1] = rl, rr

@@ -7,6 +7,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+import pytest
+
+from estimator.ekf import FlyingInit
 from krang_hw.app.bus_recorder import BusTiming
 from krang_hw.app.config import KrangConfig
 from krang_hw.sim.scenarios import Profile
@@ -79,3 +83,25 @@ def test_a_wheel_too_slow_to_learn_from_takes_the_other_drives_spread(tmp_path: 
     assert left is not None and right is not None
     assert right > 5e-5  # the bus's, not the 20 µs prior
     assert abs(left - right) < 0.3 * right
+
+
+def test_a_flying_start_reads_the_timing_spread_from_the_stamps() -> None:
+    # 20 ms of 1 kHz position frames, every fifth 0.26 ms late behind a 200 Hz DMU pair,
+    # 20 µs of stamp jitter: the stamps alone say σ_t, no wheel needs to turn
+    rng = np.random.default_rng(1)
+    k = np.arange(21)
+    delay = np.where(k % 5 == 2, 2.6e-4, 0.0) + rng.normal(0.0, 2e-5, k.size)
+    init = FlyingInit()
+    for i in k:
+        init.add_wheel(0, 1.0 + 1e-3 * i + delay[i], 0.0)
+        if i != 7:  # the right drive lost a frame: that interval is not timing
+            init.add_wheel(1, 1.0 + 1e-3 * i + delay[i], 0.0)
+    left, right = init.timing_spreads()
+    expected = float(np.std(np.diff(delay)) / np.sqrt(2.0))
+    assert left == pytest.approx(expected, rel=1e-9)
+    assert 7e-5 < left < 1.5e-4  # the bus's ~0.1 ms, not the 20 µs of the prior
+    assert right is not None and 7e-5 < right < 1.5e-4
+    few = FlyingInit()
+    for i in range(5):
+        few.add_wheel(0, 1e-3 * i, 0.0)
+    assert few.timing_spreads()[0] is None
