@@ -71,8 +71,11 @@ class DriverStatus:
     latched: bool
 
 
-def to_message(frame: Frame) -> can.Message:
-    return can.Message(arbitration_id=frame.can_id, data=frame.data, is_extended_id=False)
+def to_message(frame: Frame, timestamp: float = 0.0) -> can.Message:
+    """``timestamp`` (s, host clock): the stamp for a bus that carries the sender's
+    (``PairBus``); 0: none, the bus stamps it (SocketCAN ignores it)."""
+    return can.Message(timestamp=timestamp, arbitration_id=frame.can_id, data=frame.data,
+                       is_extended_id=False)
 
 
 class KrangDriver:

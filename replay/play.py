@@ -47,6 +47,8 @@ def play(bus: object, frames: Iterable[LogFrame], speed: float = 1.0,
     test was 0.09-0.26° RMS in φ off the replay of the same log on a busy 2-core host.)"""
     import can
 
+    from krang_hw.driver import to_message
+
     counts = {"sent": 0, "errors": 0, "late": 0}
     start, wall0 = clock(), time.time()
     for at, lf in schedule(frames, speed, rx_only):
@@ -55,11 +57,8 @@ def play(bus: object, frames: Iterable[LogFrame], speed: float = 1.0,
             sleep(delay)
         elif delay < -0.01:
             counts["late"] += 1
-        f = lf.frame
-        msg = can.Message(timestamp=wall0 + at, arbitration_id=f.can_id, data=f.data,
-                          is_extended_id=False)
         try:
-            bus.send(msg)  # type: ignore[attr-defined]
+            bus.send(to_message(lf.frame, wall0 + at))  # type: ignore[attr-defined]
             counts["sent"] += 1
         except (can.CanError, OSError):
             counts["errors"] += 1

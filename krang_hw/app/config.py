@@ -103,7 +103,7 @@ _DOCS: dict[str, dict[str, str]] = {
                               "on); 0: the normal scheduler"},
     "zenoh": {"prefix": "key-expression prefix of every topic (krang/state, ...)",
               "config_file": "a zenoh JSON5 config file; when set it replaces mode, "
-                             "connect, listen and scouting below",
+                             "connect, listen, scouting and shared memory below",
               "mode": "zenoh mode: peer, client or router",
               "connect": "endpoints to connect to, e.g. [\"tcp/192.168.1.10:7447\"]",
               "listen": "endpoints to listen on, e.g. [\"tcp/0.0.0.0:7447\"]",
