@@ -60,6 +60,12 @@ _ROUTE_QUANTITY = {frk.R_POSITION: "position", frk.R_VELOCITY: "velocity",
 _SIDE_NAMES = (Side.LEFT.value, Side.RIGHT.value)  # frame_kernel's side index
 # while frames come without a pause (a backlog), zenoh's commands are taken this often
 COMMAND_POLL_S = 5e-4
+# krang/health's estimator flags while no filter runs (not started, or restarting after a
+# divergence): the keys of KrangEkf.health, never ok
+_NO_FILTER_FLAGS: dict[str, Any] = {"stale": [], "gated_often": [], "diverging": False,
+                                    "recovering": False, "push_alarm": False,
+                                    "slipping": False, "ok": False, "running": False,
+                                    "restarting": False}
 
 
 @dataclass
@@ -413,6 +419,7 @@ class Daemon:
         h: dict[str, Any] = {"t": time.time(), "uptime_s": now - self.started_at,
                              "bus": bus, "bus_budget_percent": self.budget_percent}
         ok = True
+        silent_sensors: list[str] = []  # by the driver's liveness checks
         if drv is not None:
             st = drv.status()  # one moment: the latch and the drives' states agree
             drives = {}
@@ -426,6 +433,10 @@ class Daemon:
                       "io_scheduler": drv.rt_status,
                       "torque": {"tripped": st.tripped, "latched": st.latched}})
             ok &= st.imu == "streaming" and not drv.link.down
+            if st.imu == "stalled":
+                silent_sensors += ["accel", "gyro"]
+            if any(st.lost.values()):
+                silent_sensors += ["encoders"]
         if self.listener is not None:
             lc = self.listener.counts
             h["listen"] = {**lc, "down": self.listener.link.down,
@@ -434,8 +445,13 @@ class Daemon:
         est = pipe.est
         if est is not None:
             ekf = est.feed.ekf
-            eh = ekf.health(ekf.t) if ekf.t is not None else {}
-            if ekf.t is not None:
+            if ekf.t is None:
+                # not started, or restarting after a divergence: the same keys, never ok;
+                # what the driver knows of the sensors says which are silent
+                eh = {**_NO_FILTER_FLAGS, "stale": silent_sensors,
+                      "restarting": est.feed.restarting}
+            else:
+                eh = {**ekf.health(ekf.t), "running": True, "restarting": False}
                 # a stalled IMU: silent sensors are stale by the host's clock, not the EKF's
                 silent = time.time() - ekf.t
                 if silent > ekf.tuning.stale_s:
@@ -449,8 +465,8 @@ class Daemon:
                               "sensors": ekf.sensor_counts, "recoveries": dict(ekf.recoveries),
                               "feed": dict(est.feed.counts),
                               "late_dropped": ekf.counts["late_dropped"]}
-            if initialized:
-                ok &= bool(eh.get("ok", False))
+            if initialized or est.feed.restarting:
+                ok &= bool(eh["ok"])
         h["commands"] = {**self.gate.counts, "last_rejections": list(self.rejections)}
         h["pipeline"] = dict(pipe.counts)
         h["gc"] = self.gc.stats()

@@ -126,6 +126,11 @@ class EstimatorFeed:
         return self.ekf.t is not None
 
     @property
+    def restarting(self) -> bool:
+        """The filter diverged and waits for its start in flight."""
+        return self._restarting
+
+    @property
     def ready(self) -> bool:
         """Standing data complete (``init_s`` of still IMU samples, both wheels' positions):
         ``start()`` may be called."""

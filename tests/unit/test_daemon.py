@@ -55,6 +55,7 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> dict:
     d.open()
     loop = threading.Thread(target=d._loop, daemon=True)
     loop.start()
+    health_before = d.health()  # the filter not started yet
     viewer = _client(port, "viewer", "view-pw")
     states: list[dict] = []
     sub = viewer.declare_subscriber("krang/state",
@@ -90,7 +91,8 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> dict:
     sub.undeclare()
     viewer.close()
     return {"daemon": d, "states": states, "counts": counts, "torque": torque_counts,
-            "health": health, "intruder_puts": intruder_puts, "ctl": dict(ctl.counts),
+            "health": health, "health_before": health_before, "intruder_puts": intruder_puts,
+            "ctl": dict(ctl.counts),
             "accepted_before_bad": accepted_before_bad, "files": d.log.files}
 
 
@@ -116,6 +118,14 @@ def test_state_is_published_and_the_robot_balances(run: dict) -> None:
     # (1 ms for the wall clock, which the stamps are on, slewing against the monotonic
     # clock the simulator paces its steps by)
     assert np.all(stamp >= lat - 1e-3) and np.median(stamp - lat) > 0.0
+
+
+def test_the_estimators_flags_say_the_same_keys_with_no_filter_running(run: dict) -> None:
+    before, after = run["health_before"]["estimator"], run["health"]["estimator"]
+    assert not before["initialized"] and after["initialized"]
+    assert before["flags"].keys() == after["flags"].keys()
+    assert not before["flags"]["ok"] and not before["flags"]["running"]
+    assert after["flags"]["running"] and after["flags"]["ok"], after["flags"]
 
 
 def test_only_the_authorized_controller_commands(run: dict) -> None:
