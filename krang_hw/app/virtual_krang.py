@@ -37,6 +37,7 @@ import numpy as np
 from estimator.params import DriveTrain, ImuParams, RobotParams, TorqueDisturbance
 from krang_hw.amc_codec import Pdo, pdo_id
 from krang_hw.bus_timing import BusTiming, arbitrate
+from krang_hw.canopen_codec import sdo_tx_id
 from krang_hw.frame_reader import frame_reader
 from krang_hw.frames import Frame
 from krang_hw.sim.plant import IX, Plant, Push
@@ -101,6 +102,7 @@ class VirtualKrang:
         self._timing_rng = np.random.default_rng(seed + 7919)
         self._pos_ids = (pdo_id(left_node, Pdo.POSITION), pdo_id(right_node, Pdo.POSITION))
         self._nodes = (left_node, right_node)
+        self._sdo_answer_ids = frozenset(sdo_tx_id(n) for n in self._nodes)
         # each drive's position delay (s) from the last step's arbitration, the bus's backlog
         # and the host's last command frames (id, length)
         self.position_delay_s = ([0.0, 0.0] if frame_timing is None
@@ -220,16 +222,7 @@ class VirtualKrang:
             # all of a step's frames are queued at once: the bus's arbitration delivers
             # them lowest ID first (the DMU's 0x40/0x50 before the drives' TPDOs), not in
             # the order the devices were stepped
-            for f in sorted(self.step(), key=_can_id):
-                try:
-                    if send_frame is not None:
-                        send_frame(f.can_id, f.data, stamp)
-                    else:
-                        self.bus.send(can.Message(timestamp=stamp, arbitration_id=f.can_id,
-                                                  data=f.data, is_extended_id=False))
-                    self.counters["tx"] += 1
-                except (can.CanError, OSError):
-                    self.counters["tx_errors"] += 1
+            self._send_all(sorted(self.step(), key=_can_id), stamp, send_frame)
             next_t += wall_dt
             now = time.monotonic()
             delay = next_t - now
@@ -242,8 +235,13 @@ class VirtualKrang:
                 # EKF then predicted the robot on over a gap it had stood still in.)
                 self.counters["overruns"] += 1
                 while next_t < now:
-                    self.step_stamp = next_t + wall_minus_mono
-                    self.counters["frames_lost"] += len(self.step())
+                    self.step_stamp = stamp = next_t + wall_minus_mono
+                    # a device's answers are not lost with its periodic frames: a drive
+                    # answers each SDO request, however late its host reads the bus
+                    out = self.step()
+                    answers = [f for f in out if f.can_id in self._sdo_answer_ids]
+                    self.counters["frames_lost"] += len(out) - len(answers)
+                    self._send_all(answers, stamp, send_frame)
                     next_t += wall_dt
             else:
                 # behind by less: the steps due go out without waiting, each stamped when it
@@ -253,6 +251,19 @@ class VirtualKrang:
                 # tests' daemon runs in this process, in a one-CPU guest: its watchdog poll
                 # once came 77 ms late during one)
                 _yield()
+
+    def _send_all(self, frames: Sequence[Frame], stamp: float,
+                  send_frame: Callable[[int, bytes, float], None] | None) -> None:
+        for f in frames:
+            try:
+                if send_frame is not None:
+                    send_frame(f.can_id, f.data, stamp)
+                else:
+                    self.bus.send(can.Message(timestamp=stamp, arbitration_id=f.can_id,
+                                              data=f.data, is_extended_id=False))
+                self.counters["tx"] += 1
+            except (can.CanError, OSError):
+                self.counters["tx_errors"] += 1
 
     def start(self) -> VirtualKrang:
         for target, name in ((self._rx_loop, "vkrang-rx"), (self._sim_loop, "vkrang-sim")):

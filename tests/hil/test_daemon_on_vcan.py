@@ -88,6 +88,9 @@ def krang(vcan_channel: str, hil_scale: float) -> Iterator[VirtualKrang]:
                       time_scale=hil_scale).start()
     yield vk
     vk.stop()
+    # said with a failure (pytest shows a failed test's teardown output): steps the
+    # host's scheduling made the simulator skip, their periodic frames lost
+    print(f"virtual Krang: {vk.counters}")
 
 
 class Controller:
@@ -167,6 +170,10 @@ def daemon(vcan_channel: str, hil_scale: float, krang: VirtualKrang, zenoh_port:
     yield d
     d.stop_requested.set()
     loop.join(timeout=5 * hil_scale)
+    if d.driver is not None:  # said with a failure: the drives' failed start-up attempts
+        for side, drive in d.driver.proto.drives.items():
+            print(f"{side.value} drive: start-up {drive.startup.state.value}, "
+                  f"{drive.startup.history[-5:]}")
     d.close()
 
 
@@ -343,7 +350,8 @@ def test_bad_commands_never_reach_the_bus_candump_sees(
         if int(cid, 16) in CURRENT_IDS:
             sent.add(abs(parse_current_command(Frame(int(cid, 16), bytes.fromhex(data)))[1]))
     good = daemon.driver.proto.torque.make(0.0, 2.0, 2.0).counts[0]
-    assert sent <= {0, abs(good)} and abs(good) in sent
+    assert sent <= {0, abs(good)} and abs(good) in sent, (
+        sent, h["torque"], h["protocol"]["torque"], h["drives"], h["imu"])
     c = h["commands"]
     assert (c["accepted"], c["non_finite"], c["implausible"], c["wrong_type"], c["malformed"],
             c["out_of_order"]) == (1, 1, 1, 1, 3, 1)
