@@ -36,14 +36,19 @@ from krang_hw.sched import fifo_this_thread
 __all__ = ["KrangDriver", "WheelState", "from_message", "to_message"]
 
 POLL_INTERVAL_S = 0.002  # protocol timers run at least every 2 ms (the watchdog is 50 ms)
+# ... and every watchdog / POLLS_PER_WATCHDOG for a longer watchdog (a HIL guest's, stretched
+# by its time scale): the same resolution of the deadline, not a guest's CPU spent waking
+# 500 times a second
+POLLS_PER_WATCHDOG = 25
 # A frame received more than BACKLOG_LAG_S after its stamp waited in the socket: this
 # thread was held up (a host pause, a long GIL hold, the EKF's start). While such frames
 # come, the timers wait for them, at most POLL_BACKLOG_S, so the frames queued meanwhile
 # are taken before liveness is judged and the thread's own stall does not look like a
 # silent DMU or drive (make demo: a daemon stall latched the torque path as a lost IMU while
 # the DMU's frames sat in the socket). Frames on time: the timers every POLL_INTERVAL_S.
+# (Both in units of the poll interval: 2 and 5 of them.)
 BACKLOG_LAG_S = 2 * POLL_INTERVAL_S
-POLL_BACKLOG_S = 0.01
+POLL_BACKLOG_S = 5 * POLL_INTERVAL_S
 
 
 @dataclass(frozen=True)
@@ -89,6 +94,8 @@ class KrangDriver:
         the machine runs; 0: the normal scheduler. ``rt_status`` says which it got."""
         self.bus = bus
         self.proto = KrangProtocol(config)
+        self.poll_interval_s = max(POLL_INTERVAL_S,
+                                   self.proto.config.limits.watchdog_s / POLLS_PER_WATCHDOG)
         self.on_event = on_event
         self.on_frame = on_frame
         self.clock = clock
@@ -108,7 +115,7 @@ class KrangDriver:
         self.rt_priority = rt_priority
         self.rt_status = "off"
         # called on the I/O thread after every frame and every receive timeout (at least
-        # every POLL_INTERVAL_S): work that belongs on it, e.g. taking queued commands
+        # poll interval): work that belongs on it, e.g. taking queued commands
         self.on_poll: Callable[[], None] | None = None
         # called on the I/O thread when its socket is empty and it is about to wait for the
         # next frame: the moment work of other threads that holds the GIL (a log writer's
@@ -278,24 +285,27 @@ class KrangDriver:
     def _run(self) -> None:
         self.rt_status = fifo_this_thread(self.rt_priority)
         next_poll = self.clock()
+        interval = self.poll_interval_s
+        lag_s = interval * BACKLOG_LAG_S / POLL_INTERVAL_S
+        backlog_s = interval * POLL_BACKLOG_S / POLL_INTERVAL_S
         draining_since: float | None = None  # since when late frames have kept coming
         read = frame_reader(self.bus)  # its socket read directly where its layout is known
         try:
             while not self._stop.is_set():
                 try:
                     if self.on_idle is None:
-                        frame = read(POLL_INTERVAL_S)
+                        frame = read(interval)
                     elif (frame := read(0.0)) is None:  # empty: idle until the next frame
                         try:
                             self.on_idle()
                         except Exception:
                             self.io["callback_errors"] += 1
-                        frame = read(POLL_INTERVAL_S)
+                        frame = read(interval)
                     self.link.received(frame is not None)
                 except (can.CanError, OSError) as exc:
                     # down (ENETDOWN) or broken: report it and keep trying; the protocol's
                     # timers below still run, so lost drives trip the torque path as usual
-                    time.sleep(self.link.receive_failed(exc, POLL_INTERVAL_S))
+                    time.sleep(self.link.receive_failed(exc, interval))
                     frame = None
                 now = self.clock()
                 late = False
@@ -304,7 +314,7 @@ class KrangDriver:
                         self.io["not_modelled"] += 1
                     else:
                         assert isinstance(frame, Frame)
-                        late = time.time() - frame.timestamp > BACKLOG_LAG_S
+                        late = time.time() - frame.timestamp > lag_s
                         self.io["rx"] += 1
                         if self.on_frame is not None:
                             self._tap(frame, "rx")
@@ -317,9 +327,9 @@ class KrangDriver:
                 elif draining_since is None:
                     draining_since = now
                 if now >= next_poll and (draining_since is None
-                                         or now - draining_since >= POLL_BACKLOG_S):
+                                         or now - draining_since >= backlog_s):
                     self._poll(now)
-                    next_poll = now + POLL_INTERVAL_S
+                    next_poll = now + interval
                 if self.on_poll is not None:
                     try:
                         self.on_poll()
