@@ -23,6 +23,7 @@ import collections
 import contextlib
 import hashlib
 import json
+import math
 import os
 import re
 import shlex
@@ -44,7 +45,7 @@ BACKENDS = ("native", "uml", "vm")
 # UML 3 (was 2): on a 2-core host half as fast as the one 2 was set on, the daemon's tests
 # in the one-CPU guest saw their I/O thread held up 77 ms (unscaled), drive start-ups timed
 # out after a fault reset
-TIME_SCALE = {"native": 1.0, "uml": 3.0, "vm-kvm": 1.0, "vm-tcg": 10.0}
+TIME_SCALE = {"native": 1.0, "uml": 3.0, "vm-kvm": 1.0, "vm-tcg": 12.0}
 PROBE_TIMEOUT_S = {"uml": 60.0, "vm-kvm": 20.0}
 DEFAULT_TIMEOUT_S = 50 * 60.0  # the guest is ended after this, well inside CI's 90 minutes
 PROBE_VERSION = "2"  # part of the cache key: a changed probe is paid again
@@ -52,6 +53,38 @@ PROBE_VERSION = "2"  # part of the cache key: a changed probe is paid again
 # modules.dep); the CAN modules are loaded later from the host tree by modprobe.
 VM_BOOT_MODULES = ("virtio_pci", "9pnet_virtio", "9p")
 VM_CAN_MODULES = ("can_raw", "can_bcm", "vcan")
+
+
+# Under software emulation the guest's speed is the host's times a factor that varies from
+# host to host and from boot to boot (this probe: 13.8x and 19x on one 2-core AVX-512 host;
+# a CI host's guest ran the HIL tests in 972-1018 s where others took 500-770, and at scale
+# 10 its daemon tests saw drives lost for 2.5 s, fault resets that never ended and frames
+# lost). So the scale follows the guest's measured speed: one unit of scale per
+# GUEST_SLOWDOWN_PER_SCALE of slowdown, never below the backend's TIME_SCALE (TCG: 12, was
+# 10), at most MAX_TIME_SCALE.
+GUEST_SLOWDOWN_PER_SCALE = 1.5
+MAX_TIME_SCALE = 30.0
+
+
+def speed_probe_s(repeats: int = 5) -> float:
+    """Seconds this interpreter takes for a fixed piece of pure-Python work (dict, float
+    and call traffic, as the daemon's I/O thread does), the fastest of ``repeats``."""
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        acc: dict[int, float] = {}
+        for i in range(60_000):
+            acc[i & 255] = acc.get(i & 255, 0.0) * 0.5 + math.sqrt(i)
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def guest_time_scale(guest_s: float, host_s: float, base: float) -> float:
+    """The HIL time scale for a guest whose speed probe took ``guest_s`` s where the host's
+    took ``host_s`` s: ``base`` or more, in steps of 0.5."""
+    slowdown = guest_s / host_s
+    halves = math.ceil(round(2 * slowdown / GUEST_SLOWDOWN_PER_SCALE, 6))
+    return min(MAX_TIME_SCALE, max(base, halves / 2))
 
 
 def say(msg: str) -> None:
@@ -346,6 +379,10 @@ mount -t sysfs sys /sys
 ip link set lo up
 for i in {' '.join(IFACES)}; do ip link add dev $i type vcan && ip link set $i up; done
 set -a; . {shlex.quote(str(work / 'env'))} 2>/dev/null; set +a
+if [ -n "${{KRANG_HIL_HOST_PROBE_S:-}}" ]; then
+  s=$(python3 {shlex.quote(str(Path(__file__).resolve()))} --guest-time-scale) \
+    && export KRANG_HIL_TIME_SCALE=$s
+fi
 {tmp}cd {shlex.quote(os.getcwd())}
 bash -c "$(cat {shlex.quote(str(work / 'cmd'))})" </dev/null
 echo $? > {shlex.quote(str(work / 'rc'))}
@@ -655,8 +692,17 @@ def main(argv: Sequence[str] | None = None, host: Host | None = None) -> int:
     p.add_argument("--install-deps", action="store_true",
                    help="install (apt-get, as root) what the first working backend needs, "
                         "and exit; without root print the command")
+    p.add_argument("--guest-time-scale", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("cmd", nargs=argparse.REMAINDER, help="-- CMD [ARGS...]")
     a = p.parse_args(argv)
+    if a.guest_time_scale:  # in the guest, before CMD: print the scale for its speed
+        base = float(os.environ.get("KRANG_HIL_TIME_SCALE", "1"))
+        host_s, guest_s = float(os.environ["KRANG_HIL_HOST_PROBE_S"]), speed_probe_s()
+        scale = guest_time_scale(guest_s, host_s, base)
+        say(f"guest Python {guest_s / host_s:.1f}x slower than the host's: time scale "
+            f"{scale:g} (at least {base:g})")
+        print(scale)
+        return 0
     cmd = a.cmd[1:] if a.cmd[:1] == ["--"] else a.cmd
     if not cmd and not (a.which or a.install_deps):
         p.error("no command given (usage: with-vcan [--backend B] -- CMD...)")
@@ -679,12 +725,18 @@ def main(argv: Sequence[str] | None = None, host: Host | None = None) -> int:
     if a.which:
         print(choice.kind)
         return 0
-    os.environ.setdefault("KRANG_HIL_TIME_SCALE", str(TIME_SCALE[choice.kind]))
     os.environ["KRANG_HIL_BACKEND"] = choice.kind
+    if "KRANG_HIL_TIME_SCALE" in os.environ:  # the caller's: kept as it is
+        scale = f"time scale {os.environ['KRANG_HIL_TIME_SCALE']}"
+        os.environ.pop("KRANG_HIL_HOST_PROBE_S", None)
+    else:
+        os.environ["KRANG_HIL_TIME_SCALE"] = str(TIME_SCALE[choice.kind])
+        if choice.backend != "native":  # the guest measures its speed against this
+            os.environ["KRANG_HIL_HOST_PROBE_S"] = repr(speed_probe_s())
+        scale = f"time scale from its speed, at least {os.environ['KRANG_HIL_TIME_SCALE']}"
     if choice.backend == "native":
         os.execvp(cmd[0], cmd)
-    say(f"booting the {choice.kind} guest (time scale {os.environ['KRANG_HIL_TIME_SCALE']}, "
-        f"ended after {a.timeout:.0f} s)")
+    say(f"booting the {choice.kind} guest ({scale}, ended after {a.timeout:.0f} s)")
     res = host.boot(choice.backend, cmd, a.timeout, quiet=False,
                     accel=choice.verdict.detail.get("accel", "tcg"))
     if res.timed_out or res.rc == 125:

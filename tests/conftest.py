@@ -40,8 +40,9 @@ def vcan_pair() -> tuple[str, str]:
 @pytest.fixture(scope="session")
 def hil_scale() -> float:
     """How much slower than real time the HIL tests run their timing (KRANG_HIL_TIME_SCALE,
-    set by scripts/with-vcan per backend: 1 native, 2 UML, 10 under QEMU's software
-    emulation, where Python runs 20-40x slower). The virtual Krang's clock, the driver's
+    set by scripts/with-vcan: 1 native, in a guest from its measured Python speed, at least
+    3 UML and 12 under QEMU's software emulation, where Python runs 14-40x slower). The
+    virtual Krang's clock, the driver's
     deadlines and the tests' sleeps and tolerances all stretch by it, so each test checks
     the same timing relation in stretched time instead of racing a slow guest."""
     import os

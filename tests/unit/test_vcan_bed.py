@@ -310,3 +310,37 @@ def test_cpu_flags_that_outgrow_uml() -> None:
     assert bed.cpu_outgrows_uml(AVX512)
     assert not bed.cpu_outgrows_uml(PLAIN)
     assert not bed.cpu_outgrows_uml("")
+
+
+def test_guest_time_scale_follows_the_guests_speed() -> None:
+    per = bed.GUEST_SLOWDOWN_PER_SCALE
+    assert bed.guest_time_scale(1.0, 1.0, 1.0) == 1.0  # KVM: native speed
+    assert bed.guest_time_scale(20 * per, 1.0, 10.0) == 20.0
+    assert bed.guest_time_scale(15.2 * per, 1.0, 10.0) == 15.5  # rounded up to 0.5
+    assert bed.guest_time_scale(3 * per, 1.0, 10.0) == 10.0  # never below the backend's
+    assert bed.guest_time_scale(1e3 * per, 1.0, 10.0) == bed.MAX_TIME_SCALE
+
+
+def test_main_has_the_guest_measure_its_speed_unless_a_scale_is_given(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    env: dict[str, str] = {"XDG_CACHE_HOME": str(tmp_path)}
+    monkeypatch.setattr(bed.os, "environ", env)
+    monkeypatch.setattr(bed, "speed_probe_s", lambda repeats=5: 0.014)
+    bed.main(["--", "pytest"], host=FakeHost(uml=False))  # the TCG guest (a fake boot)
+    assert env["KRANG_HIL_TIME_SCALE"] == str(bed.TIME_SCALE["vm-tcg"])
+    assert env["KRANG_HIL_HOST_PROBE_S"] == "0.014"
+    env["KRANG_HIL_TIME_SCALE"] = "4"  # the caller's own: no measuring
+    bed.main(["--", "pytest"], host=FakeHost(uml=False))
+    assert env["KRANG_HIL_TIME_SCALE"] == "4" and "KRANG_HIL_HOST_PROBE_S" not in env
+
+
+def test_the_guest_prints_its_scale(monkeypatch: pytest.MonkeyPatch,
+                                    capsys: pytest.CaptureFixture[str]) -> None:
+    env = {"KRANG_HIL_TIME_SCALE": "10.0", "KRANG_HIL_HOST_PROBE_S": "0.01"}
+    monkeypatch.setattr(bed.os, "environ", env)
+    guest_s = 0.01 * 16 * bed.GUEST_SLOWDOWN_PER_SCALE  # 16 units of scale slower
+    monkeypatch.setattr(bed, "speed_probe_s", lambda repeats=5: guest_s)
+    assert bed.main(["--guest-time-scale"]) == 0
+    out = capsys.readouterr()
+    assert float(out.out) == 16.0 and "time scale 16 (at least 10)" in out.err
