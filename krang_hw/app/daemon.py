@@ -249,8 +249,11 @@ def _git_revision() -> dict[str, str]:
     try:
         rev = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
                              text=True, timeout=2).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain"],
-                               capture_output=True, text=True, timeout=2).stdout.strip()
+        # --no-optional-locks: a status killed at its timeout (a slow disk, a HIL guest's
+        # 9p root) must not leave .git/index.lock behind in the user's checkout
+        dirty = subprocess.run(["git", "--no-optional-locks", "-C", str(root), "status",
+                                "--porcelain"], capture_output=True, text=True,
+                               timeout=2).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         rev, dirty = "", ""
     return {"revision": rev or "unknown (not a git checkout)", "dirty": str(bool(dirty))}
