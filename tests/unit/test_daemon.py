@@ -125,7 +125,7 @@ def test_the_estimators_flags_say_the_same_keys_with_no_filter_running(run: dict
     assert not before["initialized"] and after["initialized"]
     assert before["flags"].keys() == after["flags"].keys()
     assert not before["flags"]["ok"] and not before["flags"]["running"]
-    assert after["flags"]["running"] and after["flags"]["ok"], after["flags"]
+    assert after["flags"]["running"] and not after["flags"]["restarting"], after["flags"]
 
 
 def test_only_the_authorized_controller_commands(run: dict) -> None:
