@@ -371,6 +371,9 @@ def _guest_script(work: Path, *, modules: str, mount_dev: bool, poweroff: str) -
     if mount_dev:
         dev = "mount -t devtmpfs dev /dev 2>/dev/null; mkdir -p /dev/pts\n"
         tmp = "mkdir -p /dev/shm/tmp && export TMPDIR=/dev/shm/tmp\n"
+    # the host's interpreter: the speed the guest's is measured against
+    scale_cmd = (f"{shlex.quote(sys.executable)} {shlex.quote(str(Path(__file__).resolve()))}"
+                 " --guest-time-scale")
     return f"""#!/bin/bash
 mount -t proc proc /proc
 mount -t sysfs sys /sys
@@ -380,8 +383,7 @@ ip link set lo up
 for i in {' '.join(IFACES)}; do ip link add dev $i type vcan && ip link set $i up; done
 set -a; . {shlex.quote(str(work / 'env'))} 2>/dev/null; set +a
 if [ -n "${{KRANG_HIL_HOST_PROBE_S:-}}" ]; then
-  s=$(python3 {shlex.quote(str(Path(__file__).resolve()))} --guest-time-scale) \
-    && export KRANG_HIL_TIME_SCALE=$s
+  s=$({scale_cmd}) && export KRANG_HIL_TIME_SCALE="$s"
 fi
 {tmp}cd {shlex.quote(os.getcwd())}
 bash -c "$(cat {shlex.quote(str(work / 'cmd'))})" </dev/null
