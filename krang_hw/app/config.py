@@ -42,7 +42,7 @@ _PROTOCOL_DEFAULTS: dict[str, dict[str, Any]] = {
                "tpdo_mask": TIMER1_POSITION_CURRENT,
                "startup_retries": 100, "startup_retry_interval_s": 0.1,
                "sdo_timeout_s": 0.1},
-    "imu_bus": {"listen_before_toggle_s": 0.2, "stall_s": 0.05},
+    "imu_bus": {"listen_before_toggle_s": 0.2, "toggle_wait_s": 0.2, "stall_s": 0.05},
     "limits": {"max_wheel_torque_nm": 60.0, "max_current_a": 49.0,
                "watchdog_s": 0.05, "zero_on_imu_loss": True, "drive_timeout_s": 0.05},
     "commands": {"reject_above_nm": 120.0, "max_age_s": 0.05, "rate_hz": 1000.0},
@@ -79,6 +79,9 @@ _DOCS: dict[str, dict[str, str]] = {
                "sdo_timeout_s": "s, per SDO request"},
     "imu_bus": {"listen_before_toggle_s": "s to listen for a running DMU stream before "
                                           "toggling it on",
+                "toggle_wait_s": "s to wait for the stream after a toggle before toggling "
+                                 "again (the toggle flips the DMU's stream: one again "
+                                 "after a stream that came late stops it)",
                 "stall_s": "s without a DMU sample: the stream is lost"},
     "limits": {"max_wheel_torque_nm": "N·m per wheel, commands are clamped to it",
                "max_current_a": "A per motor, clamp (also at most the drive's k_p/10)",
@@ -280,6 +283,7 @@ class KrangConfig:
                                   tpdo_period_ms=int(d["tpdo_period_ms"]),
                                   tpdo_mask=int(d["tpdo_mask"])),
             imu=ImuStreamParams(listen_s=float(i["listen_before_toggle_s"]),
+                                toggle_wait_s=float(i["toggle_wait_s"]),
                                 stall_s=float(i["stall_s"])),
             limits=TorqueLimits(max_wheel_torque_nm=float(lim["max_wheel_torque_nm"]),
                                 max_current_a=min(float(lim["max_current_a"]),

@@ -56,6 +56,7 @@ startup_retry_interval_s = {0.1 * scale}
 [imu_bus]
 stall_s = {0.25 * scale}
 listen_before_toggle_s = {0.2 * scale}
+toggle_wait_s = {0.2 * scale}
 [limits]
 watchdog_s = {0.05 * scale}
 drive_timeout_s = {0.25 * scale}

@@ -57,8 +57,9 @@ def test_cli_help_and_config(capsys: pytest.CaptureFixture[str]) -> None:
 def test_protocol_config_from_toml(tmp_path: Path) -> None:
     f = tmp_path / "k.toml"
     f.write_text("[limits]\nwatchdog_s = 0.03\nmax_current_a = 80.0\n[drives]\n"
-                 "tpdo_period_ms = 2\n")
+                 "tpdo_period_ms = 2\n[imu_bus]\ntoggle_wait_s = 1.5\n")
     pc = KrangConfig.load(f).protocol_config()
+    assert pc.imu.toggle_wait_s == 1.5 and pc.imu.listen_s == 0.2
     assert pc.limits.watchdog_s == 0.03
     assert pc.limits.max_current_a == 50.0  # never above the drivetrain's current limit
     assert pc.startup.tpdo_period_ms == 2 and pc.startup.attempts == 100
