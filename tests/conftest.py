@@ -41,7 +41,7 @@ def vcan_pair() -> tuple[str, str]:
 def hil_scale() -> float:
     """How much slower than real time the HIL tests run their timing (KRANG_HIL_TIME_SCALE,
     set by scripts/with-vcan: 1 native, in a guest from its measured Python speed, at least
-    3 UML and 12 under QEMU's software emulation, where Python runs 14-40x slower). The
+    3 UML and 20 under QEMU's software emulation, where Python runs 14-40x slower). The
     virtual Krang's clock, the driver's
     deadlines and the tests' sleeps and tolerances all stretch by it, so each test checks
     the same timing relation in stretched time instead of racing a slow guest."""
