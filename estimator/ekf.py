@@ -146,6 +146,10 @@ class EkfTuning:
     # queue behind drifts and its latency with it; and it keeps δ's σ at the 0.1-0.15 ms by
     # which δ is off even where latencies are constant (docs/estimator.md, "The latency's walk")
     latency_walk: float = 1e-4  # s/√s: how fast a drive's latency may drift
+    # ... and δ holds while its wheel's rate (to the body) is within this of the rate its
+    # zero was taken at: an encoder sees δ only through (ω − ω₀) δ, and near ω₀ the EKF
+    # moves δ by its own noise in ω (0: never held)
+    latency_hold_below_rad_s: float = 0.5  # rad/s
     # a sensor gated for this long without a break means the filter is wrong, not the
     # sensor: the covariance of the states it sees is inflated until it is accepted again
     recover_after_s: float = 0.03  # s
@@ -580,7 +584,9 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         q[14] = 2.0 * tn.push_sigma**2 / tn.push_time_s
         q[18:20] = tn.latency_walk**2
         tc[kern.HOLD + np.array(_HELD_IN_SHOVE, dtype=np.int64)] = (
-            1.0 if tn.push_alarm_holds_parameters else 0.0)
+            float(kern.HOLD_SHOVE) if tn.push_alarm_holds_parameters else 0.0)
+        tc[kern.HOLD + 18] = float(kern.HOLD_SLOW_L)
+        tc[kern.HOLD + 19] = float(kern.HOLD_SLOW_R)
         tc[kern.GATES] = math.inf
         for k in range(1, N_SENSOR_ROWS + 1):
             tc[kern.GATES + k] = chi2_quantile(tn.gate_probability, k)

@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from estimator import ekf_kernel as kern
 from estimator.ekf_kernel import N_SLOTS, OUT_SIZE, SENSOR_DIMS, SENSOR_OFFSETS, N, _Layout
+from estimator.kane_kernel import wheel_rates
 from estimator.kernel_cache import njit
 
 Vec = NDArray[np.float64]
@@ -58,6 +59,7 @@ CC_PUSH_ALARM_GAIN = _cc.field()
 CC_PUSH_ALARM_TORQUE_GAIN = _cc.field()
 CC_PUSH_ALARM_HOLD = _cc.field()  # s
 CC_TORQUE_ABS = _cc.field()  # N·m, the tuning's torque_abs_sigma
+CC_LATENCY_HOLD_BELOW = _cc.field()  # rad/s, the tuning's latency_hold_below_rad_s
 CC_RECOVER_MAX_SIGMA = _cc.field(N)  # SI per state
 CC_RECOVER_MASK = _cc.field(N_SLOTS * N)  # 1: a recovery of that slot inflates the state
 CC_ADAPT_TAU = _cc.field()  # s, time constant of the encoders' timing-spread estimate; 0: off
@@ -137,6 +139,7 @@ def constants(tuning: object, recover_states: tuple[NDArray[np.int64], ...],
     cc[CC_PUSH_ALARM_TORQUE_GAIN] = tuning.push_alarm_torque_gain  # type: ignore[attr-defined]
     cc[CC_PUSH_ALARM_HOLD] = tuning.push_alarm_hold_s  # type: ignore[attr-defined]
     cc[CC_TORQUE_ABS] = tuning.torque_abs_sigma  # type: ignore[attr-defined]
+    cc[CC_LATENCY_HOLD_BELOW] = tuning.latency_hold_below_rad_s  # type: ignore[attr-defined]
     cc[CC_RECOVER_MAX_SIGMA:CC_RECOVER_MAX_SIGMA + N] = recover_max_sigma
     cc[CC_ADAPT_TAU] = tuning.encoder_time_adapt_s  # type: ignore[attr-defined]
     lo, hi = tuning.encoder_time_sigma_range_s  # type: ignore[attr-defined]
@@ -462,6 +465,29 @@ def _rows(z: Vec, present: int, slot: int) -> Vec:
 
 
 @njit(cache=True)
+def _holds(mc: Vec, tc: Vec, cc: Vec, x: Vec, fs: Vec, t: float) -> float:
+    """The hold conditions (``kern.HOLD_*`` bits) in force for an update at ``t`` s.
+
+    During a shove, and push_alarm_hold_s after, the biases and the drive train's
+    parameters hold: the push state and the torque disturbances carry it, and a filter not
+    yet converged (a flying start) would otherwise put it into η and the biases.
+
+    A drive's latency error δ holds while its wheel turns at nearly the rate its zero was
+    taken at: an encoder sees δ only as (ω − ω₀) δ, and with ω − ω₀ that small the EKF
+    moves δ by the estimate's own noise in ω (standing balance, 2 s: δ −1.4 ms, 6 σ off;
+    docs/estimator.md, "δ holds while the wheel is slow")."""
+    on = kern.HOLD_SHOVE if t <= fs[FS_ALARM_UNTIL] else 0
+    below = cc[CC_LATENCY_HOLD_BELOW]
+    if below > 0.0:
+        rl, rr = wheel_rates(mc, x[3], x[4], x[5])
+        if abs(rl - tc[kern.ZERO_RATE]) < below:
+            on |= kern.HOLD_SLOW_L
+        if abs(rr - tc[kern.ZERO_RATE + 1]) < below:
+            on |= kern.HOLD_SLOW_R
+    return float(on)
+
+
+@njit(cache=True)
 def update(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F: Vec, Q: Vec,
            K: Vec, stats: NDArray[np.int64], last_t: Vec, fs: Vec, ist: NDArray[np.int64],
            pend: Vec, seen: Vec, outs: Vec, z: Vec, present: int, t: float,
@@ -491,10 +517,7 @@ def update(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F: Vec
         if present & (1 << slot) and not math.isnan(since) and t - since >= cc[
                 CC_RECOVER_AFTER]:
             _recover(cc, P, fs, ist, t, slot)
-    # during a shove, and push_alarm_hold_s after, the biases and the drive train's
-    # parameters hold: the push state and the torque disturbances carry it, and a filter
-    # not yet converged (a flying start) would otherwise put it into η and the biases
-    tc[kern.HOLD_ON] = 1.0 if t <= fs[FS_ALARM_UNTIL] else 0.0
+    tc[kern.HOLD_ON] = _holds(mc, tc, cc, x, fs, t)  # the states this update must not move
     m = kern.measure(mc, tc, x, P, tau, lin, _rows(zz, present, 0), _rows(zz, present, 1),
                      _rows(zz, present, 2), _rows(zz, present, 3), _rows(zz, present, 4),
                      _rows(zz, present, 5), t, out, K, stats, last_t)

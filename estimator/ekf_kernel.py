@@ -78,11 +78,15 @@ ZERO_RATE = _tc.field(2)  # rad/s, left/right wheel rate (to the body) where the
 # around the update, 0 otherwise): a sample closer than min_predict_s, or late, is applied
 # without a predict to its own time, and the encoder model reads its angle that far ahead
 SAMPLE_AHEAD = _tc.field()
-# 1 for each state an update must not move while HOLD_ON (set by ekf_cycle.update around the
-# update during a push alarm, 0 otherwise): its gain row is zeroed, a Schmidt ("consider")
-# update, exact in Joseph form for any gain
+# per state, the conditions (bits) under which an update must not move it, and HOLD_ON the
+# conditions in force (set by ekf_cycle.update around each update, 0 otherwise): a state
+# with a bit of HOLD_ON set has its gain row zeroed, a Schmidt ("consider") update, exact in
+# Joseph form for any gain
 HOLD = _tc.field(N)
 HOLD_ON = _tc.field()
+HOLD_SHOVE = 1  # during a push alarm: the biases, η and b
+HOLD_SLOW_L = 2  # the left wheel's rate near its zero's: δ_L (EkfTuning.latency_hold_below)
+HOLD_SLOW_R = 4  # the same for the right wheel: δ_R
 TC_SIZE = _tc.size
 
 # the linearization buffer ``lin`` (LIN_SIZE,): J = ∂qdd/∂state (3,21), qdd (3,),
@@ -511,7 +515,7 @@ def _joint_update(tc: Vec, x: Vec, P: Vec, Hs: Vec, Rs: Vec, PHt: Vec, y_out: Ve
         for a in range(m):
             col[a] = PHt[i, rows[a]]
         _chol_solve(S, m, col)
-        held = tc[HOLD_ON] != 0.0 and tc[HOLD + i] != 0.0
+        held = (int(tc[HOLD_ON]) & int(tc[HOLD + i])) != 0
         for a in range(m):
             K[i, a] = 0.0 if held else col[a]
     for i in range(N):

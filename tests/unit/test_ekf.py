@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from estimator.baselines import AhrsFilter, ComplementaryFilter, OriginalKrangKf
-from estimator.ekf import N_STATE, KrangEkf, StandingInit
+from estimator.ekf import N_STATE, EkfTuning, KrangEkf, StandingInit
 from estimator.online import EkfStateSource
 from estimator.params import DriveTrain, ImuParams, RobotParams
 from krang_hw.sim.scenarios import SCENARIOS, run_closed_loop
@@ -367,6 +367,32 @@ def test_a_push_alarm_holds_the_parameters_through_the_shove() -> None:
             moved_at = t
         assert t < 1.0
     assert t_alarm + hold < moved_at <= t_alarm + hold + 2e-3
+
+
+def test_a_slow_wheel_holds_its_latency_error() -> None:
+    """An encoder sees its drive's latency error δ only as (ω − ω₀) δ: while a wheel turns
+    within latency_hold_below_rad_s of the rate its zero was taken at (0 after a standing
+    start), no update moves its δ; the other wheel, turning faster, learns its own. With
+    the hold off (0), both move."""
+    def run(below: float) -> np.ndarray:
+        ekf = KrangEkf(ROBOT, IMU, EkfTuning(latency_hold_below_rad_s=below))
+        ekf.initialize(0.0, 0.0, np.zeros(3))
+        br, bl = ekf.wheel_geometry()
+        # left wheel at 0.2 rad/s to the body, right at 2.2: ẋ and ψ̇ so that
+        # br ẋ ∓ bl ψ̇ = 0.2, 2.2
+        ekf.x[3], ekf.x[4] = 1.2 / br, 1.0 / bl
+        for k in range(1, 6):
+            t = 1e-3 * k
+            assert ekf.predict_to(t)
+            h = ekf.measurement_model("encoders")[0]
+            ekf.update(t, encoders=h + 1e-4)  # both read 0.1 mrad ahead of the model
+        return ekf.x[18:20].copy()
+
+    held = run(EkfTuning().latency_hold_below_rad_s)
+    assert EkfTuning().latency_hold_below_rad_s == 0.5
+    assert held[0] == 0.0 and abs(held[1]) > 1e-6  # s: left held, right learned
+    free = run(0.0)
+    assert abs(free[0]) > 1e-6 and abs(free[1]) > 1e-6
 
 
 def test_the_torque_disturbances_hold_through_a_shove() -> None:
