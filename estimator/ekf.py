@@ -148,8 +148,8 @@ class EkfTuning:
     latency_walk: float = 1e-4  # s/√s: how fast a drive's latency may drift
     # ... and δ holds while its wheel's rate (to the body) is within this of the rate its
     # zero was taken at: an encoder sees δ only through (ω − ω₀) δ, and near ω₀ the EKF
-    # moves δ by its own noise in ω (0: never held)
-    latency_hold_below_rad_s: float = 0.5  # rad/s
+    # moves δ by its own noise in ω
+    latency_hold_below_rad_s: float = 0.5  # rad/s: δ not learned while |ω − ω₀| < this (0: always)
     # a sensor gated for this long without a break means the filter is wrong, not the
     # sensor: the covariance of the states it sees is inflated until it is accepted again
     recover_after_s: float = 0.03  # s
