@@ -142,14 +142,16 @@ class EkfTuning:
     encoder_time_sigma_range_s: tuple[float, float] = (1e-6, 5e-4)  # s, floor and cap
     # ... and the configured latency's own error δ (states 18-19): its prior spread and walk
     latency_sigma_s: float = 2e-4  # s
-    # 0.1 ms/√s: each device times its frames by its own crystal, so which frames a drive's
-    # queue behind drifts and its latency with it; and it keeps δ's σ at the 0.1-0.15 ms by
-    # which δ is off even where latencies are constant (docs/estimator.md, "The latency's walk")
-    latency_walk: float = 1e-4  # s/√s: how fast a drive's latency may drift
-    # ... and δ holds while its wheel's rate (to the body) is within this of the rate its
-    # zero was taken at: an encoder sees δ only through (ω − ω₀) δ, and near ω₀ the EKF
-    # moves δ by its own noise in ω
-    latency_hold_below_rad_s: float = 0.5  # rad/s: δ not learned while |ω − ω₀| < this (0: always)
+    # each device times its frames by its own crystal, so which frames a drive's queue
+    # behind drifts and its latency with it: 30 µs/√s, 0.1 ms over 10 s. It was 0.1 ms/√s
+    # while δ drifted on the noise of a steady wheel (held since: below); at 10 µs/√s
+    # turning is over-confident in ψ (docs/estimator.md, "δ holds while the wheel is steady")
+    latency_walk: float = 3e-5  # s/√s: how fast a drive's latency may drift
+    # ... and δ holds while its wheel's rate (to the body) is within this of its average over
+    # latency_hold_avg_s: x absorbs (ω − ω₀) δ while ω stays, so only a change of ω tells δ,
+    # and with none the EKF moves δ by its own noise in ω
+    latency_hold_below_rad_s: float = 0.5  # rad/s: δ not learned while |ω − ω̄| < this (0: always)
+    latency_hold_avg_s: float = 1.0  # s: the averaging time of that ω̄
     # a sensor gated for this long without a break means the filter is wrong, not the
     # sensor: the covariance of the states it sees is inflated until it is accepted again
     recover_after_s: float = 0.03  # s

@@ -60,6 +60,7 @@ CC_PUSH_ALARM_TORQUE_GAIN = _cc.field()
 CC_PUSH_ALARM_HOLD = _cc.field()  # s
 CC_TORQUE_ABS = _cc.field()  # N·m, the tuning's torque_abs_sigma
 CC_LATENCY_HOLD_BELOW = _cc.field()  # rad/s, the tuning's latency_hold_below_rad_s
+CC_LATENCY_HOLD_AVG = _cc.field()  # s, the tuning's latency_hold_avg_s
 CC_RECOVER_MAX_SIGMA = _cc.field(N)  # SI per state
 CC_RECOVER_MASK = _cc.field(N_SLOTS * N)  # 1: a recovery of that slot inflates the state
 CC_ADAPT_TAU = _cc.field()  # s, time constant of the encoders' timing-spread estimate; 0: off
@@ -89,6 +90,10 @@ FS_ENC_OFFSET = _fs.field(2)  # rad, each encoder's offset after slips
 FS_LAST_OUT_T = _fs.field(N_SLOTS)  # s; NaN: never updated
 FS_ADAPT_T = _fs.field(2)  # s, each encoder's last timing-spread sample; NaN: none yet
 FS_ADAPT_N = _fs.field(2)  # the number of timing-spread samples so far, per encoder
+# rad/s, each wheel's rate to the body averaged over latency_hold_avg_s (the δ hold's
+# reference), and s, when that average was last moved; NaN: none yet
+FS_RATE_AVG = _fs.field(2)
+FS_RATE_AVG_T = _fs.field()
 FS_SIZE = _fs.size
 
 _is = _Layout()
@@ -121,6 +126,8 @@ def new_state() -> tuple[Vec, NDArray[np.int64], Vec, Vec, Vec]:
     fs[FS_SLIP_SINCE:FS_SLIP_SINCE + 2] = math.nan
     fs[FS_LAST_OUT_T:FS_LAST_OUT_T + N_SLOTS] = math.nan
     fs[FS_ADAPT_T:FS_ADAPT_T + 2] = math.nan
+    fs[FS_RATE_AVG:FS_RATE_AVG + 2] = math.nan
+    fs[FS_RATE_AVG_T] = math.nan
     return (fs, np.zeros(IS_SIZE, dtype=np.int64), np.zeros((PEND_CAP, 3)),
             np.zeros((2, SEEN_CAP, 2)), np.zeros((N_SLOTS, OUT_SIZE)))
 
@@ -140,6 +147,7 @@ def constants(tuning: object, recover_states: tuple[NDArray[np.int64], ...],
     cc[CC_PUSH_ALARM_HOLD] = tuning.push_alarm_hold_s  # type: ignore[attr-defined]
     cc[CC_TORQUE_ABS] = tuning.torque_abs_sigma  # type: ignore[attr-defined]
     cc[CC_LATENCY_HOLD_BELOW] = tuning.latency_hold_below_rad_s  # type: ignore[attr-defined]
+    cc[CC_LATENCY_HOLD_AVG] = tuning.latency_hold_avg_s  # type: ignore[attr-defined]
     cc[CC_RECOVER_MAX_SIGMA:CC_RECOVER_MAX_SIGMA + N] = recover_max_sigma
     cc[CC_ADAPT_TAU] = tuning.encoder_time_adapt_s  # type: ignore[attr-defined]
     lo, hi = tuning.encoder_time_sigma_range_s  # type: ignore[attr-defined]
@@ -157,6 +165,7 @@ def reset(fs: Vec, ist: NDArray[np.int64], t: float) -> None:
     ist[IS_SLIP_STREAK] = ist[IS_SLIP_STREAK + 1] = 0
     fs[FS_SLIP_SINCE] = fs[FS_SLIP_SINCE + 1] = math.nan
     fs[FS_ENC_OFFSET] = fs[FS_ENC_OFFSET + 1] = 0.0
+    fs[FS_RATE_AVG] = fs[FS_RATE_AVG + 1] = fs[FS_RATE_AVG_T] = math.nan
     ist[IS_SEEN_HEAD:IS_SEEN_HEAD + 2] = 0
     ist[IS_SEEN_LEN:IS_SEEN_LEN + 2] = 0
 
@@ -466,24 +475,36 @@ def _rows(z: Vec, present: int, slot: int) -> Vec:
 
 @njit(cache=True)
 def _holds(mc: Vec, tc: Vec, cc: Vec, x: Vec, fs: Vec, t: float) -> float:
-    """The hold conditions (``kern.HOLD_*`` bits) in force for an update at ``t`` s.
+    """The hold conditions (``kern.HOLD_*`` bits) in force for an update at ``t`` s; moves
+    the wheel rates' average on to ``t``.
 
     During a shove, and push_alarm_hold_s after, the biases and the drive train's
     parameters hold: the push state and the torque disturbances carry it, and a filter not
     yet converged (a flying start) would otherwise put it into η and the biases.
 
-    A drive's latency error δ holds while its wheel turns at nearly the rate its zero was
-    taken at: an encoder sees δ only as (ω − ω₀) δ, and with ω − ω₀ that small the EKF
-    moves δ by the estimate's own noise in ω (standing balance, 2 s: δ −1.4 ms, 6 σ off;
-    docs/estimator.md, "δ holds while the wheel is slow")."""
+    A drive's latency error δ holds while its wheel turns at nearly the rate it has turned
+    at over the last latency_hold_avg_s: an encoder reads its angle (ω − ω₀) δ off, which
+    x absorbs while ω stays, so only a change of ω tells δ; with none, the EKF moves δ by
+    the estimate's own noise in ω (standing in balance, 2 s: δ −1.4 ms, 6 σ off; at a
+    constant 0.5 m/s, 10 s: +1.3 ms; docs/estimator.md, "δ holds while the wheel is
+    steady")."""
     on = kern.HOLD_SHOVE if t <= fs[FS_ALARM_UNTIL] else 0
     below = cc[CC_LATENCY_HOLD_BELOW]
     if below > 0.0:
-        rl, rr = wheel_rates(mc, x[3], x[4], x[5])
-        if abs(rl - tc[kern.ZERO_RATE]) < below:
-            on |= kern.HOLD_SLOW_L
-        if abs(rr - tc[kern.ZERO_RATE + 1]) < below:
-            on |= kern.HOLD_SLOW_R
+        rates = wheel_rates(mc, x[3], x[4], x[5])
+        if math.isnan(fs[FS_RATE_AVG_T]):  # the first update of this start: the zero's rates
+            fs[FS_RATE_AVG] = tc[kern.ZERO_RATE]
+            fs[FS_RATE_AVG + 1] = tc[kern.ZERO_RATE + 1]
+            fs[FS_RATE_AVG_T] = t
+        # moved by the time passed, not per update: one update of both wheels holds what
+        # two one-wheel updates at the same instant hold
+        a = -math.expm1(-max(t - fs[FS_RATE_AVG_T], 0.0) / max(cc[CC_LATENCY_HOLD_AVG], 1e-9))
+        for i in range(2):
+            avg = fs[FS_RATE_AVG + i]
+            if abs(rates[i] - avg) < below:
+                on |= kern.HOLD_SLOW_L if i == 0 else kern.HOLD_SLOW_R
+            fs[FS_RATE_AVG + i] = avg + a * (rates[i] - avg)
+        fs[FS_RATE_AVG_T] = max(t, fs[FS_RATE_AVG_T])
     return float(on)
 
 

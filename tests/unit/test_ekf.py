@@ -8,6 +8,8 @@ import math
 import numpy as np
 import pytest
 
+from estimator import ekf_cycle as cyc
+from estimator import ekf_kernel as kern
 from estimator.baselines import AhrsFilter, ComplementaryFilter, OriginalKrangKf
 from estimator.ekf import N_STATE, EkfTuning, KrangEkf, StandingInit
 from estimator.online import EkfStateSource
@@ -369,17 +371,16 @@ def test_a_push_alarm_holds_the_parameters_through_the_shove() -> None:
     assert t_alarm + hold < moved_at <= t_alarm + hold + 2e-3
 
 
-def test_a_slow_wheel_holds_its_latency_error() -> None:
-    """An encoder sees its drive's latency error δ only as (ω − ω₀) δ: while a wheel turns
-    within latency_hold_below_rad_s of the rate its zero was taken at (0 after a standing
-    start), no update moves its δ; the other wheel, turning faster, learns its own. With
-    the hold off (0), both move."""
+def test_a_steady_wheel_holds_its_latency_error() -> None:
+    """An encoder reads its angle (ω − ω₀) δ off, which x absorbs while ω stays: while a
+    wheel turns within latency_hold_below_rad_s of its average rate, no update moves its
+    drive's latency error δ; the other wheel, just sped up, learns its own. With the hold
+    off (0), both move."""
     def run(below: float) -> np.ndarray:
         ekf = KrangEkf(ROBOT, IMU, EkfTuning(latency_hold_below_rad_s=below))
-        ekf.initialize(0.0, 0.0, np.zeros(3))
+        ekf.initialize(0.0, 0.0, np.zeros(3))  # at rest: the average starts at 0
         br, bl = ekf.wheel_geometry()
-        # left wheel at 0.2 rad/s to the body, right at 2.2: ẋ and ψ̇ so that
-        # br ẋ ∓ bl ψ̇ = 0.2, 2.2
+        # left wheel at 0.2 rad/s to the body, right at 2.2: br ẋ ∓ bl ψ̇ = 0.2, 2.2
         ekf.x[3], ekf.x[4] = 1.2 / br, 1.0 / bl
         for k in range(1, 6):
             t = 1e-3 * k
@@ -388,11 +389,40 @@ def test_a_slow_wheel_holds_its_latency_error() -> None:
             ekf.update(t, encoders=h + 1e-4)  # both read 0.1 mrad ahead of the model
         return ekf.x[18:20].copy()
 
-    held = run(EkfTuning().latency_hold_below_rad_s)
-    assert EkfTuning().latency_hold_below_rad_s == 0.5
+    tn = EkfTuning()
+    assert (tn.latency_hold_below_rad_s, tn.latency_hold_avg_s) == (0.5, 1.0)
+    held = run(tn.latency_hold_below_rad_s)
     assert held[0] == 0.0 and abs(held[1]) > 1e-6  # s: left held, right learned
     free = run(0.0)
     assert abs(free[0]) > 1e-6 and abs(free[1]) > 1e-6
+
+
+def test_the_latency_hold_follows_each_wheels_average_rate() -> None:
+    """The average the hold compares with follows a wheel's rate over latency_hold_avg_s
+    (1 s), by the time passed: a wheel spun up from rest to a steady 2 rad/s is learned
+    from until its average is within 0.5 rad/s (2 e^(-t/1 s) < 0.5: t > ln 4 s), then held;
+    a later change of one wheel's rate by 1 rad/s lets that one learn again."""
+    ekf = KrangEkf(ROBOT, IMU)
+    ekf.initialize(0.0, 0.0, np.zeros(3))
+    br, bl = ekf.wheel_geometry()
+    both = kern.HOLD_SLOW_L | kern.HOLD_SLOW_R
+    fs = cyc.new_state()[0]
+    x = ekf.x.copy()
+    x[3] = 2.0 / br  # both wheels at 2 rad/s to the body
+
+    def holds(t: float) -> int:
+        return int(cyc._holds(ekf._mc, ekf._tc, ekf._cc, x, fs, t)) & both
+
+    ts = 1e-3 * np.arange(1, 3001)
+    bits = [holds(t) for t in ts]
+    first_held = ts[bits.index(both)]
+    assert bits[0] == 0 and all(b == both for b in bits[bits.index(both):])
+    assert abs(first_held - (1e-3 + math.log(4.0))) < 2e-3  # s
+    assert holds(ts[-1]) == both  # a second call at the same instant moves nothing
+    # the left wheel 1 rad/s slower, the right as it was: br Δẋ ∓ bl Δψ̇ = -1, 0
+    x[3] -= 0.5 / br
+    x[4] += 0.5 / bl
+    assert holds(ts[-1] + 1e-3) == kern.HOLD_SLOW_R
 
 
 def test_the_torque_disturbances_hold_through_a_shove() -> None:
@@ -429,7 +459,6 @@ def test_a_lockout_recovery_adds_independent_variance() -> None:
     last NIS over its dimension) and leaves every covariance between states as it was: an
     unforeseen kick, independent of what the filter knew, so a precise update afterwards
     cannot turn old correlations into certainty."""
-    from estimator import ekf_cycle as cyc
 
     ekf = moving_ekf(3)
     P = ekf.P + 1e-4 * np.ones((N_STATE, N_STATE)) + 1e-3 * np.eye(N_STATE)  # correlated
