@@ -85,7 +85,7 @@ SAMPLE_AHEAD = _tc.field()
 HOLD = _tc.field(N)
 HOLD_ON = _tc.field()
 HOLD_SHOVE = 1  # during a push alarm: the biases, η and b
-HOLD_SLOW_L = 2  # the left wheel's rate near its zero's: δ_L (EkfTuning.latency_hold_below)
+HOLD_SLOW_L = 2  # the left wheel's rate near its 1-s average: δ_L (EkfTuning.latency_hold_*)
 HOLD_SLOW_R = 4  # the same for the right wheel: δ_R
 TC_SIZE = _tc.size
 
