@@ -48,6 +48,12 @@ BACKENDS = ("native", "uml", "vm")
 TIME_SCALE = {"native": 1.0, "uml": 3.0, "vm-kvm": 1.0, "vm-tcg": 20.0}
 PROBE_TIMEOUT_S = {"uml": 60.0, "vm-kvm": 20.0}
 DEFAULT_TIMEOUT_S = 50 * 60.0  # the guest is ended after this, well inside CI's 90 minutes
+# A guest that has not started CMD this long after its monitor started is taken as hung at boot,
+# ended and booted once more. A TCG boot with its speed probe takes about 20 s; one in a CI run
+# printed nothing for 18 min (qemu busy at 177% CPU) until the whole run's timeout.
+DEFAULT_BOOT_TIMEOUT_S = 300.0
+BOOT_ATTEMPTS = 2
+STARTED = "started"  # the file the guest creates in its work directory as it starts CMD
 PROBE_VERSION = "2"  # part of the cache key: a changed probe is paid again
 # Modules the VM's initramfs loads to reach its root filesystem (dependencies resolved from
 # modules.dep); the CAN modules are loaded later from the host tree by modprobe.
@@ -111,6 +117,7 @@ class GuestResult:
     tail: list[str]
     timed_out: bool = False
     wall_s: float = 0.0
+    boot_hung: bool = False  # ended before CMD started (timed_out is then True as well)
 
 
 class Host:
@@ -155,10 +162,10 @@ class Host:
         return hashlib.sha256("\n".join(parts).encode()).hexdigest()[:16]
 
     def boot(self, backend: str, cmd: Sequence[str], timeout_s: float, *, quiet: bool,
-             accel: str = "tcg") -> GuestResult:
+             accel: str = "tcg", boot_timeout_s: float | None = None) -> GuestResult:
         if backend == "uml":
-            return boot_uml(cmd, timeout_s, quiet=quiet)
-        return boot_vm(cmd, timeout_s, quiet=quiet, accel=accel)
+            return boot_uml(cmd, timeout_s, quiet=quiet, boot_timeout_s=boot_timeout_s)
+        return boot_vm(cmd, timeout_s, quiet=quiet, accel=accel, boot_timeout_s=boot_timeout_s)
 
 
 class VerdictCache:
@@ -389,6 +396,7 @@ if [ -n "${{KRANG_HIL_HOST_PROBE_S:-}}" ]; then
   s=$({scale_cmd}) && export KRANG_HIL_TIME_SCALE="$s"
 fi
 {tmp}cd {shlex.quote(os.getcwd())}
+: > {shlex.quote(str(work / STARTED))}
 bash -c "$(cat {shlex.quote(str(work / 'cmd'))})" </dev/null
 echo $? > {shlex.quote(str(work / 'rc'))}
 sync
@@ -407,9 +415,10 @@ def _prepare_work(cmd: Sequence[str]) -> Path:
 
 
 def _run_guest(argv: Sequence[str], work: Path, timeout_s: float, *, quiet: bool,
-               name: str) -> GuestResult:
+               name: str, boot_timeout_s: float | None = None) -> GuestResult:
     """Runs the guest's monitor process, echoing its console (unless quiet) and keeping the
-    last lines; ends it after timeout_s. CMD's status comes from work/rc."""
+    last lines; ends it after timeout_s, or after boot_timeout_s if CMD has not started by
+    then (work/STARTED missing). CMD's status comes from work/rc."""
     tail: collections.deque[str] = collections.deque(maxlen=25)
     t0 = time.monotonic()
     proc = subprocess.Popen(list(argv), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
@@ -432,13 +441,19 @@ def _run_guest(argv: Sequence[str], work: Path, timeout_s: float, *, quiet: bool
 
     th = threading.Thread(target=pump, daemon=True)
     th.start()
-    timed_out = False
-    try:
-        proc.wait(timeout=timeout_s)
-    except subprocess.TimeoutExpired:
-        timed_out = True
-        seen = list(tail)  # the guest's last words, not the monitor's reply to our signal
-        _kill_group(proc)
+    timed_out = boot_hung = False
+    started = False
+    while proc.poll() is None:
+        waited = time.monotonic() - t0
+        started = started or (work / STARTED).exists()
+        boot_hung = (boot_timeout_s is not None and not started and waited >= boot_timeout_s)
+        if waited >= timeout_s or boot_hung:
+            timed_out = True
+            seen = list(tail)  # the guest's last words, not the monitor's reply to our signal
+            _kill_group(proc)
+            break
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(timeout=min(0.5, max(timeout_s - waited, 0.01)))
     th.join(timeout=5.0)
     if timed_out:
         tail = collections.deque(seen, maxlen=tail.maxlen)
@@ -451,7 +466,7 @@ def _run_guest(argv: Sequence[str], work: Path, timeout_s: float, *, quiet: bool
         rc = 124
     elif rc == 125 and not quiet:
         say(f"the {name} guest ended before CMD finished (monitor exit {proc.returncode})")
-    return GuestResult(rc, list(tail), timed_out, wall)
+    return GuestResult(rc, list(tail), timed_out, wall, boot_hung)
 
 
 def _kill_group(proc: subprocess.Popen[bytes]) -> None:
@@ -464,7 +479,8 @@ def _kill_group(proc: subprocess.Popen[bytes]) -> None:
         proc.wait()
 
 
-def boot_uml(cmd: Sequence[str], timeout_s: float, *, quiet: bool) -> GuestResult:
+def boot_uml(cmd: Sequence[str], timeout_s: float, *, quiet: bool,
+             boot_timeout_s: float | None = None) -> GuestResult:
     moddir = uml_modules_dir(Host())
     work = _prepare_work(cmd)
     try:
@@ -479,7 +495,8 @@ def boot_uml(cmd: Sequence[str], timeout_s: float, *, quiet: bool) -> GuestResul
         argv = [uml_kernel(), f"mem={os.environ.get('KRANG_GUEST_MEM', '1536M')}",
                 "root=/dev/root", "rootfstype=hostfs", "rootflags=/", "rw", f"init={init}",
                 "con=null", "con0=fd:0,fd:1", "quiet", "loglevel=0"]
-        return _run_guest(argv, work, timeout_s, quiet=quiet, name="uml")
+        return _run_guest(argv, work, timeout_s, quiet=quiet, name="uml",
+                          boot_timeout_s=boot_timeout_s)
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
@@ -584,7 +601,8 @@ exec /bin/busybox switch_root /newroot {guest_init}
     return _cpio_newc(entries)
 
 
-def boot_vm(cmd: Sequence[str], timeout_s: float, *, quiet: bool, accel: str) -> GuestResult:
+def boot_vm(cmd: Sequence[str], timeout_s: float, *, quiet: bool, accel: str,
+            boot_timeout_s: float | None = None) -> GuestResult:
     k = vm_kernel(Host())
     if k is None:
         raise RuntimeError("no kernel for the VM backend")
@@ -609,7 +627,8 @@ def boot_vm(cmd: Sequence[str], timeout_s: float, *, quiet: bool, accel: str) ->
                 "-append", "console=ttyS0 quiet loglevel=3 panic=-1 rw",
                 "-fsdev", "local,id=hostroot,path=/,security_model=none,multidevs=remap",
                 "-device", "virtio-9p-pci,fsdev=hostroot,mount_tag=hostroot"]
-        return _run_guest(argv, work, timeout_s, quiet=quiet, name=f"vm-{accel}")
+        return _run_guest(argv, work, timeout_s, quiet=quiet, name=f"vm-{accel}",
+                          boot_timeout_s=boot_timeout_s)
     finally:
         shutil.rmtree(work, ignore_errors=True)
 
@@ -689,7 +708,11 @@ def main(argv: Sequence[str] | None = None, host: Host | None = None) -> int:
         "up on a real Linux CAN stack: the host's, User-Mode Linux's or a QEMU guest's.")
     p.add_argument("--backend", choices=BACKENDS, help="use this backend only")
     p.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S, metavar="S",
-                   help="end a guest after S seconds (default %(default).0f)")
+                   help="end a guest after S seconds, all boots together (default "
+                        "%(default).0f)")
+    p.add_argument("--boot-timeout", type=float, default=DEFAULT_BOOT_TIMEOUT_S, metavar="S",
+                   help="a guest that has not started CMD after S seconds is ended and booted "
+                        f"again, {BOOT_ATTEMPTS} boots at most (default %(default).0f)")
     p.add_argument("--which", action="store_true",
                    help="print the backend that would be used (native, uml, vm-kvm, vm-tcg) "
                         "and exit")
@@ -741,11 +764,22 @@ def main(argv: Sequence[str] | None = None, host: Host | None = None) -> int:
         scale = f"time scale from its speed, at least {os.environ['KRANG_HIL_TIME_SCALE']}"
     if choice.backend == "native":
         os.execvp(cmd[0], cmd)
-    say(f"booting the {choice.kind} guest ({scale}, ended after {a.timeout:.0f} s)")
-    res = host.boot(choice.backend, cmd, a.timeout, quiet=False,
-                    accel=choice.verdict.detail.get("accel", "tcg"))
+    t0 = time.monotonic()
+    for attempt in range(1, BOOT_ATTEMPTS + 1):
+        left = a.timeout - (time.monotonic() - t0)
+        say(f"booting the {choice.kind} guest ({scale}, ended after {left:.0f} s, or after "
+            f"{a.boot_timeout:.0f} s if CMD has not started)")
+        res = host.boot(choice.backend, cmd, left, quiet=False,
+                        accel=choice.verdict.detail.get("accel", "tcg"),
+                        boot_timeout_s=a.boot_timeout)
+        if not res.boot_hung:
+            break
+        last = next((ln for ln in reversed(res.tail) if ln.strip()), "no console output")
+        say(f"boot {attempt} of the {choice.kind} guest had not started CMD after "
+            f"{res.wall_s:.0f} s and was ended (last console line: {last.strip()[:160]})")
     if res.timed_out or res.rc == 125:
-        what = f"hung past {a.timeout:.0f} s and was ended" if res.timed_out else "died"
+        what = ("never started CMD" if res.boot_hung else
+                f"hung past {a.timeout:.0f} s and was ended" if res.timed_out else "died")
         say(f"the {choice.kind} guest {what}; its last console lines:")
         for line in res.tail[-15:]:
             print(f"  | {line}", file=sys.stderr)

@@ -54,7 +54,7 @@ class FakeHost(bed.Host):
         return "fake"
 
     def boot(self, backend: str, cmd: Sequence[str], timeout_s: float, *, quiet: bool,
-             accel: str = "tcg") -> bed.GuestResult:
+             accel: str = "tcg", boot_timeout_s: float | None = None) -> bed.GuestResult:
         self.boots.append((backend, accel, tuple(cmd)))
         ok = self.uml_boots if backend == "uml" else self.kvm_boots
         if ok:
@@ -192,24 +192,89 @@ def test_main_which_prints_the_kind(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     assert capsys.readouterr().out.strip() == "vm-tcg"
 
 
+class SuiteBoots(FakeHost):
+    """Probe boots as FakeHost's; the suite's boots give RESULTS in turn (the last one
+    repeated), and each is recorded with the boot timeout it was given."""
+
+    def __init__(self, results: list[bed.GuestResult], **kw: bool) -> None:
+        super().__init__(**kw)
+        self.results = results
+        self.suite_boots: list[float | None] = []
+
+    def boot(self, backend: str, cmd: Sequence[str], timeout_s: float, *, quiet: bool,
+             accel: str = "tcg", boot_timeout_s: float | None = None) -> bed.GuestResult:
+        if cmd == ["true"]:
+            return super().boot(backend, cmd, timeout_s, quiet=quiet, accel=accel)
+        self.suite_boots.append(boot_timeout_s)
+        return self.results[min(len(self.suite_boots), len(self.results)) - 1]
+
+
 def test_hung_guest_is_reported_with_its_console(tmp_path: Path,
                                                  monkeypatch: pytest.MonkeyPatch,
                                                  capsys: pytest.CaptureFixture[str]) -> None:
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
-
-    class Hangs(FakeHost):
-        def boot(self, backend: str, cmd: Sequence[str], timeout_s: float, *, quiet: bool,
-                 accel: str = "tcg") -> bed.GuestResult:
-            if cmd == ["true"]:
-                return super().boot(backend, cmd, timeout_s, quiet=quiet, accel=accel)
-            return bed.GuestResult(124, ["collected 11 items", "tests/hil/test_x.py ."],
-                                   timed_out=True, wall_s=timeout_s)
-
-    rc = bed.main(["--timeout", "60", "--", "pytest"], host=Hangs(uml_boots=True))
+    hung = bed.GuestResult(124, ["collected 11 items", "tests/hil/test_x.py ."],
+                           timed_out=True, wall_s=60.0)
+    host = SuiteBoots([hung], uml_boots=True)
+    rc = bed.main(["--timeout", "60", "--", "pytest"], host=host)
     err = capsys.readouterr().err
-    assert rc == 124
+    assert rc == 124 and len(host.suite_boots) == 1  # hung after CMD started: not booted again
     assert "the uml guest hung past 60 s and was ended; its last console lines:" in err
     assert "  | tests/hil/test_x.py ." in err
+
+
+def test_guest_hung_at_boot_is_booted_once_more(tmp_path: Path,
+                                               monkeypatch: pytest.MonkeyPatch,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    hung = bed.GuestResult(124, [], timed_out=True, wall_s=7.0, boot_hung=True)
+    host = SuiteBoots([hung, bed.GuestResult(0, ["1 passed"], wall_s=3.0)], uml_boots=True)
+    rc = bed.main(["--boot-timeout", "7", "--", "pytest"], host=host)
+    err = capsys.readouterr().err
+    assert rc == 0 and host.suite_boots == [7.0, 7.0]
+    assert "boot 1 of the uml guest had not started CMD after 7 s and was ended " \
+           "(last console line: no console output)" in err
+
+
+def test_guest_hung_twice_at_boot_fails(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    hung = bed.GuestResult(124, ["[    1.0] Run /init as init process"], timed_out=True,
+                           wall_s=5.0, boot_hung=True)
+    host = SuiteBoots([hung], uml_boots=True)
+    rc = bed.main(["--boot-timeout", "5", "--", "pytest"], host=host)
+    err = capsys.readouterr().err
+    assert rc == 124 and len(host.suite_boots) == bed.BOOT_ATTEMPTS
+    assert "the uml guest never started CMD; its last console lines:" in err
+    assert "  | [    1.0] Run /init as init process" in err
+
+
+def _monitor(tmp_path: Path, script: str) -> list[str]:
+    """A stand-in for the guest's monitor process: a shell running SCRIPT in the work dir."""
+    (tmp_path / "rc").write_text("125\n")
+    return ["sh", "-c", f"cd {tmp_path} && {script}"]
+
+
+def test_run_guest_ends_a_guest_that_never_starts_cmd(tmp_path: Path) -> None:
+    res = bed._run_guest(_monitor(tmp_path, "echo booting; sleep 30"), tmp_path, 60.0,
+                         quiet=True, name="t", boot_timeout_s=0.5)
+    assert res.boot_hung and res.timed_out and res.rc == 124
+    assert res.wall_s < 10.0 and res.tail == ["booting"]
+
+
+def test_run_guest_lets_a_started_cmd_run_past_the_boot_timeout(tmp_path: Path) -> None:
+    script = f": > {bed.STARTED}; sleep 1.5; echo 0 > rc"
+    res = bed._run_guest(_monitor(tmp_path, script), tmp_path, 60.0, quiet=True, name="t",
+                         boot_timeout_s=0.5)
+    assert not res.boot_hung and not res.timed_out and res.rc == 0
+    assert res.wall_s >= 1.5
+
+
+def test_run_guest_ends_a_started_cmd_at_the_timeout(tmp_path: Path) -> None:
+    res = bed._run_guest(_monitor(tmp_path, f": > {bed.STARTED}; sleep 30"), tmp_path, 1.0,
+                         quiet=True, name="t", boot_timeout_s=0.5)
+    assert res.timed_out and not res.boot_hung and res.rc == 124
+    assert res.wall_s < 10.0
 
 
 def test_module_closure_puts_dependencies_first(tmp_path: Path) -> None:
