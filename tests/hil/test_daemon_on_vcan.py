@@ -195,6 +195,19 @@ def _counts(frames: list[Frame]) -> list[tuple[float, int]]:
             if f.can_id == CURRENT_IDS[0]]
 
 
+def _timeline(cur: list[tuple[float, int]]) -> str:
+    """The currents on the bus as runs of one value: what a failed assertion shows."""
+    runs: list[list[float]] = []
+    for t, c in cur:
+        if runs and runs[-1][0] == c:
+            runs[-1][2], runs[-1][3] = t, runs[-1][3] + 1
+        else:
+            runs.append([c, t, t, 1])
+    t0 = cur[0][0] if cur else 0.0
+    return f"{len(cur)} current frames: " + ", ".join(
+        f"{c:g} x{n:g} ({a - t0:.3f}-{b - t0:.3f} s)" for c, a, b, n in runs)
+
+
 def _zeroed_within_the_watchdog(cur: list[tuple[float, int]], daemon: Daemon,
                                 hil_scale: float, tp: dict[str, float]) -> float:
     """The first command's currents went to zero on the bus past its watchdog deadline, and
@@ -233,7 +246,7 @@ def test_no_command_for_the_watchdog_time_zeroes_within_the_deadline(
     ctl.wait_health(lambda h: h["protocol"]["torque"]["watchdog_trips"] >= 1, 5 * hil_scale,
                     "the first watchdog trip")
     time.sleep(0.1 * hil_scale)
-    obs = Observer(vcan_channel)
+    obs = Observer(vcan_channel, CURRENT_IDS)
     try:
         before = ctl.health["protocol"]["torque"]["watchdog_trips"]
         ctl.torque(5.0)
@@ -258,7 +271,7 @@ def test_drive_fault_zeroes_is_reported_and_reset_over_the_command(
         hil_scale: float) -> None:
     ctl.torque(5.0)
     wait_for(lambda: daemon.gate.counts["accepted"] == 1, 3 * hil_scale, "the command")
-    obs = Observer(vcan_channel)
+    obs = Observer(vcan_channel, CURRENT_IDS)
     try:
         krang.left.fault()
         # the latch holds until the reset (the drive's own state may come and go meanwhile)
@@ -266,9 +279,11 @@ def test_drive_fault_zeroes_is_reported_and_reset_over_the_command(
                                                       "latched": True},
                             3 * hil_scale, "the drive fault")
         assert not h["ok"] and h["protocol"]["torque"]["fault_trips"] >= 1
+        t_latched = time.time()
         ctl.torque(5.0)  # refused while latched
         wait_for(lambda: daemon.driver.proto.torque.counts["blocked_while_latched"] >= 1,
                  3 * hil_scale, "the command refused while latched")
+        t_reset = time.time()
         ctl.put("cmd/reset", b"{}")
         h = ctl.wait_health(lambda h: not h["torque"]["latched"], 10 * hil_scale,
                             "the reset clearing the latch")
@@ -281,8 +296,12 @@ def test_drive_fault_zeroes_is_reported_and_reset_over_the_command(
         obs.close()
     assert ctl.health["protocol"]["torque"]["blocked_while_latched"] >= 1
     cur = _counts(obs.frames)
-    assert cur and cur[0][1] in (0, next(c for _, c in cur if c))  # zero from the fault on
-    assert any(c != 0 for _, c in cur[len(cur) // 2:])  # commanding again after the reset
+    # by the frames' kernel stamps: only zeros while latched, the refused command included;
+    # the command after the reset on the bus (a count-based split of the frames failed
+    # whenever the watchdog's zeros after it outnumbered the latch's)
+    assert any(c == 0 for t, c in cur if t < t_reset), _timeline(cur)  # the trip's zeros
+    assert all(c == 0 for t, c in cur if t_latched <= t < t_reset), _timeline(cur)
+    assert any(c != 0 for t, c in cur if t >= t_reset), _timeline(cur)
 
 
 def test_imu_stall_flags_the_estimate_and_zeroes(daemon: Daemon, ctl: Controller,

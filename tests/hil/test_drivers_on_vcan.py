@@ -11,8 +11,10 @@ deadlines are that much longer, so each test checks the same timing relation.
 from __future__ import annotations
 
 import subprocess
+import sys
 import threading
 import time
+from collections.abc import Sequence
 
 import can
 import pytest
@@ -23,6 +25,7 @@ from krang_hw.driver import KrangDriver
 from krang_hw.frames import Frame, StartupError
 from krang_hw.imu_stream import ImuStreamParams
 from krang_hw.protocol import ProtocolConfig, Side
+from krang_hw.receive_buffer import enlarge_receive_buffer
 from krang_hw.startup import StartupParams
 from krang_hw.torque import TorqueLimits, TripReason
 
@@ -48,25 +51,45 @@ def bus(channel: str) -> can.BusABC:
 
 
 class Observer:
-    """A separate raw socket recording every frame with its kernel timestamp."""
+    """A separate raw socket recording every frame (or only ``can_ids``, filtered by the
+    kernel) with its kernel timestamp. Its receive buffer is enlarged and drained at close,
+    so the frames it had not read yet while the guest held its thread up are recorded too:
+    up to the close, none lost. The drain is bounded (DRAIN_S): an observer that cannot
+    keep up with the bus fails the test rather than hang it."""
 
-    def __init__(self, channel: str) -> None:
-        self.bus = bus(channel)
+    DRAIN_S = 30.0
+
+    def __init__(self, channel: str, can_ids: Sequence[int] | None = None) -> None:
+        filters = None if can_ids is None else [
+            {"can_id": i, "can_mask": 0x7FF, "extended": False} for i in can_ids]
+        self.bus = can.Bus(interface="socketcan", channel=channel,
+                           receive_own_messages=False, can_filters=filters)
+        enlarge_receive_buffer(self.bus, 4 << 20)
         self.frames: list[Frame] = []
-        self._stop = threading.Event()
+        self._closed_at: float | None = None
+        self.drained = True
         self._th = threading.Thread(target=self._run, daemon=True)
         self._th.start()
 
     def _run(self) -> None:
-        while not self._stop.is_set():
+        while True:
             m = self.bus.recv(timeout=0.05)
+            end = self._closed_at
+            if end is not None and (m is None or m.timestamp > end):
+                return
+            if end is not None and time.time() > end + self.DRAIN_S:
+                self.drained = False
+                return
             if m is not None:
                 self.frames.append(Frame(m.arbitration_id, bytes(m.data), m.timestamp))
 
     def close(self) -> None:
-        self._stop.set()
+        self._closed_at = time.time()  # the kernel stamps frames on this clock
         self._th.join()
         self.bus.shutdown()
+        if sys.exc_info()[0] is None:  # called from a finally: the test's own error first
+            assert self.drained, (f"the observer still had frames of before its close "
+                                  f"{self.DRAIN_S:g} s later")
 
 
 def test_frame_reader_gives_what_python_can_gives_on_vcan(vcan_channel: str) -> None:
@@ -181,7 +204,7 @@ def test_watchdog_zeroes_current_seen_by_candump(vcan_channel: str, krang: Virtu
 def test_drive_fault_zeroes_both_motors(vcan_channel: str, krang: VirtualKrang,
                                        hil_scale: float) -> None:
     s = hil_scale
-    obs = Observer(vcan_channel)
+    obs = Observer(vcan_channel, (*CURRENT_IDS, 0x2E3, 0x2E4, 0x2E5, 0x2E6))
     try:
         with KrangDriver(bus(vcan_channel), hil_config(s), owns_bus=True) as drv:
             drv.start(timeout_s=20.0 * s)
