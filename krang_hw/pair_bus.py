@@ -6,8 +6,10 @@ threads would share one GIL, and together they need more than one core (measured
 a core, frames 5 ms late).
 
 Datagrams: a CAN frame is ``b"F"`` + f64 timestamp + u16 id + u8 length + 8 data bytes +
-f64 host clock at the send; any other first byte is an out-of-band record (the simulator's
-truth, a release command), handed to ``on_record`` and not returned by ``recv``.
+f64 host clock at the send, and a datagram may carry several (``send_frames``: the
+virtual Krang's frames of one step, one system call on each side instead of one per
+frame); any other first byte is an out-of-band record (the simulator's truth, a release
+command), handed to ``on_record`` and not returned by ``recv``.
 
 The send instant is what a kernel would stamp the frame with on arrival. The virtual Krang
 stamps its frames with the instant their step was due instead (the EKF's measurement
@@ -32,6 +34,7 @@ from krang_hw.frames import NOT_MODELLED, Frame, NotModelled
 __all__ = ["PairBus", "bus_pair"]
 
 _FRAME = struct.Struct("<cdHB8sd")
+MAX_BATCH = 64  # frames in one datagram (28 bytes each)
 
 
 class PairBus(can.BusABC):
@@ -45,6 +48,7 @@ class PairBus(can.BusABC):
         self.channel_info = f"socket pair '{channel}'"
         self.closed_by_peer = False
         self.arrival = 0.0  # s, host clock: the last received frame's send instant
+        self._batch: list[tuple[bytes, float, int, int, bytes, float]] = []  # next first
         super().__init__(channel=channel, **kwargs)  # type: ignore[arg-type]
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
@@ -57,6 +61,15 @@ class PairBus(can.BusABC):
         (a Message is about a tenth of its sim process's work)."""
         self._send(_FRAME.pack(b"F", stamp, can_id, len(data), data.ljust(8, b"\0"),
                                time.time()))
+
+    def send_frames(self, frames: list[tuple[int, bytes]], stamp: float) -> None:
+        """(id, data) frames, all stamped ``stamp``, in one datagram (at most MAX_BATCH a
+        datagram): lost or received together, in this order, as a step's frames queued at
+        once on a bus."""
+        now = time.time()
+        for i in range(0, len(frames), MAX_BATCH):
+            self._send(b"".join(_FRAME.pack(b"F", stamp, cid, len(data), data.ljust(8, b"\0"),
+                                            now) for cid, data in frames[i:i + MAX_BATCH]))
 
     def send_record(self, record: bytes) -> None:
         """An out-of-band datagram (first byte not ``F``)."""
@@ -72,6 +85,20 @@ class PairBus(can.BusABC):
         except OSError as exc:
             raise can.CanOperationError(f"pair bus send failed: {exc}") from exc
 
+    def _next(self, timeout: float | None) -> tuple[bytes, float, int, int, bytes, float] | None:
+        """The next frame's fields, from the last datagram's batch while it lasts."""
+        if self._batch:
+            return self._batch.pop()
+        d = self._datagram(timeout)
+        if d is None:
+            return None
+        if len(d) == _FRAME.size:
+            return _FRAME.unpack(d)
+        batch = list(_FRAME.iter_unpack(d))
+        batch.reverse()
+        self._batch = batch
+        return batch.pop()
+
     def _datagram(self, timeout: float | None) -> bytes | None:
         """The next frame datagram (out-of-band records handed on), None after ``timeout``.
         While frames flow, one non-blocking recv each (no timeout to set, no poll); only an
@@ -79,7 +106,7 @@ class PairBus(can.BusABC):
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             try:
-                d = self.sock.recv(256, socket.MSG_DONTWAIT)
+                d = self.sock.recv(_FRAME.size * MAX_BATCH, socket.MSG_DONTWAIT)
             except BlockingIOError:
                 left = None if deadline is None else deadline - time.monotonic()
                 if left is not None and left <= 0.0:
@@ -92,26 +119,26 @@ class PairBus(can.BusABC):
             if not d:
                 self.closed_by_peer = True
                 raise can.CanOperationError("the other end of the pair bus closed")
-            if d[:1] == b"F" and len(d) == _FRAME.size:
+            if d[:1] == b"F" and len(d) % _FRAME.size == 0:
                 return d
             if self.on_record is not None:
                 self.on_record(d)
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        d = self._datagram(timeout)
-        if d is None:
+        f = self._next(timeout)
+        if f is None:
             return None, False
-        _, ts, cid, n, payload, self.arrival = _FRAME.unpack(d)
+        _, ts, cid, n, payload, self.arrival = f
         return can.Message(timestamp=ts, arbitration_id=cid, data=payload[:n],
                            is_extended_id=False, channel=self.channel_info), False
 
     def recv_frame(self, timeout: float) -> Frame | NotModelled | None:
         """``recv`` without python-can's Message (krang_hw.frame_reader): a Frame, None after
         ``timeout`` s, NOT_MODELLED for an ID or length no classic frame has."""
-        d = self._datagram(timeout)
-        if d is None:
+        f = self._next(timeout)
+        if f is None:
             return None
-        _, ts, cid, n, payload, self.arrival = _FRAME.unpack(d)
+        _, ts, cid, n, payload, self.arrival = f
         if cid > 0x7FF or n > 8:
             return NOT_MODELLED
         return Frame(cid, payload[:n], ts)

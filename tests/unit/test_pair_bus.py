@@ -8,7 +8,7 @@ import time
 import can
 import pytest
 
-from krang_hw.pair_bus import bus_pair
+from krang_hw.pair_bus import MAX_BATCH, bus_pair
 
 
 def test_frames_both_ways_stamped_at_send_and_records_kept_apart() -> None:
@@ -56,6 +56,37 @@ def test_a_frame_keeps_its_stamp_and_its_arrival_is_the_send_instant() -> None:
                            is_extended_id=False))
         m = b.recv(timeout=1.0)
         assert m.timestamp == due and t1 <= b.arrival <= time.time()
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_a_steps_frames_in_one_datagram_come_out_one_by_one_in_order() -> None:
+    """``send_frames``: the virtual Krang's step in one datagram (MAX_BATCH frames at most
+    each); the reader still gets one frame per call, in the order sent, each with the
+    step's stamp, then nothing; a record sent after the batch comes after its frames."""
+    a, b = bus_pair("t")
+    records: list[bytes] = []
+    b.on_record = records.append
+    try:
+        step = [(0x40, bytes(6)), (0x50, b"\x01\x02"), (0x2E3, b"\x27\x00\x01\x02\x03\x04")]
+        many = [(0x100 + i, bytes([i])) for i in range(MAX_BATCH + 6)]
+        t0 = time.time()
+        a.send_frames(step, 12.5)
+        a.send_record(b"T-after")
+        a.send_frames(many, 13.0)
+        t1 = time.time()
+        got = [b.recv_frame(1.0) for _ in step]
+        assert [(f.can_id, f.data, f.timestamp) for f in got] == [
+            (cid, data, 12.5) for cid, data in step]
+        assert t0 <= b.arrival <= t1
+        assert records == []  # not read yet: it follows the batch
+        rest = [b.recv_frame(1.0) for _ in many]
+        assert records == [b"T-after"]
+        assert [(f.can_id, f.data) for f in rest] == many
+        assert b.recv_frame(0.01) is None
+        m = (a.send_frames([(0x2E2, b"\x8f\x00")], 1.0), b.recv(timeout=1.0))[1]
+        assert (m.arbitration_id, bytes(m.data), m.timestamp) == (0x2E2, b"\x8f\x00", 1.0)
     finally:
         a.shutdown()
         b.shutdown()
