@@ -57,11 +57,15 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> dict:
     loop.start()
     health_before = d.health()  # the filter not started yet
     viewer = _client(port, "viewer", "view-pw")
-    states: list[dict] = []
+    # the viewer keeps the payloads and parses them at the end, and the controller takes
+    # every other state (500 Hz, as `make demo`'s): the three share this process's GIL,
+    # and with a parse per state and a command per state the daemon once fell 60-150 ms
+    # behind its frames on a loaded host, the balance loop went unstable and the robot fell
+    raw_states: list[bytes] = []
     sub = viewer.declare_subscriber("krang/state",
-                                    lambda s: states.append(json.loads(s.payload.to_bytes())))
+                                    lambda s: raw_states.append(s.payload.to_bytes()))
     ctl_session = _client(port, "controller", "ctl-pw")
-    ctl = ZenohController(cfg, "stand", session=ctl_session)
+    ctl = ZenohController(cfg, "stand", session=ctl_session, every=2)
     deadline = time.monotonic() + 20
     while (not d.pipe.est.feed.initialized) and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -90,6 +94,7 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> dict:
     d.close()
     sub.undeclare()
     viewer.close()
+    states = [json.loads(b) for b in raw_states]
     return {"daemon": d, "states": states, "counts": counts, "torque": torque_counts,
             "health": health, "health_before": health_before, "intruder_puts": intruder_puts,
             "ctl": dict(ctl.counts),
