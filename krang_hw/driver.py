@@ -30,6 +30,7 @@ from krang_hw.frame_reader import frame_reader, from_message
 from krang_hw.frames import NOT_MODELLED, Frame, StartupError
 from krang_hw.imu_stream import ImuSample
 from krang_hw.link import LinkHealth
+from krang_hw.pair_bus import PairBus
 from krang_hw.protocol import Event, KrangProtocol, ProtocolConfig, Side
 from krang_hw.sched import fifo_this_thread
 
@@ -238,6 +239,22 @@ class KrangDriver:
 
     # --- the I/O thread ---
     def _send(self, frames: list[Frame]) -> None:
+        if len(frames) > 1 and isinstance(self.bus, PairBus):
+            # krang run --sim: the socket pair takes them in one datagram (both currents of
+            # a torque command: one system call on each side, not two)
+            try:
+                self.bus.send_frames([(f.can_id, f.data) for f in frames], time.time())
+            except (can.CanError, OSError) as exc:
+                for _ in frames:
+                    self.link.send_failed(exc)
+                return
+            now = time.time()
+            for f in frames:
+                self.io["tx"] += 1
+                self.link.sent()
+                if self.on_frame is not None:
+                    self._tap(Frame(f.can_id, f.data, now), "tx")
+            return
         for f in frames:
             try:
                 self.bus.send(to_message(f))

@@ -8,7 +8,7 @@ import time
 import can
 import pytest
 
-from krang_hw.pair_bus import MAX_BATCH, bus_pair
+from krang_hw.pair_bus import _FRAME, MAX_BATCH, bus_pair
 
 
 def test_frames_both_ways_stamped_at_send_and_records_kept_apart() -> None:
@@ -90,3 +90,27 @@ def test_a_steps_frames_in_one_datagram_come_out_one_by_one_in_order() -> None:
     finally:
         a.shutdown()
         b.shutdown()
+
+
+def test_the_drivers_frames_of_one_send_share_a_datagram() -> None:
+    """KrangDriver over the socket pair: the two currents of a torque command in one
+    datagram, each counted, tapped and received in order; a failed send counted per
+    frame."""
+    from krang_hw.driver import KrangDriver
+    from krang_hw.frames import Frame
+
+    a, b = bus_pair("t")
+    tapped: list[tuple[int, str]] = []
+    drv = KrangDriver(a, on_frame=lambda f, d: tapped.append((f.can_id, d)))
+    try:
+        drv._send([Frame(0x2E2, b"\x8f\x00\x10\x00", 0.0), Frame(0x2E9, b"\x8f\x00\x20\x00", 0.0)])
+        d = b.sock.recv(4096)  # the one datagram, read raw
+        assert len(d) == 2 * _FRAME.size
+        assert [(cid, data[:n]) for _, _, cid, n, data, _ in _FRAME.iter_unpack(d)] == [
+            (0x2E2, b"\x8f\x00\x10\x00"), (0x2E9, b"\x8f\x00\x20\x00")]
+        assert drv.io["tx"] == 2 and tapped == [(0x2E2, "tx"), (0x2E9, "tx")]
+        b.shutdown()
+        drv._send([Frame(0x2E2, bytes(4), 0.0), Frame(0x2E9, bytes(4), 0.0)])
+        assert drv.io["tx"] == 2 and drv.io["tx_errors"] == 2
+    finally:
+        a.shutdown()
