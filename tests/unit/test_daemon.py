@@ -4,8 +4,11 @@ client, an unauthorized session, bad commands, the MCAP log read back and replay
 
 from __future__ import annotations
 
+import ast
 import json
 import socket
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -17,7 +20,6 @@ from mcap.reader import make_reader
 
 from krang_hw.amc_codec import parse_current_command
 from krang_hw.app.config import KrangConfig
-from krang_hw.app.controller import ZenohController
 from krang_hw.app.daemon import Daemon, DaemonOptions
 from krang_hw.frames import Frame
 
@@ -57,15 +59,20 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> dict:
     loop.start()
     health_before = d.health()  # the filter not started yet
     viewer = _client(port, "viewer", "view-pw")
-    # the viewer keeps the payloads and parses them at the end, and the controller takes
-    # every other state (500 Hz, as `make demo`'s): the three share this process's GIL,
-    # and with a parse per state and a command per state the daemon once fell 60-150 ms
-    # behind its frames on a loaded host, the balance loop went unstable and the robot fell
+    # the controller is `krang control` in its own process, answering every other state
+    # (500 Hz), as `make demo`'s, and the viewer keeps the payloads and parses them at the
+    # end: with the controller in this process at 1 kHz and a parse per state, the daemon
+    # once fell 60-150 ms behind its frames on a loaded host (one GIL for all three), the
+    # balance loop went unstable and the robot fell
     raw_states: list[bytes] = []
     sub = viewer.declare_subscriber("krang/state",
                                     lambda s: raw_states.append(s.payload.to_bytes()))
-    ctl_session = _client(port, "controller", "ctl-pw")
-    ctl = ZenohController(cfg, "stand", session=ctl_session, every=2)
+    (tmp / "ctl.toml").write_text(
+        f'[zenoh]\nmode = "client"\nconnect = ["tcp/127.0.0.1:{port}"]\n'
+        'multicast_scouting = false\nusername = "controller"\npassword = "ctl-pw"\n')
+    ctl = subprocess.Popen([sys.executable, "-m", "krang_hw.cli", "control", "--config",
+                            str(tmp / "ctl.toml"), "--course", "stand", "--every", "2",
+                            "--duration", "60"], stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 20
     while (not d.pipe.est.feed.initialized) and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -78,8 +85,9 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> dict:
         viewer.put("krang/cmd/reset", b"{}")
         intruder_puts += 1
         time.sleep(0.02)
-    ctl.close()
-    ctl_session.close()
+    ctl.terminate()  # SIGTERM: it closes its session and prints its counts
+    _, err = ctl.communicate(timeout=30)
+    ctl_counts = ast.literal_eval(err.strip().splitlines()[-1].split("krang control: ", 1)[1])
     time.sleep(0.3)  # the last commands in flight
     accepted_before_bad = d.gate.counts["accepted"]
     for payload in (b"\x00\xffnot json", b'{"seq": 1}', b'{"seq": 2, "tau_l": NaN, "tau_r": 0}',
@@ -97,7 +105,7 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> dict:
     states = [json.loads(b) for b in raw_states]
     return {"daemon": d, "states": states, "counts": counts, "torque": torque_counts,
             "health": health, "health_before": health_before, "intruder_puts": intruder_puts,
-            "ctl": dict(ctl.counts),
+            "ctl": ctl_counts,
             "accepted_before_bad": accepted_before_bad, "files": d.log.files}
 
 
