@@ -250,20 +250,22 @@ class KrangDriver:
                 return
             now = time.time()
             for f in frames:
-                self.io["tx"] += 1
-                self.link.sent()
-                if self.on_frame is not None:
-                    self._tap(Frame(f.can_id, f.data, now), "tx")
+                self._sent(f, now)
             return
         for f in frames:
             try:
                 self.bus.send(to_message(f))
-                self.io["tx"] += 1
-                self.link.sent()
-                if self.on_frame is not None:
-                    self._tap(Frame(f.can_id, f.data, time.time()), "tx")
             except (can.CanError, OSError) as exc:
                 self.link.send_failed(exc)
+                continue
+            self._sent(f, time.time())
+
+    def _sent(self, f: Frame, t: float) -> None:
+        """``f`` went out at ``t`` s (host clock): counted, and tapped as tx."""
+        self.io["tx"] += 1
+        self.link.sent()
+        if self.on_frame is not None:
+            self._tap(Frame(f.can_id, f.data, t), "tx")
 
     def _tap(self, frame: Frame, direction: str) -> None:
         try:

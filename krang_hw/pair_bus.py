@@ -37,6 +37,11 @@ _FRAME = struct.Struct("<cdHB8sd")
 MAX_BATCH = 64  # frames in one datagram (28 bytes each)
 
 
+def _pack(can_id: int, data: bytes, stamp: float, sent: float) -> bytes:
+    """One frame's record: its stamp and the host clock at its send, s."""
+    return _FRAME.pack(b"F", stamp, can_id, len(data), data.ljust(8, b"\0"), sent)
+
+
 class PairBus(can.BusABC):
     def __init__(self, sock: socket.socket, channel: str = "pair",
                  on_record: Callable[[bytes], None] | None = None, **kwargs: object) -> None:
@@ -59,8 +64,7 @@ class PairBus(can.BusABC):
     def send_frame(self, can_id: int, data: bytes, stamp: float) -> None:
         """``send`` without a python-can Message: the virtual Krang's 7,000 frames a second
         (a Message is about a tenth of its sim process's work)."""
-        self._send(_FRAME.pack(b"F", stamp, can_id, len(data), data.ljust(8, b"\0"),
-                               time.time()))
+        self._send(_pack(can_id, data, stamp, time.time()))
 
     def send_frames(self, frames: list[tuple[int, bytes]], stamp: float) -> None:
         """(id, data) frames, all stamped ``stamp``, in one datagram (at most MAX_BATCH a
@@ -68,8 +72,8 @@ class PairBus(can.BusABC):
         once on a bus."""
         now = time.time()
         for i in range(0, len(frames), MAX_BATCH):
-            self._send(b"".join(_FRAME.pack(b"F", stamp, cid, len(data), data.ljust(8, b"\0"),
-                                            now) for cid, data in frames[i:i + MAX_BATCH]))
+            self._send(b"".join(_pack(cid, data, stamp, now)
+                                for cid, data in frames[i:i + MAX_BATCH]))
 
     def send_record(self, record: bytes) -> None:
         """An out-of-band datagram (first byte not ``F``)."""

@@ -96,7 +96,8 @@ class VirtualKrang:
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         # the socket pair's: a step's frames in one datagram (krang run --sim)
-        self._send_frames: Callable[[list[tuple[int, bytes]], float], None] | None = None
+        self._send_frames: Callable[[list[tuple[int, bytes]], float], None] | None = getattr(
+            bus, "send_frames", None)
         self._next_imu = 0.0
         self._enc0 = self.plant.wheel_angles_rel_body()
         self.on_stand = False  # True: held still at its pose (the plant is not integrated)
@@ -219,7 +220,6 @@ class VirtualKrang:
         next_t = time.monotonic()
         wall_minus_mono = time.time() - next_t
         send_frame = getattr(self.bus, "send_frame", None)  # the socket pair's, no Message
-        self._send_frames = getattr(self.bus, "send_frames", None)
         while not self._stop.is_set():
             self.step_stamp = stamp = next_t + wall_minus_mono
             # all of a step's frames are queued at once: the bus's arbitration delivers
