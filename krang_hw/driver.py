@@ -75,6 +75,7 @@ class DriverStatus:
     imu: str  # the DMU stream's state
     tripped: str | None  # the torque path's trip reason (name), None when clear
     latched: bool
+    latched_by: str | None  # the trip reason (name) that latched it, None when not latched
 
 
 def to_message(frame: Frame, timestamp: float = 0.0) -> can.Message:
@@ -226,7 +227,8 @@ class KrangDriver:
                                 {s: self.proto.drives[s].lost for s in Side},
                                 self.proto.imu.state.value,
                                 tp.tripped.name if tp and tp.tripped else None,
-                                bool(tp and tp.latched))
+                                bool(tp and tp.latched),
+                                tp.latched_by.name if tp and tp.latched_by else None)
 
     def counters(self) -> dict[str, object]:
         with self._lock:

@@ -78,6 +78,9 @@ class TorquePath:
     def __post_init__(self) -> None:
         self.tripped: TripReason | None = None
         self.latched = False
+        # the trip that latched the path: a later one (the watchdog's, a NaN's) replaces
+        # ``tripped`` but not why commands are refused until ``clear``
+        self.latched_by: TripReason | None = None
         self.last: TorqueCommand | None = None
         self._last_fresh: float | None = None
         self._last_zero_sent = -math.inf
@@ -163,12 +166,14 @@ class TorquePath:
     def clear(self) -> None:
         """Allow commands again after a latched trip (the fault was dealt with)."""
         self.latched = False
+        self.latched_by = None
         self.tripped = None
         self._last_fresh = None
 
     def _trip(self, reason: TripReason, now: float, latch: bool) -> list[Frame]:
         self.tripped = reason
-        self.latched = self.latched or latch
+        if latch and not self.latched:
+            self.latched, self.latched_by = True, reason
         return self._send_zero(now)
 
     def _repeat_zero(self, now: float) -> list[Frame]:

@@ -434,7 +434,8 @@ class Daemon:
             h.update({"drives": drives, "protocol": st.counters, "imu": st.imu,
                       "link": {"down": drv.link.down, "error": drv.link.error},
                       "io_scheduler": drv.rt_status,
-                      "torque": {"tripped": st.tripped, "latched": st.latched}})
+                      "torque": {"tripped": st.tripped, "latched": st.latched,
+                                 "latched_by": st.latched_by}})
             ok &= st.imu == "streaming" and not drv.link.down
             if st.imu == "stalled":
                 silent_sensors += ["accel", "gyro"]

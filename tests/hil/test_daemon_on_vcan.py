@@ -276,7 +276,8 @@ def test_drive_fault_zeroes_is_reported_and_reset_over_the_command(
         krang.left.fault()
         # the latch holds until the reset (the drive's own state may come and go meanwhile)
         h = ctl.wait_health(lambda h: h["torque"] == {"tripped": "DRIVE_FAULT",
-                                                      "latched": True},
+                                                      "latched": True,
+                                                      "latched_by": "DRIVE_FAULT"},
                             3 * hil_scale, "the drive fault")
         assert not h["ok"] and h["protocol"]["torque"]["fault_trips"] >= 1
         t_latched = time.time()

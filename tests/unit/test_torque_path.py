@@ -170,11 +170,15 @@ def test_fault_reset_on_request_restores_torque() -> None:
     _drive(bus, 5)
     bus.left.fault()
     _drive(bus, 5)
-    assert bus.left.current == 0.0 and bus.proto.torque.latched
+    tp = bus.proto.torque
+    assert bus.left.current == 0.0 and tp.latched and tp.latched_by == TripReason.DRIVE_FAULT
+    # a later trip (a NaN command) is the latest reason, not why the path stays latched
+    bus.send(bus.proto.command_torque(math.nan, 0.0, bus.now))
+    assert tp.tripped == TripReason.NONFINITE and tp.latched_by == TripReason.DRIVE_FAULT
     bus.send(bus.proto.reset_faults(bus.now))
     for _ in range(100):
         bus.step()
-    assert not bus.proto.torque.latched
+    assert not tp.latched and tp.latched_by is None
     _drive(bus, 5)
     assert bus.left.state.value == "operation enabled"
     assert bus.left.current > 10 and bus.right.current > 10
