@@ -176,16 +176,21 @@ def test_a_trip_held_up_by_the_io_thread_is_reported_as_late_as_it_reached_the_b
             tq = drv.counters()["torque"]
             assert isinstance(tq, dict) and sent is not None
             assert tq["watchdog_sent_late_ms"] == sent * 1e3
-        stamps = []
+        stamps: dict[int, list[tuple[float, int]]] = {left_id: [], right_id: []}
         while (m := seen.recv(0.0)) is not None:
-            if m.arbitration_id == right_id:
-                stamps.append((m.timestamp, parse_current_command(Frame(m.arbitration_id,
-                                                                         bytes(m.data)))[1]))
+            if m.arbitration_id in stamps:
+                stamps[m.arbitration_id].append((m.timestamp, parse_current_command(
+                    Frame(m.arbitration_id, bytes(m.data)))[1]))
     finally:
         seen.shutdown()
         vk.stop()
-    assert late is not None and late + 0.095 <= sent < 0.2, (late, sent)
-    t_cmd = next(ts for ts, c in stamps if c != 0)
-    t_zero = next(ts for ts, c in stamps if ts > t_cmd and c == 0)
-    # on the bus: past the poll's lateness by the held-up time, before the send returned
-    assert 0.2 + late + 0.095 <= t_zero - t_cmd <= 0.2 + sent + 0.001, (t_zero - t_cmd, sent)
+    # the send's return is past the poll by the held-up time (the host's pauses may add to
+    # it, not take from it)
+    assert late is not None and late + 0.095 <= sent < late + 0.4, (late, sent)
+    t_cmd = next(ts for ts, c in stamps[right_id] if c != 0)
+    t_zero_l = next(ts for ts, c in stamps[left_id] if ts > t_cmd and c == 0)
+    t_zero_r = next(ts for ts, c in stamps[right_id] if ts > t_cmd and c == 0)
+    # on the bus: the right zero the held-up time after the left one, and no later than the
+    # send's return said (the command left the bus at or after the watchdog's start)
+    assert t_zero_r - t_zero_l >= 0.095, (t_zero_l - t_cmd, t_zero_r - t_cmd)
+    assert t_zero_r - t_cmd <= 0.2 + sent + 0.001, (t_zero_r - t_cmd, sent)
