@@ -18,7 +18,8 @@ Process model: the Kane dynamics (``WipModel``) driven by the wheel torques
 and the wheel-to-body friction b estimated as nearly constant parameters (the model itself
 has η = 1 and no friction), and d_i what the model leaves out (current-loop noise, cogging,
 gear ripple, floor), a first-order Gauss-Markov process of spread torque_abs_sigma +
-torque_rel_sigma·|τ_cmd| and correlation time torque_corr_s. As states rather than white
+torque_rel_sigma·|τ_cmd| per wheel, plus torque_common_sigma·τ_cmd,i of one factor common
+to both wheels (the model's error), and correlation time torque_corr_s. As states rather than white
 process noise they keep the rates from being over-noised at high frequency while the slow
 part of the error still informs the pitch (``docs/estimator.md``, "Consistency").
 Discretized per step with the acceleration held over the step; F_d is its exact Jacobian
@@ -102,11 +103,16 @@ class EkfTuning:
 
     # torque disturbance states d_L, d_R (Gauss-Markov): spread and correlation time
     torque_abs_sigma: float = 0.05  # N·m per wheel
-    # 3 %, not the simulator's 1 %: it also carries the model's own error, a heavier
-    # robot or a higher centre of mass accelerating less per N·m than the model says (the
-    # plant's body 5 % heavier with its centre of mass 5 % higher: ANEES 24 → 9, φ RMSE
-    # 0.038° → 0.027° in accel_brake; on the matched plant within ±0.001°)
-    torque_rel_sigma: float = 0.03  # of the commanded torque
+    # the drives' own, per wheel: the simulator's 1 % (current loop, torque constant)
+    torque_rel_sigma: float = 0.01  # of the commanded torque
+    # ... and the model's own error, common to both wheels: a heavier robot or a higher
+    # centre of mass changes what each wheel's torque does by one factor, so d_L and d_R
+    # share it (correlated as τ_L τ_R): it moves the pitch and x, not the yaw. Until
+    # 2026-12-21 this was 3 % per wheel, independent, which put the model's error into the
+    # yaw too (closed-loop circle ψ̇ e²/σ² 0.76, gyro yaw axis E[y²]/E[S] 0.978 on
+    # krang-drive-1); 1 % + 2 % common keeps about the pitch's noise at large torques
+    # (docs/estimator.md, "The model's error is common")
+    torque_common_sigma: float = 0.02  # of the commanded torque, both wheels alike
     friction_sigma: float = 0.002  # N·m·s/rad × |wheel rate relative to the body|
     torque_corr_s: float = 0.02  # s
     efficiency_walk: float = 2e-4  # 1/√s (η, b: nearly constant; temperature, wear)
@@ -565,6 +571,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         tc = np.zeros(kern.TC_SIZE)
         tc[kern.TORQUE_ABS] = tn.torque_abs_sigma
         tc[kern.TORQUE_REL] = tn.torque_rel_sigma
+        tc[kern.TORQUE_COMMON] = tn.torque_common_sigma
         tc[kern.FRICTION] = tn.friction_sigma
         tc[kern.TORQUE_CORR] = tn.torque_corr_s
         tc[kern.TORQUE_DECAY] = tn.torque_corr_s

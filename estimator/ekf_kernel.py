@@ -56,6 +56,7 @@ class _Layout:
 _tc = _Layout()
 TORQUE_ABS = _tc.field()  # N·m
 TORQUE_REL = _tc.field()  # of |τ_cmd|
+TORQUE_COMMON = _tc.field()  # of τ_cmd, one factor for both wheels
 FRICTION = _tc.field()  # N·m·s/rad
 TORQUE_CORR = _tc.field()  # s
 # s, the time the torque disturbances' means and covariances decay with: TORQUE_CORR, and
@@ -236,8 +237,13 @@ def _process_noise(mc: Vec, tc: Vec, x: Vec, tau: Vec, dt: float, a_d: float, Q:
             Q[i, j] = 0.0
         Q[i, i] = tc[Q_RATE + i] * dt
     vl, vr = _torque_var(mc, tc, x, tau)
-    Q[16, 16] += vl * (1.0 - a_d * a_d)
-    Q[17, 17] += vr * (1.0 - a_d * a_d)
+    g = 1.0 - a_d * a_d
+    # the common factor ε (d_i = ε τ_i): rank one, [τ_L, τ_R]ᵀ [τ_L, τ_R] σ_c²
+    cl, cr = tc[TORQUE_COMMON] * tau[0], tc[TORQUE_COMMON] * tau[1]
+    Q[16, 16] += (vl + cl * cl) * g
+    Q[17, 17] += (vr + cr * cr) * g
+    Q[16, 17] += cl * cr * g
+    Q[17, 16] += cl * cr * g
 
 
 @njit(cache=True)

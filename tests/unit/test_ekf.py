@@ -478,3 +478,25 @@ def test_a_lockout_recovery_adds_independent_variance() -> None:
     assert mask.sum() >= 3 and np.all(d[mask] > d0[mask])
     assert np.linalg.eigvalsh(P).min() > 0.0
     assert ekf._is[cyc.IS_RECOVERIES + slot] == 1
+
+
+def test_the_common_torque_error_moves_the_pitch_not_the_yaw() -> None:
+    """torque_common_sigma: one factor ε for both wheels (d_i = ε τ_i, the model's error):
+    with equal wheel torques the difference d_L − d_R (a yaw moment) gets none of it and
+    the sum (pitch and forward) all of it; with unequal ones the two covary as τ_L τ_R."""
+    def q(common: float, tau: tuple[float, float]) -> np.ndarray:
+        ekf = KrangEkf(ROBOT, IMU, tuning=EkfTuning(torque_common_sigma=common))
+        x = np.zeros(N_STATE)
+        Q = np.zeros((N_STATE, N_STATE))
+        kern._process_noise(ekf._mc, ekf._tc, x, np.array(tau), 1e-3, 0.95, Q)
+        return Q[16:18, 16:18]
+
+    g = 1.0 - 0.95**2
+    base, with_c = q(0.0, (10.0, 10.0)), q(0.02, (10.0, 10.0))
+    diff = np.array([1.0, -1.0])
+    total = np.array([1.0, 1.0])
+    assert diff @ with_c @ diff == pytest.approx(diff @ base @ diff, rel=1e-12)
+    assert total @ (with_c - base) @ total == pytest.approx(4 * (0.02 * 10.0)**2 * g)
+    unequal = q(0.02, (10.0, -4.0)) - q(0.0, (10.0, -4.0))
+    assert unequal[0, 1] == unequal[1, 0] == pytest.approx(0.02**2 * 10.0 * -4.0 * g)
+    assert np.all(np.linalg.eigvalsh(q(0.02, (10.0, -4.0))) > 0.0)
