@@ -30,7 +30,6 @@ from krang_hw.frame_reader import frame_reader, from_message
 from krang_hw.frames import NOT_MODELLED, Frame, StartupError
 from krang_hw.imu_stream import ImuSample
 from krang_hw.link import LinkHealth
-from krang_hw.pair_bus import PairBus
 from krang_hw.protocol import Event, KrangProtocol, ProtocolConfig, Side
 from krang_hw.sched import fifo_this_thread
 
@@ -95,6 +94,10 @@ class KrangDriver:
         needs CAP_SYS_NICE or root), so a frame is read as soon as it arrives whatever else
         the machine runs; 0: the normal scheduler. ``rt_status`` says which it got."""
         self.bus = bus
+        # the socket pair's (krang run --sim): one send's frames in one datagram, as the
+        # virtual Krang sends its steps
+        self._send_frames: Callable[[list[tuple[int, bytes]], float], None] | None = getattr(
+            bus, "send_frames", None)
         self.proto = KrangProtocol(config)
         self.poll_interval_s = max(POLL_INTERVAL_S,
                                    self.proto.config.limits.watchdog_s / POLLS_PER_WATCHDOG)
@@ -241,11 +244,10 @@ class KrangDriver:
 
     # --- the I/O thread ---
     def _send(self, frames: list[Frame]) -> None:
-        if len(frames) > 1 and isinstance(self.bus, PairBus):
-            # krang run --sim: the socket pair takes them in one datagram (both currents of
-            # a torque command: one system call on each side, not two)
+        if len(frames) > 1 and self._send_frames is not None:
+            # both currents of a torque command: one system call on each side, not two
             try:
-                self.bus.send_frames([(f.can_id, f.data) for f in frames], time.time())
+                self._send_frames([(f.can_id, f.data) for f in frames], time.time())
             except (can.CanError, OSError) as exc:
                 for _ in frames:
                     self.link.send_failed(exc)
