@@ -5,8 +5,9 @@ reference LQR on the plant through every scenario of the library.
 
 Per run: new sensor noise and biases (seed), the initial pitch perturbed by N(0, 0.5°),
 1 s of standing data for initialization, and the drives' frame timing
-(``krang_hw.sim.sensors.FrameTiming.drawn``: each drive's latency error N(0, 0.2 ms), each
-frame's timestamp jitter 20 µs, ``SIM_JITTER_S``, the host's as on krang-drive-1;
+(``krang_hw.sim.sensors.FrameTiming.drawn``: each drive's latency error N(0, 0.2 ms),
+drifting by 30 µs/√s as the filter assumes (constant before 2026-12-21), each frame's
+timestamp jitter 20 µs, ``SIM_JITTER_S``, the host's as on krang-drive-1;
 ``--exact-frames``: none, as before 2026-12-14). Reports per estimator and scenario the RMSE of
 φ, φ̇, ẋ, ψ̇ and the end drift of x and ψ; for the EKF the NEES averaged over the runs
 against the two-sided 95% χ² band and the mean NIS per sensor; the same for the EKF with

@@ -39,23 +39,34 @@ SIM_JITTER_S = 2.0e-5
 class FrameTiming:
     """When a drive's position frame says its angle was sampled, against when it was: the
     host dates each frame its configured latency before its timestamp, so what is left is
-    each drive's error of that latency (a constant, s) and the frame's timestamp jitter
-    (white, σ s). A reading dated t is the wheel's angle at t - error - jitter."""
+    each drive's error of that latency (s: drawn once, then drifting as a random walk of
+    ``latency_walk_s`` s/√s) and the frame's timestamp jitter (white, σ s). A reading dated
+    t is the wheel's angle at t - error - jitter.
+
+    The drift is what a real bus does: each device times its frames by its own crystal, so
+    which frames a drive's queue behind, and its latency with it, drifts (the bus model of
+    ``krang_hw.bus_timing``; ``EkfTuning.latency_walk``). Held constant, the closed-loop
+    runs told the filter's heading from a latency it assumes walking: circle's ψ e²/σ² 0.45
+    (docs/results.md, "The closed loop's latency drifts")."""
 
     latency_error_s: tuple[float, float] = (0.0, 0.0)  # left, right
     jitter_s: float = 0.0
+    latency_walk_s: float = 0.0  # s/√s, each drive's error alike
 
     @classmethod
     def drawn(cls, rng: np.random.Generator, latency_sigma_s: float | None = None,
-              jitter_s: float | None = None) -> FrameTiming:
-        """Each drive's latency error drawn N(0, latency_sigma_s²); by default the spread the
-        estimator's tuning assumes (``EkfTuning.latency_sigma_s``) and a timestamp jitter of
+              jitter_s: float | None = None,
+              latency_walk_s: float | None = None) -> FrameTiming:
+        """Each drive's latency error drawn N(0, latency_sigma_s²), drifting by
+        latency_walk_s s/√s; by default the spread and the walk the estimator's tuning
+        assumes (``EkfTuning.latency_sigma_s``, ``latency_walk``) and a timestamp jitter of
         SIM_JITTER_S."""
         tn = EkfTuning()
         sigma = tn.latency_sigma_s if latency_sigma_s is None else latency_sigma_s
         jit = SIM_JITTER_S if jitter_s is None else jitter_s
+        walk = tn.latency_walk if latency_walk_s is None else latency_walk_s
         e = rng.normal(0.0, sigma, 2)
-        return cls((float(e[0]), float(e[1])), jit)
+        return cls((float(e[0]), float(e[1])), jit, walk)
 
 
 @dataclass
@@ -70,8 +81,13 @@ class EncoderModel:
     rng: np.random.Generator | None = None
 
     def __post_init__(self) -> None:
-        if self.timing is not None and self.timing.jitter_s > 0.0 and self.rng is None:
-            raise ValueError("EncoderModel: a timing with jitter needs an rng to draw it from")
+        tm = self.timing
+        if tm is not None and (tm.jitter_s > 0.0 or tm.latency_walk_s > 0.0) \
+                and self.rng is None:
+            raise ValueError("EncoderModel: a timing with jitter or a latency walk needs an "
+                             "rng to draw it from")
+        self._drift = np.zeros(2)  # s: each drive's latency error's walk so far
+        self._t_drift: float | None = None
 
     @property
     def rad_per_count(self) -> float:
@@ -86,8 +102,14 @@ class EncoderModel:
         if tm is not None:
             jit = (self.rng.normal(0.0, tm.jitter_s, 2) if self.rng is not None
                    else np.zeros(2))
-            rel = tuple(a - w * (e + j) for a, w, e, j
-                        in zip(rel, rate, tm.latency_error_s, jit, strict=True))
+            if tm.latency_walk_s > 0.0:
+                assert self.rng is not None
+                if self._t_drift is not None and plant.t > self._t_drift:
+                    self._drift += self.rng.normal(
+                        0.0, tm.latency_walk_s * math.sqrt(plant.t - self._t_drift), 2)
+                self._t_drift = plant.t
+            err = np.add(tm.latency_error_s, self._drift) + jit
+            rel = tuple(a - w * e for a, w, e in zip(rel, rate, err, strict=True))
         if self.zero is None:
             self.zero = (rel[0], rel[1])
         k = self.rad_per_count

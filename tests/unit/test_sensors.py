@@ -10,6 +10,7 @@ import pytest
 import sympy as sp
 from sympy.physics import mechanics as me
 
+from estimator.ekf import EkfTuning
 from estimator.imu_kinematics import body_rate, point_acceleration, specific_force
 from estimator.params import DriveTrain, ImuParams, RobotParams
 from estimator.readings import G0
@@ -138,6 +139,33 @@ def test_frame_timing_reads_each_wheel_where_its_frame_was_sampled() -> None:
     assert np.std(err[:, 1]) == pytest.approx(sd, rel=0.1)
     a = FrameTiming.drawn(np.random.default_rng(7))
     assert a == FrameTiming.drawn(np.random.default_rng(7)) and a.jitter_s == SIM_JITTER_S
+    assert a.latency_walk_s == EkfTuning().latency_walk
+
+
+def test_frame_timing_latency_walks_at_its_rate() -> None:
+    """A latency walk of 1 ms/√s: after 4 s each drive's reading trails by an error spread
+    2 ms over many robots (θ − ω e, e ~ N(0, walk² t)), both drives independently; without
+    a walk the error stays 0. A walk needs an rng."""
+    drive = DriveTrain.reference()
+    walk, T, dt = 1e-3, 4.0, 0.01
+    ends = []
+    for seed in range(400):
+        plant = Plant(REF, drive)
+        plant.state[IX.XD] = 1.0
+        w = plant.model.wheel_rates(1.0, 0.0, 0.0)
+        enc = EncoderModel(drive, timing=FrameTiming(latency_walk_s=walk),
+                           rng=np.random.default_rng(seed))
+        exact = EncoderModel(drive)
+        for k in range(round(T / dt) + 1):
+            plant.t = k * dt
+            a, b = enc.read(plant).angle, exact.read(plant).angle
+        ends.append(-np.subtract(a, b) / w)  # the error e of each drive, s
+    e = np.array(ends)
+    assert np.std(e[:, 0]) == pytest.approx(walk * math.sqrt(T), rel=0.12)
+    assert np.std(e[:, 1]) == pytest.approx(walk * math.sqrt(T), rel=0.12)
+    assert abs(np.corrcoef(e[:, 0], e[:, 1])[0, 1]) < 0.15
+    with pytest.raises(ValueError, match="rng"):
+        EncoderModel(drive, timing=FrameTiming(latency_walk_s=walk))
 
 
 def test_specific_force_partials_match_finite_differences() -> None:
