@@ -307,6 +307,9 @@ def _print_summary(s: dict[str, object], stats: LogStats, wall: float) -> None:
               f"({100 * d['gated_fraction']:5.2f}%), mean NIS {d['mean_nis']:6.2f} "
               f"(consistent: {lo:.2f}-{hi:.2f}, dof {d['dof']}), recoveries {d['recoveries']}",
               file=err)
+    for c in s.get("clock_steps", []):  # type: ignore[union-attr]
+        print(f"  the host's clock stepped {c['step_s'] * 1e3:+.1f} ms at {c['at_s']:.3f} s: "  # type: ignore[index]
+              "later frames re-dated to go on from there (krang_hw.app.frame_clock)", file=err)
     ids = s["ids"]
     show = [k for k in ("0x040", "0x050", "0x2E3", "0x2EA", "0x2E2", "0x2E9") if k in ids]  # type: ignore[operator]
     rates = ", ".join(f"{k} {ids[k]['rate_hz']:.0f} Hz σΔt {ids[k]['jitter_s'] * 1e6:.0f} µs"  # type: ignore[index]

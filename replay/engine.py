@@ -278,7 +278,11 @@ class Replay:
         f = lf.frame
         if self.t0 is None:
             self.t0 = f.timestamp
-        t_rel = f.timestamp - self.t0
+        # the estimator's frames on its clock (a host clock's step back undone), as the
+        # daemon's were; the frames before a daemon log's estimator began on their stamps
+        estimated = self.begin_seq is None or (lf.seq is not None and lf.seq >= self.begin_seq)
+        t = self.est.clock.time(f.timestamp) if estimated else f.timestamp
+        t_rel = t - self.t0
         self.t_last = t_rel
         self.directions["unknown" if lf.tx is None else "tx" if lf.tx else "rx"] += 1
         st = self.ids.get(f.can_id)
@@ -287,9 +291,9 @@ class Replay:
         bits = _BITS[min(len(f.data), 8)]
         st.add(t_rel, bits)
         self.bins_bits.add(t_rel, bits)
-        if self.begin_seq is not None and (lf.seq is None or lf.seq < self.begin_seq):
+        if not estimated:
             return None
-        step = self.est.frame(f)
+        step = self.est.frame(f, t)
         if step.started:
             self.started_at = t_rel
         for r in step.updates:
@@ -297,7 +301,7 @@ class Replay:
                 self.sensors[SENSORS[slot]].add(t_rel, nis, accepted)
                 if self.on_update is not None:
                     y, s = r.innovation(slot)
-                    self.on_update(SENSORS[slot], f.timestamp, y, s, nis, accepted)
+                    self.on_update(SENSORS[slot], t, y, s, nis, accepted)
         row = self._row() if step.imu_update else None
         if lf.seq is not None and lf.seq == self.start_after_seq and self.est.start():
             self.started_at = t_rel
@@ -375,6 +379,8 @@ class Replay:
                 "frames": dict(self.proto.frames), "malformed": dict(self.proto.malformed),
                 "feed": dict(self.feed.counts), "torque": dict(self.feed.torque.counts),
                 "push_alarms": self.feed.ekf.counts["push_alarms"],
+                "clock_steps": [{"at_s": at - (self.t0 or 0.0), "step_s": step}
+                                for at, step in self.est.clock.steps],
                 "directions": dict(self.directions)}
 
 
@@ -454,6 +460,12 @@ class _Batched:
         # a daemon log's frames before its estimator began count, but are not estimated
         est_mask = (np.ones(n, dtype=bool) if rep.begin_seq is None
                     else seq >= max(rep.begin_seq, 0))
+        # the estimator's frames on its clock, as Replay.frame puts them (frame_clock)
+        if est_mask.all():
+            t = rep.est.clock.times(t)
+        elif est_mask.any():
+            t = t.copy()
+            t[est_mask] = rep.est.clock.times(t[est_mask])
         stop_at = -1
         if rep.start_after_seq is not None:
             hit = np.flatnonzero((seq == rep.start_after_seq) & est_mask)
@@ -505,7 +517,7 @@ class _Batched:
         """Frame ``i`` through ``FrameEstimator.frame`` (KrangProtocol + EstimatorFeed), the
         protocol's state copied in and back."""
         B, rep = self.B, self.rep
-        f = Frame(int(cid[i]), bytes(data[i, :dlc[i]]), float(t[i]))
+        f = Frame(int(cid[i]), bytes(data[i, :dlc[i]]), float(t[i]))  # t: the clock's
         assert rep.t0 is not None
         t_rel = f.timestamp - rep.t0
         if stats:
@@ -514,7 +526,7 @@ class _Batched:
                                        self.bits, self.id_i, self.id_f, self.dirs)
             if not est_mask[i]:
                 return
-        step = rep.est.frame(f)
+        step = rep.est.frame(f, f.timestamp)  # its stamp went through the clock already
         rep.est.frames -= 1  # counted with the chunk
         if step.started:
             rep.started_at = t_rel

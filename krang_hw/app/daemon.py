@@ -148,12 +148,14 @@ class Pipeline:
     def _estimate(self, est: FrameEstimator, f: Frame, seq: int, arrived: float) -> None:
         r = est.frame_code(f)
         if r >= 0:  # compiled: the event's values in est.values, no event object made
-            route, v, t = est.route, est.values, f.timestamp
+            # the sensors dated on the estimator's clock, as the events' are (the stamp, but
+            # after a step of the host's clock, frame_clock); the latency from the stamp
+            route, v, t = est.route, est.values, est.t
             if route >= frk.R_DMU:
                 self._imu(t, int(v[6]), (float(v[0]), float(v[1]), float(v[2])),
                           (float(v[3]), float(v[4]), float(v[5])))
                 if r % 4 == fk.UPDATED:
-                    self._state(est, t, arrived)
+                    self._state(est, f.timestamp, arrived)
             elif route % 8 != frk.R_COMMAND:
                 kind = route % 8
                 self._wheel(t, _SIDE_NAMES[route // 8], _ROUTE_QUANTITY[kind],
@@ -468,7 +470,11 @@ class Daemon:
                               "start_kind": est.feed.start_kind, "flags": eh,
                               "sensors": ekf.sensor_counts, "recoveries": dict(ekf.recoveries),
                               "feed": dict(est.feed.counts),
-                              "late_dropped": ekf.counts["late_dropped"]}
+                              "late_dropped": ekf.counts["late_dropped"],
+                              # the host's clock stepped back: frames re-dated (frame_clock)
+                              "clock_steps": len(est.clock.steps),
+                              "last_clock_step_s": (est.clock.steps[-1][1]
+                                                    if est.clock.steps else None)}
             if initialized or est.feed.restarting:
                 ok &= bool(eh["ok"])
         h["commands"] = {**self.gate.counts, "last_rejections": list(self.rejections)}

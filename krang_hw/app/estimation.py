@@ -5,7 +5,8 @@ A listening ``KrangProtocol`` (it starts nothing and sends nothing; the drives' 
 are given, read at start-up by the daemon's driver or taken from the configuration) decodes
 every frame, received and sent alike: the host's own current commands become
 ``CurrentCommandSeen`` events, the EKF's torque input. ``EstimatorFeed`` turns the events into
-EKF updates on the frames' own timestamps. Nothing here reads a clock.
+EKF updates on the frames' own timestamps. Nothing here reads a clock: a host clock that
+stepped back is undone from the stamps alone (``frame_clock.FrameClock``).
 
 The 1 kHz frames (feedback TPDOs, DMU halves, current commands) take the compiled path
 (``frame_kernel.estimate_frame``: decode and feed in one call, as replay's batched loop);
@@ -30,6 +31,7 @@ from krang_hw.app import messages
 from krang_hw.app.config import KrangConfig
 from krang_hw.app.feed import Estimate, EstimatorFeed
 from krang_hw.app.feed_kernel import OK_EVERY_S
+from krang_hw.app.frame_clock import FrameClock
 from krang_hw.frames import Frame
 from krang_hw.imu_stream import ImuSample
 from krang_hw.protocol import Event, KrangProtocol, Side
@@ -66,6 +68,8 @@ class FrameEstimator:
             proto.assume_constants_for(side, c)
         self.ps = frk.ProtocolState(proto)  # the protocol's state while frames are compiled
         self.feed: EstimatorFeed = config.estimator_feed(start=start)
+        self.clock = FrameClock()  # the frames' stamps → the estimator's time
+        self.t = 0.0  # the last frame's on it (frame_code)
         self.frames = 0
         self._v = np.zeros(9)
         self._out = np.empty(kern.OUT_SIZE)
@@ -89,35 +93,44 @@ class FrameEstimator:
         self.ps.store()
         return self.ps.proto
 
-    def frame(self, f: Frame) -> Step:
-        r = self.frame_code(f)
+    def frame(self, f: Frame, t: float | None = None) -> Step:
+        """One frame; ``t``: its time for the estimator when the caller has put its stamp
+        through ``clock`` already (the batched replay), else ``clock.time(f.timestamp)``."""
+        if t is None:
+            t = self.clock.time(f.timestamp)
+        r = self.frame_code(f, t)
         if r == -1:
             return self.step
         if r == -2:
             return Step([], [], False, False)
-        return self._compiled_step(self.route, f.timestamp, r % 4)
+        return self._compiled_step(self.route, t, r % 4)
 
-    def frame_code(self, f: Frame) -> int:
+    def frame_code(self, f: Frame, t: float | None = None) -> int:
         """``frame`` without building its Step (the daemon's path: 7,000 frames a second):
         for a frame of the compiled path ``estimate_frame``'s result ``4 · code + r``, its
         route in ``route`` and its event's values in ``values`` (``frame_kernel.event_of``
         makes the event of them); -2 for a frame without an event; -1 for a frame Python
         decoded, its Step in ``step``. An event of a filter that does not run yet (r
-        PRE_INIT) has gone to its initialization already."""
+        PRE_INIT) has gone to its initialization already. ``t`` as for ``frame``."""
+        if t is None:
+            t = self.clock.time(f.timestamp)
+        self.t = t  # s: this frame's time for the estimator (its stamp, but after a step)
         self.frames += 1
         ps, cid, n = self.ps, f.can_id, len(f.data)
         route = int(ps.routes[cid]) if cid < frk.N_IDS and n <= 8 else frk.R_PYTHON
         if route != frk.R_PYTHON:
-            r = self._estimate(route, f.timestamp, f.data)
+            r = self._estimate(route, t, f.data)
             if r >= 0:
                 self.route = route
                 if r % 4 == fk.PRE_INIT:
-                    self.feed.before_init(frk.event_of(route, f.timestamp, self._v))  # type: ignore[arg-type]
+                    self.feed.before_init(frk.event_of(route, t, self._v))  # type: ignore[arg-type]
                 return r
             if r == -2:
                 return r
+        if t != f.timestamp:  # after a clock step: the events dated by the estimator's time
+            f = Frame(f.can_id, f.data, t)
         ps.store()
-        events, _ = ps.proto.receive(f, f.timestamp)
+        events, _ = ps.proto.receive(f, t)
         ps.load()
         self.step = self._events(events)
         return -1

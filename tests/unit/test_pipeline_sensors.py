@@ -8,11 +8,15 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import pytest
+
 from krang_hw.amc_codec import Pdo
 from krang_hw.app import messages
 from krang_hw.app.config import KrangConfig
 from krang_hw.app.daemon import Pipeline
 from krang_hw.app.estimation import FrameEstimator
+from krang_hw.frames import Frame
 from krang_hw.imu_stream import ImuSample
 from krang_hw.protocol import WheelFeedback
 from replay.logs import read_log
@@ -37,10 +41,18 @@ class _Log:
         pass
 
 
-def test_sensor_messages_and_states_match_the_event_path(tmp_path: Path) -> None:
+@pytest.mark.parametrize("clock_back", [False, True])
+def test_sensor_messages_and_states_match_the_event_path(clock_back: bool,
+                                                        tmp_path: Path) -> None:
+    """Also with the host's clock stepped back 0.3 s at 1 s: the sensors and the states
+    go on on the estimator's clock (frame_clock), none lost."""
     rec = record(2.0, DRIVE_AND_TURN, seed=2)
     log = write_log(tmp_path / "drive.log", rec.lines)
     frames = [lf.frame for lf in read_log(log)]
+    if clock_back:
+        t0 = frames[0].timestamp
+        frames = [Frame(f.can_id, f.data, f.timestamp - 0.3) if f.timestamp - t0 >= 1.0
+                  else f for f in frames]
     cfg = KrangConfig.default()
 
     sink = _Log()
@@ -77,3 +89,6 @@ def test_sensor_messages_and_states_match_the_event_path(tmp_path: Path) -> None
     assert [(g["t"], *(g[k] for k in (*messages.STATE_FIELDS, *messages.SIGMA_FIELDS)),
              g["torque_source"], g["ok"]) for g in got] == ref_states
     assert {g["torque_source"] for g in got} == {"commanded"} and any(g["ok"] for g in got)
+    t = [g["t"] for g in got]
+    assert bool(np.all(np.diff(t) > 0)) and len(got) > 1_800  # 1.8 s at 1 kHz
+    assert len(pipe.est.clock.steps) == (1 if clock_back else 0)

@@ -105,7 +105,18 @@ def _both(log: Path, config: KrangConfig | None = None, start: str = "flying",
     return results[0], results[1]
 
 
-@pytest.mark.parametrize("case", ["clean", "noisy", "window", "stand", "tight"])
+def _clock_back(lines: list[str], at_s: float, step_s: float) -> list[str]:
+    """The log with the host's clock stepped back by ``step_s`` at ``at_s`` s of it."""
+    t0, out = _stamp(lines[0]), []
+    for ln in lines:
+        t = _stamp(ln)
+        if t - t0 >= at_s:
+            ln = f"({t - step_s:.6f})" + ln[ln.index(")") + 1:]
+        out.append(ln)
+    return out
+
+
+@pytest.mark.parametrize("case", ["clean", "noisy", "window", "stand", "tight", "clock_back"])
 def test_batched_replay_is_bit_identical(case: str, lines: list[str], tmp_path: Path) -> None:
     cfg, start, run = None, "flying", {}
     src = lines
@@ -121,6 +132,8 @@ def test_batched_replay_is_bit_identical(case: str, lines: list[str], tmp_path: 
         cfg.tables["estimator"].update(gate_probability=0.99, recover_after_s=0.004,
                                        encoder_time_sigma_s=[2e-5, 2e-5],
                                        push_alarm_probability=0.01)
+    elif case == "clock_back":  # the host's clock 0.5 s back at 2 s: re-dated, not lost
+        src = _clock_back(lines, 2.0, 0.5)
     log = write_log(tmp_path / f"{case}.log", src)
     (rows_a, sum_a, ser_a, p_a), (rows_b, sum_b, ser_b, p_b) = _both(log, cfg, start, **run)
     assert len(rows_a) > 2000
@@ -138,6 +151,17 @@ def test_batched_replay_is_bit_identical(case: str, lines: list[str], tmp_path: 
     if case == "window":
         t = np.array([r[0] for r in rows_a])
         assert t[0] >= 0.7 and t[-1] <= 3.2
+    if case == "clock_back":
+        (step,) = sum_a["clock_steps"]
+        assert step["at_s"] == pytest.approx(2.0, abs=2e-3)
+        assert step["step_s"] == pytest.approx(-0.5, abs=2e-3)
+        t = np.array([r[1] for r in rows_a])  # the estimator's times go on, none lost
+        assert np.all(np.diff(t) > 0) and np.max(np.diff(t)) < 3e-3
+        rows_c, sum_c, _, _ = _both(write_log(tmp_path / "plain.log", lines))[0]
+        assert abs(len(rows_a) - len(rows_c)) <= 2 and sum_c["clock_steps"] == []
+        phi_a = np.frombuffer(b"".join(r[2] for r in rows_a[-1000:]), float).reshape(-1, 6)
+        phi_c = np.frombuffer(b"".join(r[2] for r in rows_c[-1000:]), float).reshape(-1, 6)
+        assert np.max(np.abs(phi_a[:, 2] - phi_c[:, 2])) < 1e-4  # rad: φ as without the step
 
 
 def test_slip_and_start_are_seen(lines: list[str], tmp_path: Path) -> None:
