@@ -167,6 +167,12 @@ class KrangProtocol:
                                    0x480 + d.node, 0x700 + d.node, 0x080 + d.node))
         self._in_range.update((RATE_ID, ACCEL_ID))
 
+    @property
+    def own_ids(self) -> frozenset[int]:
+        """The IDs of the frames this host sends (commands, SDO requests, NMT, the DMU's
+        toggle): the rest come from the devices."""
+        return frozenset(self._own)
+
     # --- start-up ---
     def start(self, now: float) -> list[Frame]:
         """Begin both drives' start-up and the DMU's listen window."""

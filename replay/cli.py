@@ -116,6 +116,7 @@ def run(args: argparse.Namespace) -> int:
             replay_kw["constants"] = info.drive_constants()
         replay_kw["begin_seq"] = info.begin_seq
         replay_kw["start_after_seq"] = info.start_after_seq
+        replay_kw["clock_shifts"] = info.clock_shifts
         start = args.start or info.start_mode or "flying"
         print(f"daemon log: its configuration and drive constants, estimator from frame "
               f"{info.begin_seq}, start '{start}'"

@@ -14,6 +14,7 @@ load) are kept in fixed-size accumulators plus series decimated for the report.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -230,7 +231,8 @@ class Replay:
     def __init__(self, config: KrangConfig | None = None, start: str = "flying",
                  decimate: int = 10,
                  constants: DriveConstants | dict[Side, DriveConstants] | None = None,
-                 begin_seq: int | None = None, start_after_seq: int | None = None) -> None:
+                 begin_seq: int | None = None, start_after_seq: int | None = None,
+                 clock_shifts: dict[int, float] | None = None) -> None:
         """``constants``: the drives' (default: the configuration's, said in
         ``assumed_constants``); ``begin_seq``/``start_after_seq``: a daemon log's frame
         sequence numbers where its estimator began and where it left the stand."""
@@ -252,6 +254,8 @@ class Replay:
             self.feed.auto_start = True  # no one to call start(): as soon as it is ready
         self.begin_seq = begin_seq
         self.start_after_seq = start_after_seq
+        # a daemon log's steps forward of the wall clock: frame seq → s (frame_clock)
+        self.clock_shifts = dict(clock_shifts or {})
         self.sensors = {n: SensorStats(n, SENSOR_DIMS[i]) for i, n in enumerate(SENSORS)}
         self.ids: dict[int, IdStats] = {}
         self.t0: float | None = None
@@ -281,7 +285,9 @@ class Replay:
         # the estimator's frames on its clock (a host clock's step back undone), as the
         # daemon's were; the frames before a daemon log's estimator began on their stamps
         estimated = self.begin_seq is None or (lf.seq is not None and lf.seq >= self.begin_seq)
-        t = self.est.clock.time(f.timestamp) if estimated else f.timestamp
+        if estimated and self.clock_shifts and lf.seq in self.clock_shifts:
+            self.est.clock.shift(self.clock_shifts[lf.seq])  # as the daemon did
+        t = self.est.clock.time(f.timestamp, f.can_id) if estimated else f.timestamp
         t_rel = t - self.t0
         self.t_last = t_rel
         self.directions["unknown" if lf.tx is None else "tx" if lf.tx else "rx"] += 1
@@ -460,12 +466,7 @@ class _Batched:
         # a daemon log's frames before its estimator began count, but are not estimated
         est_mask = (np.ones(n, dtype=bool) if rep.begin_seq is None
                     else seq >= max(rep.begin_seq, 0))
-        # the estimator's frames on its clock, as Replay.frame puts them (frame_clock)
-        if est_mask.all():
-            t = rep.est.clock.times(t)
-        elif est_mask.any():
-            t = t.copy()
-            t[est_mask] = rep.est.clock.times(t[est_mask])
+        t = self._clock_times(t, cid, seq, est_mask)
         stop_at = -1
         if rep.start_after_seq is not None:
             hit = np.flatnonzero((seq == rep.start_after_seq) & est_mask)
@@ -502,6 +503,25 @@ class _Batched:
         rep.est.frames += int(est_mask.sum())  # as FrameEstimator.frame counts them
         rep.t_last = float(fb_t[n - 1]) if n else rep.t_last
         rep.bins_bits.add_many(fb_t, fb_bits.astype(float))
+
+    def _clock_times(self, t: NDArray[np.float64], cid: NDArray[np.int64],
+                     seq: NDArray[np.int64],
+                     est_mask: NDArray[np.bool_]) -> NDArray[np.float64]:
+        """The estimator's frames on its clock, as ``Replay.frame`` puts them one by one
+        (``frame_clock``): the logged shifts applied before their frames."""
+        clock, shifts = self.rep.est.clock, self.rep.clock_shifts
+        if est_mask.all() and not shifts:
+            return clock.times(t, cid)
+        idx = np.flatnonzero(est_mask)
+        if not len(idx):
+            return t
+        cuts = {k for k, i in enumerate(idx) if int(seq[i]) in shifts} if shifts else set()
+        out = t.copy()
+        for a, b in itertools.pairwise(sorted({0, len(idx), *cuts})):
+            if a in cuts:
+                clock.shift(shifts[int(seq[idx[a]])])
+            out[idx[a:b]] = clock.times(t[idx[a:b]], cid[idx[a:b]])
+        return out
 
     def _maybe_leave_stand(self, i: int, stop_at: int, t_rel: float) -> None:
         if i == stop_at and self.rep.est.start():

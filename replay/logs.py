@@ -343,13 +343,16 @@ def _read_mcap(p: Path, gz: bool, st: LogStats) -> Iterator[LogFrame]:
 class DaemonLogInfo:
     """What a daemon's MCAP log says about its estimator, for a replay that reproduces it:
     the configuration it ran (TOML), the drives' constants it read at start-up, the frame
-    ``seq`` its estimator began at, its start mode and where it left the stand."""
+    ``seq`` its estimator began at, its start mode, where it left the stand and where the
+    host's clock stepped forward."""
 
     config_toml: str | None = None
     constants: dict[str, dict[str, float]] = field(default_factory=dict)
     begin_seq: int | None = None
     start_mode: str | None = None
     start_after_seq: int | None = None
+    # the wall clock's steps forward the daemon saw (frame seq → step s, frame_clock)
+    clock_shifts: dict[int, float] = field(default_factory=dict)
 
     def drive_constants(self) -> dict[Side, DriveConstants] | None:
         """The constants each drive reported to the daemon at start-up, or None."""
@@ -392,6 +395,10 @@ def daemon_log_info(path: str | Path) -> DaemonLogInfo | None:
                 elif isinstance(rec, Message) and topics.get(rec.channel_id) == "/cmd/start" \
                         and info.start_after_seq is None:
                     info.start_after_seq = int(json.loads(rec.data)["after_seq"])
+                elif isinstance(rec, Message) and \
+                        topics.get(rec.channel_id) == "/estimator/clock":
+                    d = json.loads(rec.data)
+                    info.clock_shifts[int(d["seq"])] = float(d["step_s"])
         except (McapError, EOFError, OSError, ValueError, zlib.error, KeyError):
             pass
     return info if found else None

@@ -41,6 +41,7 @@ from krang_hw.app import messages
 from krang_hw.app.commands import CommandGate, Rejection
 from krang_hw.app.config import KrangConfig
 from krang_hw.app.estimation import FrameEstimator
+from krang_hw.app.frame_clock import StepDetector
 from krang_hw.app.health import BusMonitor, CpuMonitor, Latency
 from krang_hw.app.mcap_log import IDLE_WAIT_S, McapLog
 from krang_hw.app.realtime import GcControl, PauseSignal
@@ -112,6 +113,10 @@ class Pipeline:
                        "estimator_errors": 0}
         self._n_wheel = self._n_imu = 0
         self.last_state: dict[str, Any] | None = None
+        # the wall clock's steps forward, told by the monotonic clock (frame_clock); a step
+        # back the estimator's clock sees in the stamps themselves
+        self.wall_steps = StepDetector()
+        self.monotonic: Callable[[], float] = time.monotonic  # (a test's own clock)
 
     def begin(self, constants: dict[Side, Any], start: str) -> None:
         """The drives are up: estimate from the next frame on. Built outside the lock: the
@@ -137,9 +142,15 @@ class Pipeline:
             if self.log is not None:
                 self.log.write(f"can/{direction}", int(f.timestamp * 1e9),
                                messages.encode_can_frame(f.timestamp, f.can_id, f.data, seq))
+            step = self.wall_steps.check(f.timestamp, self.monotonic())
             est = self.est
             if est is None:
                 return
+            if step:  # before this frame: logged, so that replay shifts at the same one
+                est.clock.shift(step)
+                if self.log is not None:
+                    self.log.write("estimator/clock", int(f.timestamp * 1e9), {
+                        "stamp_ns": time.time_ns(), "seq": seq, "step_s": step})
             try:
                 self._estimate(est, f, seq, arrived)
             except Exception:  # never let the estimator take the CAN path down

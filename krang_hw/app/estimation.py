@@ -68,7 +68,8 @@ class FrameEstimator:
             proto.assume_constants_for(side, c)
         self.ps = frk.ProtocolState(proto)  # the protocol's state while frames are compiled
         self.feed: EstimatorFeed = config.estimator_feed(start=start)
-        self.clock = FrameClock()  # the frames' stamps → the estimator's time
+        # the frames' stamps → the estimator's time; the host's own frames do not keep it
+        self.clock = FrameClock(proto.own_ids)
         self.t = 0.0  # the last frame's on it (frame_code)
         self.frames = 0
         self._v = np.zeros(9)
@@ -97,7 +98,7 @@ class FrameEstimator:
         """One frame; ``t``: its time for the estimator when the caller has put its stamp
         through ``clock`` already (the batched replay), else ``clock.time(f.timestamp)``."""
         if t is None:
-            t = self.clock.time(f.timestamp)
+            t = self.clock.time(f.timestamp, f.can_id)
         r = self.frame_code(f, t)
         if r == -1:
             return self.step
@@ -113,7 +114,7 @@ class FrameEstimator:
         decoded, its Step in ``step``. An event of a filter that does not run yet (r
         PRE_INIT) has gone to its initialization already. ``t`` as for ``frame``."""
         if t is None:
-            t = self.clock.time(f.timestamp)
+            t = self.clock.time(f.timestamp, f.can_id)
         self.t = t  # s: this frame's time for the estimator (its stamp, but after a step)
         self.frames += 1
         ps, cid, n = self.ps, f.can_id, len(f.data)

@@ -8,7 +8,14 @@ data for Δ. Online that meant no state for Δ, and a controller starved of stat
 krang-drive-1 with its stamps moved 1 s back from 20 s on, that was 995 estimates lost, and
 the gyro gated 1.9 % of the time as the filter caught up.
 
-Here a frame more than ``STEP_S`` older than the newest one seen is a candidate step.
+The devices' frames keep the time: the kernel stamped them on arrival, in order. The host's
+own frames (``own_ids``: its commands, SDO requests, NMT) do not; they are only dated by the
+clock's offset. Stamped when sent, they are newer than every received frame the daemon has
+yet to read, by however far it is behind (test_daemon on a loaded host: 220 false steps,
+when every frame kept the time).
+
+Here a device's frame more than ``STEP_S`` older than the newest one seen is a candidate
+step.
 ``CONFIRM`` candidates in a row that agree with each other within ``STEP_S`` are taken as
 the clock's step. From the first of them on, every frame's time is offset so that the first
 one is dated at the newest time seen before the step; up to a frame period is lost or
@@ -16,44 +23,62 @@ doubled that way. The candidates before the confirmation keep their own stamps: 
 drops them as late (two frames). A lone old stamp, followed by frames on the old clock, is
 not a step: it is left as it is and dropped as late.
 
-A forward step looks like the bus falling silent for the step. The EKF predicts across it,
-and a filter that diverged on the way restarts in flight, x and ψ carried on
-(``feed.EstimatorFeed``). That case is not handled here.
+A forward step looks, in the stamps, like the bus falling silent for the step: the EKF
+would predict across it open loop (krang-drive-1 stepped 0.3 s forward: φ 3.2° off for a
+moment). Online the host's monotonic clock tells the two apart (``StepDetector``): a frame's
+stamp minus the monotonic time it was read at is the offset between the two clocks, less
+however long the frame waited to be read. Waiting only lowers it; a silent bus leaves it as
+it was; only a step of the wall clock raises it. A frame whose offset is more than
+``STEP_S`` above the highest seen is a step forward, and the daemon shifts the clock back
+by it (``FrameClock.shift``) before that frame and logs the shift (``/estimator/clock``),
+so that replay shifts at the same frame. A candump log has no monotonic time: there a
+forward step stays a silence.
 
-Pure and stateful, on the stamps alone: the daemon and replay (per frame or batched) pass
-the same stamps through the same rule, so their estimates stay bit-identical.
+Pure and stateful, on the stamps (and the logged shifts) alone: the daemon and replay (per
+frame or batched) pass the same stamps through the same rule, so their estimates stay
+bit-identical.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["CONFIRM", "STEP_S", "FrameClock"]
+__all__ = ["CONFIRM", "DRIFT", "STEP_S", "FrameClock", "StepDetector"]
 
 # s: older than the newest frame by more than this is no reordering a bus makes. The EKF
 # drops anything more than 5 ms late, so 4x that is only ever a clock step
 STEP_S = 0.02
 CONFIRM = 3  # candidate frames in a row that make a step
+# s/s: the wall clock's offset from the monotonic one may fall this fast without a step (an
+# NTP slew is at most 500 ppm); the highest offset seen falls with it
+DRIFT = 1e-3
 
 
 class FrameClock:
-    """``time(stamp)``: a frame's time for the estimator (s), its stamp plus the steps'
-    offset so far. ``steps`` lists each step as (frame time where it happened s, step s:
-    negative for a clock that went back)."""
+    """``time(stamp, can_id)``: a frame's time for the estimator (s), its stamp plus the
+    steps' offset so far. ``own_ids``: the IDs of the host's own frames, which do not keep the
+    time. ``steps`` lists each step as (frame time where it happened s, step s: negative for
+    a clock that went back)."""
 
-    __slots__ = ("_first", "_n", "newest", "offset", "steps")
+    __slots__ = ("_first", "_n", "_own", "_own_arr", "newest", "offset", "steps")
 
-    def __init__(self) -> None:
+    def __init__(self, own_ids: Iterable[int] = ()) -> None:
+        self._own = frozenset(own_ids)
+        self._own_arr = np.array(sorted(self._own), dtype=np.int64)
         self.offset = 0.0  # s, added to every stamp
         self.newest = -np.inf  # s, the newest frame time given out
         self._n = 0  # candidates in a row
         self._first = 0.0  # the first candidate's stamp
         self.steps: list[tuple[float, float]] = []
 
-    def time(self, stamp: float) -> float:
-        """The estimator's time of a frame stamped ``stamp`` s."""
+    def time(self, stamp: float, can_id: int) -> float:
+        """The estimator's time of a frame ``can_id`` stamped ``stamp`` s."""
         t = stamp + self.offset
+        if can_id in self._own:
+            return t  # the host's own: it does not keep the time
         if t >= self.newest - STEP_S:
             self._n = 0
             if t > self.newest:
@@ -74,14 +99,52 @@ class FrameClock:
             self.newest = t
         return t
 
-    def times(self, stamps: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``time`` of each stamp in turn: the same values, the state carried on. Returns
+    def shift(self, step_s: float) -> None:
+        """The wall clock stepped forward by ``step_s`` s (``StepDetector``) just before the
+        next frame: from it on, frames are dated ``step_s`` earlier."""
+        self.offset -= step_s
+        self.steps.append((self.newest, step_s))
+
+    def times(self, stamps: NDArray[np.float64],
+              can_ids: NDArray[np.int64]) -> NDArray[np.float64]:
+        """``time`` of each frame in turn: the same values, the state carried on. Returns
         ``stamps`` itself while the clock never stepped (the batched replay's chunks)."""
-        if self.offset == 0.0 and len(stamps) and self._n == 0:
-            newest = max(self.newest, float(stamps[0]))
-            # no stamp older than the newest before it by STEP_S: nothing to do
-            run = np.maximum.accumulate(np.concatenate(([newest], stamps)))[:-1]
-            if bool(np.all(stamps >= run - STEP_S)):
-                self.newest = max(newest, float(stamps.max()))
+        if self.offset == 0.0 and self._n == 0:
+            keep = stamps[~np.isin(can_ids, self._own_arr)]
+            if not len(keep):
                 return stamps
-        return np.array([self.time(float(s)) for s in stamps])
+            newest = max(self.newest, float(keep[0]))
+            # no device's stamp older than the newest before it by STEP_S: nothing to do
+            run = np.maximum.accumulate(np.concatenate(([newest], keep)))[:-1]
+            if bool(np.all(keep >= run - STEP_S)):
+                self.newest = max(newest, float(keep.max()))
+                return stamps
+        return np.array([self.time(float(s), int(c))
+                         for s, c in zip(stamps, can_ids, strict=True)])
+
+
+class StepDetector:
+    """Online only: ``check(stamp, now)`` of each received frame (its stamp, and the host's
+    monotonic time when it was read, s) returns the wall clock's step forward just before
+    it (s), or 0.0. The offset stamp - now is at most the clocks' true offset (a frame is
+    read after it was stamped); it is lower by the wait, and only a step raises it."""
+
+    __slots__ = ("_last", "top")
+
+    def __init__(self) -> None:
+        self.top: float | None = None  # s, the highest offset seen, falling by DRIFT
+        self._last = 0.0  # s, monotonic time of the last check
+
+    def check(self, stamp: float, now: float) -> float:
+        o = stamp - now
+        top = self.top
+        if top is None:
+            self.top, self._last = o, now
+            return 0.0
+        top -= DRIFT * (now - self._last)
+        self._last = now
+        if o > top + STEP_S:
+            self.top = o
+            return o - top
+        self.top = o if o > top else top
+        return 0.0

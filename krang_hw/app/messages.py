@@ -74,6 +74,10 @@ SCHEMAS: dict[str, dict[str, Any]] = {
                       "an estimate was published: t s host wall clock, t_sim s plant time", {
         "t": _NUM, "t_sim": _NUM, **{n: _NUM for n in STATE_FIELDS}}),
     "cmd/reset": _obj("krang.Reset", "a fault reset was requested", {"stamp_ns": _INT}),
+    "estimator/clock": _obj("krang.ClockStep", "the host's wall clock stepped forward by "
+                            "step_s s before frame seq: the estimator dates that frame and "
+                            "the later ones step_s earlier (replay does the same)", {
+        "stamp_ns": _INT, "seq": _INT, "step_s": _NUM}),
     "can/rx": _obj("krang.CanFrame", "a received CAN frame: t s (kernel stamp), id "
                    "(11-bit), data hex, seq: its place in the daemon's one frame order", {
         "t": _NUM, "id": _INT, "data": _STR, "seq": _INT}),

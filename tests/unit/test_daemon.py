@@ -163,6 +163,8 @@ def test_the_estimators_flags_say_the_same_keys_with_no_filter_running(run: dict
     assert before["flags"].keys() == after["flags"].keys()
     assert not before["flags"]["ok"] and not before["flags"]["running"]
     assert after["flags"]["running"] and not after["flags"]["restarting"], after["flags"]
+    # no step of the host's clock seen where there was none (frame_clock)
+    assert after["clock_steps"] == 0 and after["last_clock_step_s"] is None, after
 
 
 def test_only_the_authorized_controller_commands(run: dict) -> None:
