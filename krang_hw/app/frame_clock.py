@@ -1,4 +1,4 @@
-"""The frames' clock, made monotonic where the host's clock stepped back.
+"""The frames' clock, made monotonic where the host's wall clock stepped.
 
 A SocketCAN frame's timestamp is the kernel's receive time on ``CLOCK_REALTIME``, the clock
 NTP or chrony may step. candump writes the same stamps. When the clock steps back by Δ
@@ -15,9 +15,8 @@ yet to read, by however far it is behind (test_daemon on a loaded host: 220 fals
 when every frame kept the time).
 
 Here a device's frame more than ``STEP_S`` older than the newest one seen is a candidate
-step.
-``CONFIRM`` candidates in a row that agree with each other within ``STEP_S`` are taken as
-the clock's step. From the first of them on, every frame's time is offset so that the first
+step back. ``CONFIRM`` candidates in a row that agree with each other within ``STEP_S`` are
+taken as the clock's step. From the first of them on, every frame's time is offset so that the first
 one is dated at the newest time seen before the step; up to a frame period is lost or
 doubled that way. The candidates before the confirmation keep their own stamps: the EKF
 drops them as late (two frames). A lone old stamp, followed by frames on the old clock, is
