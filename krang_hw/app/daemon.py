@@ -482,7 +482,8 @@ class Daemon:
                               "sensors": ekf.sensor_counts, "recoveries": dict(ekf.recoveries),
                               "feed": dict(est.feed.counts),
                               "late_dropped": ekf.counts["late_dropped"],
-                              # the host's clock stepped back: frames re-dated (frame_clock)
+                              # the host's clock stepped, back or forward: frames re-dated
+                              # (frame_clock)
                               "clock_steps": len(est.clock.steps),
                               "last_clock_step_s": (est.clock.steps[-1][1]
                                                     if est.clock.steps else None)}

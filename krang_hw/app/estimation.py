@@ -97,14 +97,12 @@ class FrameEstimator:
     def frame(self, f: Frame, t: float | None = None) -> Step:
         """One frame; ``t``: its time for the estimator when the caller has put its stamp
         through ``clock`` already (the batched replay), else ``clock.time(f.timestamp)``."""
-        if t is None:
-            t = self.clock.time(f.timestamp, f.can_id)
         r = self.frame_code(f, t)
         if r == -1:
             return self.step
         if r == -2:
             return Step([], [], False, False)
-        return self._compiled_step(self.route, t, r % 4)
+        return self._compiled_step(self.route, self.t, r % 4)
 
     def frame_code(self, f: Frame, t: float | None = None) -> int:
         """``frame`` without building its Step (the daemon's path: 7,000 frames a second):

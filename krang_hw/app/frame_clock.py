@@ -107,26 +107,30 @@ class FrameClock:
     def times(self, stamps: NDArray[np.float64],
               can_ids: NDArray[np.int64]) -> NDArray[np.float64]:
         """``time`` of each frame in turn: the same values, the state carried on. Returns
-        ``stamps`` itself while the clock never stepped (the batched replay's chunks)."""
-        if self.offset == 0.0 and self._n == 0:
-            keep = stamps[~np.isin(can_ids, self._own_arr)]
+        ``stamps`` itself while the clock never stepped (the batched replay's chunks); a
+        chunk with no new step is one addition of the offset, frame by frame only one
+        that holds a candidate."""
+        if self._n == 0:
+            t = stamps if self.offset == 0.0 else stamps + self.offset
+            keep = t[~np.isin(can_ids, self._own_arr)]
             if not len(keep):
-                return stamps
+                return t
             newest = max(self.newest, float(keep[0]))
-            # no device's stamp older than the newest before it by STEP_S: nothing to do
+            # no device's frame older than the newest before it by STEP_S: no candidate
             run = np.maximum.accumulate(np.concatenate(([newest], keep)))[:-1]
             if bool(np.all(keep >= run - STEP_S)):
                 self.newest = max(newest, float(keep.max()))
-                return stamps
+                return t
         return np.array([self.time(float(s), int(c))
                          for s, c in zip(stamps, can_ids, strict=True)])
 
 
 class StepDetector:
-    """Online only: ``check(stamp, now)`` of each received frame (its stamp, and the host's
-    monotonic time when it was read, s) returns the wall clock's step forward just before
-    it (s), or 0.0. The offset stamp - now is at most the clocks' true offset (a frame is
-    read after it was stamped); it is lower by the wait, and only a step raises it."""
+    """Online only: ``check(stamp, now)`` of each frame the daemon handles (its stamp, and
+    the host's monotonic time when it was read, or sent for the host's own, s) returns the
+    wall clock's step forward just before it (s), or 0.0. The offset stamp - now is at most
+    the clocks' true offset (a frame is handled after it was stamped); it is lower by the
+    wait, and only a step raises it."""
 
     __slots__ = ("_last", "top")
 
