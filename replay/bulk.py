@@ -28,6 +28,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimator.kernel_cache import njit
+from krang_hw.app.frame_clock import SequenceSteps
+from krang_hw.dmu_codec import RATE_ID
 from replay.logs import (
     GZIP_ERRORS,
     LogFrame,
@@ -51,8 +53,8 @@ I64 = NDArray[np.int64]
 @dataclass
 class FrameChunk:
     """``n`` classic CAN frames: timestamp s, 11-bit ID, data length, data (n, 8) bytes,
-    direction (1 sent by the host, 0 received, -1 unknown) and the daemon log's sequence
-    number (-1: none)."""
+    direction (1 sent by the host, 0 received, -1 unknown) and the frame's place in the log
+    (``LogFrame.seq``; -1: none)."""
 
     t: NDArray[np.float64]
     can_id: I64
@@ -217,6 +219,17 @@ def _blocks(f: IO[bytes]) -> Iterator[bytes]:
         yield b"".join(buf)
 
 
+def clock_steps_from_counter(path: str | Path) -> dict[int, float]:
+    """A log with no record of the daemon's clock (candump, python-can's formats): the host
+    wall clock's steps forward told from the DMU's sample counter (``frame_clock.
+    SequenceSteps``), frame ``seq`` → step s, for ``Replay(clock_shifts=...)``. One pass over
+    the log."""
+    scan = SequenceSteps(RATE_ID)
+    for ch in read_chunks(path):
+        scan.feed(ch.t, ch.can_id, ch.dlc, ch.data, ch.seq)
+    return scan.steps
+
+
 def _candump_chunks(p: Path, gz: bool, st: LogStats) -> Iterator[FrameChunk]:
     line_no = 0
     with gzip.open(p, "rb") if gz else p.open("rb") as f:
@@ -247,9 +260,9 @@ def _scan_block(block: bytes, line_no: int, st: LogStats) -> FrameChunk:
         else:
             _put(lf, int(j), t, can_id, dlc, data, tx)
     idx = np.flatnonzero(keep)
+    seq = np.arange(st.frames, st.frames + len(idx), dtype=np.int64)  # as read_log numbers them
     st.frames += len(idx)
-    return FrameChunk(t[idx], can_id[idx], dlc[idx], data[idx], tx[idx],
-                      np.full(len(idx), -1, dtype=np.int64))
+    return FrameChunk(t[idx], can_id[idx], dlc[idx], data[idx], tx[idx], seq)
 
 
 def _put(lf: LogFrame, j: int, t: NDArray[np.float64], can_id: I64, dlc: I64,

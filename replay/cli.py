@@ -136,6 +136,15 @@ def run(args: argparse.Namespace) -> int:
             return 2
         if found:
             replay_kw["constants"] = found
+        # no monotonic time beside the stamps: the DMU's counter tells a step forward of
+        # the host's clock from a silent bus (frame_clock.SequenceSteps)
+        from replay.bulk import clock_steps_from_counter
+
+        try:
+            replay_kw["clock_shifts"] = clock_steps_from_counter(args.log)
+        except LogError as e:
+            print(f"krang replay: {e}", file=sys.stderr)
+            return 2
     # identification is opt-in: the configured timing with the online spread estimate is
     # what the daemon runs, and the latency fit moves the latencies by a few µs at most
     timing = args.timing or "config"

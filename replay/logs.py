@@ -49,7 +49,9 @@ class LogFrame:
 
     frame: Frame
     tx: bool | None = None
-    seq: int | None = None  # a daemon log's frame order (MCAP ``seq``)
+    # the frame's place in the log: a daemon log's MCAP ``seq``, a candump or python-can
+    # log's frame count before it (0, 1, ...); None in an MCAP log that has none
+    seq: int | None = None
 
 
 @dataclass
@@ -118,8 +120,8 @@ def _read_candump(p: Path, gz: bool, st: LogStats) -> Iterator[LogFrame]:
             for n, line in enumerate(f, start=1):
                 lf = candump_frame(line, n, st)
                 if lf is not None:
+                    yield LogFrame(lf.frame, lf.tx, st.frames)
                     st.frames += 1
-                    yield lf
         except GZIP_ERRORS as e:
             warn_gzip_cut(p, e, st)
 
@@ -300,9 +302,9 @@ def _read_python_can(p: Path, fmt: str, gz: bool, st: LogStats) -> Iterator[LogF
             if not math.isfinite(m.timestamp):
                 st.bad_lines += 1
                 continue
-            st.frames += 1
             yield LogFrame(Frame(m.arbitration_id, bytes(m.data), float(m.timestamp)),
-                           None if m.is_rx is None else not m.is_rx)
+                           None if m.is_rx is None else not m.is_rx, st.frames)
+            st.frames += 1
 
 
 def _read_mcap(p: Path, gz: bool, st: LogStats) -> Iterator[LogFrame]:

@@ -30,8 +30,11 @@ however long the frame waited to be read. Waiting only lowers it; a silent bus l
 it was; only a step of the wall clock raises it. A frame whose offset is more than
 ``STEP_S`` above the highest seen is a step forward, and the daemon shifts the clock back
 by it (``FrameClock.shift``) before that frame and logs the shift (``/estimator/clock``),
-so that replay shifts at the same frame. A candump log has no monotonic time: there a
-forward step stays a silence.
+so that replay shifts at the same frame. A candump log has no monotonic time: there the DMU's
+sample counter tells (``SequenceSteps``). The bus falling silent loses samples, and the
+counter (one byte, wrapping) counts them; the wall clock stepping loses none, so across
+the gap the counter moved by one while the stamps moved by the step. Replay shifts the
+clock by it at the first frame after the jump, as the daemon would have.
 
 Pure and stateful, on the stamps (and the logged shifts) alone: the daemon and replay (per
 frame or batched) pass the same stamps through the same rule, so their estimates stay
@@ -45,7 +48,7 @@ from collections.abc import Iterable
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["CONFIRM", "DRIFT", "STEP_S", "FrameClock", "StepDetector"]
+__all__ = ["CONFIRM", "DRIFT", "STEP_S", "FrameClock", "SequenceSteps", "StepDetector"]
 
 # s: older than the newest frame by more than this is no reordering a bus makes. The EKF
 # drops anything more than 5 ms late, so 4x that is only ever a clock step
@@ -151,3 +154,92 @@ class StepDetector:
             return o - top
         self.top = o if o > top else top
         return 0.0
+
+
+class SequenceSteps:
+    """Offline, for a log with no monotonic record (candump): the wall clock's steps forward
+    told from the DMU's sample counter (byte 7 of its rate frame ``dmu_id``, wrapping at
+    ``wrap``). ``feed`` each chunk of the log in file order (stamps s, IDs, lengths, data
+    (n, 8), the frames' keys: ``seq``); ``steps`` maps the key of the frame before which the
+    clock stepped to the step (s), for ``FrameClock.shift``.
+
+    Across a gap in the DMU's stamps of Δ > ``STEP_S`` the counter moved by m (mod
+    ``wrap``). A silent bus loses samples: Δ is (m + k·wrap) sample periods for some k ≥ 0,
+    within ``tolerance`` (jitter, and the DMU's crystal against the host's). A step loses
+    none: the step is Δ - m periods. It is one only when every frame's stamp jumps at once
+    (the DMU alone falling silent while the drives go on is no step), and it is placed at
+    the first frame past the jump. The period is the median of the counter's single steps,
+    and nothing is told before ``min_intervals`` of them (a DMU whose counter does not count
+    tells nothing). A step that lands within ``tolerance`` of a whole number of counter
+    wraps (a chance of about 2·tolerance / (wrap · period): 1.6 % at 1 kHz) is taken for a
+    silence."""
+
+    KEEP = 1024  # single steps of the counter the period is the median of
+
+    def __init__(self, dmu_id: int, wrap: int = 256, min_intervals: int = 32) -> None:
+        self.dmu_id, self.wrap, self.min_intervals = dmu_id, wrap, min_intervals
+        self.steps: dict[int, float] = {}
+        self._intervals = np.empty(0)  # s, recent single steps of the counter
+        # the last DMU frame and the frames after it: stamps, keys, counters (-1: not DMU)
+        self._t = np.empty(0)
+        self._key = np.empty(0, dtype=np.int64)
+        self._ctr = np.empty(0, dtype=np.int64)
+
+    @staticmethod
+    def tolerance(gap_s: float) -> float:
+        """s: how far a silence's gap may be from a whole number of sample periods (2 ms of
+        jitter, and 1,000 ppm between the DMU's crystal and the host's clock)."""
+        return 2e-3 + 1e-3 * gap_s
+
+    def period(self, intervals: NDArray[np.float64] | None = None) -> float | None:
+        """s: the DMU's sample period, the median of the last ``KEEP`` single steps of its
+        counter (seen so far, or ``intervals``); None before ``min_intervals``."""
+        iv = self._intervals if intervals is None else intervals
+        if len(iv) < self.min_intervals:
+            return None
+        return float(np.median(iv))
+
+    def feed(self, t: NDArray[np.float64], can_id: NDArray[np.int64],
+             dlc: NDArray[np.int64], data: NDArray[np.uint8],
+             key: NDArray[np.int64]) -> None:
+        dmu = (can_id == self.dmu_id) & (dlc >= 8)
+        ctr = np.where(dmu, data[:, 7].astype(np.int64), -1)
+        ct = np.concatenate((self._t, t))
+        ck = np.concatenate((self._key, key))
+        cc = np.concatenate((self._ctr, ctr))
+        pos = np.flatnonzero(cc >= 0)
+        if len(pos) >= 2:
+            dt = np.diff(ct[pos])
+            dm = np.diff(cc[pos]) % self.wrap
+            single = (dm == 1) & (dt > 0) & (dt < STEP_S)
+            for g in np.flatnonzero(dt > STEP_S):  # the period from the intervals before it
+                before = np.concatenate((self._intervals, dt[:g][single[:g]]))
+                self._judge(ct, ck, int(pos[g]), int(pos[g + 1]), float(dt[g]), int(dm[g]),
+                            before[-self.KEEP:])
+            self._intervals = np.concatenate((self._intervals, dt[single]))[-self.KEEP:]
+        # keep the last DMU frame and what follows it; none in a whole chunk: the DMU is
+        # gone, and there is nothing to measure the next gap from
+        start = int(pos[-1]) if len(pos) else len(ct)
+        self._t, self._key, self._ctr = ct[start:], ck[start:], cc[start:]
+
+    def _judge(self, ct: NDArray[np.float64], ck: NDArray[np.int64], a: int, b: int,
+               gap: float, moved: int, intervals: NDArray[np.float64]) -> None:
+        period = self.period(intervals)
+        if period is None:
+            return
+        moved = moved or self.wrap
+        k = max(0, round((gap / period - moved) / self.wrap))
+        if abs(gap - (moved + k * self.wrap) * period) <= self.tolerance(gap):
+            return  # samples lost: a silence
+        step = gap - moved * period
+        if step <= STEP_S:
+            return
+        # the first frame past the jump: every frame's stamp jumps at once in a step
+        seg = ct[a:b + 1]
+        before = np.maximum.accumulate(seg)[:-1]
+        jump = np.flatnonzero(seg[1:] - before > STEP_S)
+        if not len(jump):
+            return  # the other devices' frames went on: the DMU alone was silent
+        i = a + 1 + int(jump[0])
+        if ck[i] >= 0:
+            self.steps[int(ck[i])] = step

@@ -135,3 +135,79 @@ def test_a_shift_dates_the_later_frames_earlier() -> None:
     c.shift(0.3)
     assert c.time(float(s[1]) + 0.3, DMU) == pytest.approx(s[1], abs=1e-12)
     assert c.steps == [(s[0], 0.3)]
+
+
+# --- a forward step told from the DMU's sample counter (offline) ---
+DRIVE = 0x2E3
+
+
+def _bus(n: int, period: float = 1e-3, per_sample: int = 3, counter: bool = True,
+         seed: int = 2) -> tuple[np.ndarray, ...]:
+    """``n`` DMU samples ``period`` apart, each followed by ``per_sample`` - 1 drive frames
+    within it; stamps with 20 µs of jitter. (stamps, IDs, lengths, data, keys, sample
+    number of each frame)."""
+    rng = np.random.default_rng(seed)
+    k = np.repeat(np.arange(n), per_sample)
+    slot = np.tile(np.arange(per_sample), n)
+    t = 1000.0 + k * period + slot * period / (per_sample + 1) + rng.normal(0, 2e-5, len(k))
+    ids = np.where(slot == 0, DMU, DRIVE).astype(np.int64)
+    data = np.zeros((len(k), 8), dtype=np.uint8)
+    data[:, 7] = np.where(slot == 0, (k % 256) if counter else 7, 0)
+    return t, ids, np.full(len(k), 8, dtype=np.int64), data, np.arange(len(k)), k
+
+
+def _scan(bus: tuple[np.ndarray, ...], cuts: tuple[int, ...] = ()) -> dict[int, float]:
+    from krang_hw.app.frame_clock import SequenceSteps
+
+    t, ids, dlc, data, key, _ = bus
+    s = SequenceSteps(DMU)
+    for a, b in zip((0, *cuts), (*cuts, len(t)), strict=True):
+        s.feed(t[a:b], ids[a:b], dlc[a:b], data[a:b], key[a:b])
+    return s.steps
+
+
+@pytest.mark.parametrize(("period", "step"), [(1e-3, 0.3), (1e-3, 0.03), (1e-3, 2.0),
+                                              (5e-3, 0.3), (1e-2, 0.05)])
+def test_a_step_forward_is_told_by_the_dmu_counter(period: float, step: float) -> None:
+    """The clock steps forward after sample 600: every frame from the first one after
+    the jump is keyed with the step (within the stamps' jitter); the counter moved by one
+    sample across it."""
+    bus = _bus(1200, period)
+    t, k = bus[0], bus[5]
+    i = int(np.flatnonzero(k == 600)[0]) + 1  # a drive frame: the first after the jump
+    t[i:] += step
+    ((key, found),) = _scan(bus).items()
+    assert key == i and found == pytest.approx(step, abs=1e-4)
+
+
+@pytest.mark.parametrize("lost_s", [0.03, 0.3, 0.9, 3.0])
+def test_a_silent_bus_is_no_step(lost_s: float) -> None:
+    """Every frame lost for ``lost_s`` (the counter moved on meanwhile): a silence, whatever
+    number of wraps it spans."""
+    t, ids, dlc, data, key, k = _bus(6000)
+    keep = (k < 1000) | (k >= 1000 + round(lost_s / 1e-3))
+    bus = (t[keep], ids[keep], dlc[keep], data[keep], key[keep], k[keep])
+    assert _scan(bus) == {}
+
+
+def test_the_dmu_alone_silent_or_a_counter_that_does_not_count_is_no_step() -> None:
+    # the DMU's frames stop for 0.1 s and come back one sample on, the drives' go on
+    t, ids, dlc, data, key, k = _bus(1200)
+    gone = (ids == DMU) & (k > 500) & (k < 600)
+    data[(ids == DMU) & (k >= 600), 7] = ((k[(ids == DMU) & (k >= 600)] - 99) % 256)
+    assert _scan((t[~gone], ids[~gone], dlc[~gone], data[~gone], key[~gone], k[~gone])) == {}
+    # a counter stuck at one value tells nothing: no step, whatever the stamps do
+    bus = _bus(1200, counter=False)
+    bus[0][1800:] += 0.3
+    assert _scan(bus) == {}
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.integers(1, 3599), max_size=6, unique=True))
+def test_the_counter_scan_is_the_same_in_any_chunks(cuts: list[int]) -> None:
+    bus = _bus(1200)
+    bus[0][1500:] += 0.3
+    bus[0][3000:] += 0.05
+    whole = _scan(bus)
+    assert sorted(whole) == [1500, 3000]
+    assert _scan(bus, tuple(sorted(cuts))) == whole

@@ -7,6 +7,7 @@ a slip, a shove, --from/--to)."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +16,7 @@ import pytest
 from krang_hw.app.bus_recorder import BusTiming, Slip
 from krang_hw.app.config import KrangConfig
 from krang_hw.sim.plant import Push
-from replay.bulk import read_chunks
+from replay.bulk import clock_steps_from_counter, read_chunks
 from replay.engine import Replay, Row
 from replay.logs import LogStats, read_log
 from tests.unit.drive_log import DRIVE_AND_TURN, record, write_log
@@ -67,7 +68,8 @@ def _frames_of(chunks: list) -> list[tuple[float, int, bytes, int]]:
     for ch in chunks:
         for i in range(ch.n):
             data = bytes(ch.data[i, :ch.dlc[i]])
-            rows.append((float(ch.t[i]), int(ch.can_id[i]), data, int(ch.tx[i])))
+            rows.append((float(ch.t[i]), int(ch.can_id[i]), data, int(ch.tx[i]),
+                         int(ch.seq[i])))
     return rows
 
 
@@ -76,19 +78,20 @@ def test_bulk_reader_gives_the_frames_and_counts_of_read_log(lines: list[str],
     log = write_log(tmp_path / "noisy.log", _noisy(lines[:20000]))
     st_a, st_b = LogStats(), LogStats()
     a = [(lf.frame.timestamp, lf.frame.can_id, lf.frame.data,
-          -1 if lf.tx is None else int(lf.tx)) for lf in read_log(log, st_a)]
+          -1 if lf.tx is None else int(lf.tx), lf.seq) for lf in read_log(log, st_a)]
     b = _frames_of(list(read_chunks(log, st_b)))
     assert a == b
+    assert [r[4] for r in a] == list(range(len(a)))  # numbered in file order
     assert (st_a.frames, st_a.bad_lines, st_a.error_frames, st_a.bad_examples) == (
         st_b.frames, st_b.bad_lines, st_b.error_frames, st_b.bad_examples)
     assert st_a.bad_lines == 1 and st_a.error_frames == 2 and st_a.not_classic == 2
 
 
 def _both(log: Path, config: KrangConfig | None = None, start: str = "flying",
-          **run: float) -> tuple[tuple, tuple]:
+          shifts: dict[int, float] | None = None, **run: float) -> tuple[tuple, tuple]:
     results = []
     for batched in (False, True):
-        rep = Replay(config, start=start)
+        rep = Replay(config, start=start, clock_shifts=shifts)
         rows: list[tuple] = []
 
         def on_row(r: Row, rows: list[tuple] = rows) -> None:
@@ -116,9 +119,10 @@ def _clock_back(lines: list[str], at_s: float, step_s: float) -> list[str]:
     return out
 
 
-@pytest.mark.parametrize("case", ["clean", "noisy", "window", "stand", "tight", "clock_back"])
+@pytest.mark.parametrize("case", ["clean", "noisy", "window", "stand", "tight", "clock_back",
+                                  "clock_forward"])
 def test_batched_replay_is_bit_identical(case: str, lines: list[str], tmp_path: Path) -> None:
-    cfg, start, run = None, "flying", {}
+    cfg, start, run, shifts = None, "flying", {}, None
     src = lines
     if case == "noisy":
         src = _noisy(lines)
@@ -134,8 +138,13 @@ def test_batched_replay_is_bit_identical(case: str, lines: list[str], tmp_path: 
                                        push_alarm_probability=0.01)
     elif case == "clock_back":  # the host's clock 0.5 s back at 2 s: re-dated, not lost
         src = _clock_back(lines, 2.0, 0.5)
+    elif case == "clock_forward":  # 0.3 s forward at 2 s: told by the DMU's counter
+        src = _clock_back(lines, 2.0, -0.3)
     log = write_log(tmp_path / f"{case}.log", src)
-    (rows_a, sum_a, ser_a, p_a), (rows_b, sum_b, ser_b, p_b) = _both(log, cfg, start, **run)
+    if case == "clock_forward":
+        shifts = clock_steps_from_counter(log)
+    (rows_a, sum_a, ser_a, p_a), (rows_b, sum_b, ser_b, p_b) = _both(log, cfg, start, shifts,
+                                                                     **run)
     assert len(rows_a) > 2000
     assert rows_a == rows_b
     assert sum_a == sum_b
@@ -151,10 +160,10 @@ def test_batched_replay_is_bit_identical(case: str, lines: list[str], tmp_path: 
     if case == "window":
         t = np.array([r[0] for r in rows_a])
         assert t[0] >= 0.7 and t[-1] <= 3.2
-    if case == "clock_back":
+    if case in ("clock_back", "clock_forward"):
         (step,) = sum_a["clock_steps"]
         assert step["at_s"] == pytest.approx(2.0, abs=2e-3)
-        assert step["step_s"] == pytest.approx(-0.5, abs=2e-3)
+        assert step["step_s"] == pytest.approx(-0.5 if case == "clock_back" else 0.3, abs=2e-3)
         t = np.array([r[1] for r in rows_a])  # the estimator's times go on, none lost
         assert np.all(np.diff(t) > 0) and np.max(np.diff(t)) < 3e-3
         rows_c, sum_c, _, _ = _both(write_log(tmp_path / "plain.log", lines))[0]
@@ -190,3 +199,18 @@ def test_cli_csv_is_the_same_batched_and_frame_by_frame(lines: list[str],
                  "-q"]) == 0
     assert a.read_bytes() == b.read_bytes()
     assert len(a.read_text().splitlines()) > 3000
+
+
+def test_cli_re_dates_a_candump_log_whose_clock_stepped_forward(
+        lines: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`krang replay` of a candump log with the host's clock 0.3 s forward at 2 s: the
+    DMU's counter tells the step, the CLI says so, and the estimates go on 1 ms apart."""
+    from krang_hw.cli import main
+
+    log = write_log(tmp_path / "fwd.log", _clock_back(lines, 2.0, -0.3))
+    out = tmp_path / "fwd.csv"
+    assert main(["replay", str(log), "--csv", str(out), "-q"]) == 0
+    assert re.search(r"the host's clock stepped \+(299\.9|300\.[01]) ms at 2\.0",
+                     capsys.readouterr().err)
+    t = np.genfromtxt(out, delimiter=",", names=True)["t"]
+    assert np.max(np.diff(t)) < 3e-3
