@@ -49,6 +49,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from estimator.ekf import chi2_quantile  # noqa: E402
 from krang_hw.app.bus_recorder import T0, BusTiming, Slip, record, truth_at, write_log  # noqa: E402
 from krang_hw.app.config import KrangConfig  # noqa: E402
 from krang_hw.sim.plant import Push  # noqa: E402
@@ -65,6 +66,7 @@ SCENARIOS = ("quiet", "shove", "turn", "flying", "flying_shove", "slip", *LIBRAR
 _RNG_KEY = {"quiet": 0, "shove": 1, "turn": 2, "flying": 3, "flying_shove": 4, "slip": 4}
 RATES = (1000.0, 200.0)
 DURATION = 12.0
+SETTLED_S = 2.0  # s after the start: the settled part's NIS (the turning target's second count)
 SENSORS = ("gyro", "accel", "encoder_left", "encoder_right")
 
 
@@ -113,6 +115,18 @@ def _replay(log: Path, cfg: KrangConfig, truth: np.ndarray, p: dict) -> dict:
         est.append(row.state)
         cov.append(rep.feed.ekf.P[:6, :6].copy())
 
+    # each sensor's NIS from SETTLED_S after the start on too: the flying start's first
+    # seconds, while it learns the drives' latencies, are below 1 (a covariance that says how
+    # little is known), and they alone take a 12-s run's whole mean out of its band
+    settled: dict[str, list[float]] = {n: [0.0, 0.0] for n in SENSORS}
+
+    def on_update(sensor: str, t_abs: float, y: object, s: object, nis: float,
+                  accepted: bool) -> None:
+        if t_abs - T0 >= p["cut"] + SETTLED_S:
+            settled[sensor][0] += nis
+            settled[sensor][1] += 1
+
+    rep.on_update = on_update
     rep.run(read_log(log), t_from=p["cut"], on_row=on_row)
     t_a, est_a, cov_a = np.array(t), np.array(est), np.array(cov)
     err = est_a - truth_at(truth, t_a)
@@ -129,7 +143,8 @@ def _replay(log: Path, cfg: KrangConfig, truth: np.ndarray, p: dict) -> dict:
            "nees": float(np.mean(nees)),
            "e2s2": np.mean((err[keep] / sig) ** 2, axis=0).tolist(),
            "sensors": {n: s["sensors"][n] for n in SENSORS if n in s["sensors"]},
-           "push_alarms": s["push_alarms"], "slips": dict(rep.feed.ekf.slips)}
+           "push_alarms": s["push_alarms"], "slips": dict(rep.feed.ekf.slips),
+           "settled_nis": {n: (v[0] / v[1], int(v[1])) for n, v in settled.items() if v[1]}}
     if p["pushes"]:
         push = p["pushes"][0]
         i0 = int(np.searchsorted(t_rel, push.t_start))
@@ -227,9 +242,16 @@ def _fmt_targets(results: list[dict]) -> list[str]:
         inside = sum(r["sensors"][n]["nis_band_95"][0] <= r["sensors"][n]["mean_nis"]
                      <= r["sensors"][n]["nis_band_95"][1] for r in tu)
         if tu:
+            dof = tu[0]["sensors"][n]["dof"]
+            st = [r["settled_nis"][n] for r in tu if n in r["settled_nis"]]
+            # the band of the settled part's own count: χ²(dof·k)/k, as the summary's
+            calm = sum(chi2_quantile(0.025, k * dof) / k <= m <= chi2_quantile(0.975, k * dof) / k
+                       for m, k in st)
             out.append(f"| turning at 1.5 rad/s: {n} mean NIS in its 95% band | "
                        f"{inside} of {len(tu)} runs (mean NIS "
-                       f"{np.mean([r['sensors'][n]['mean_nis'] for r in tu]):.2f}) |")
+                       f"{np.mean([r['sensors'][n]['mean_nis'] for r in tu]):.2f}); from "
+                       f"{SETTLED_S:g} s after the start: {calm} of {len(st)} (mean NIS "
+                       f"{np.mean([m for m, _ in st]):.3f}) |")
     return out
 
 
