@@ -377,13 +377,19 @@ class FlyingInit:
         drives sample on a regular clock, so a stamp's deviation from that grid is the
         timing error the encoder model needs, and an interval between two stamps carries
         two of them (σ_t = std of the intervals / √2). Intervals over 1.5 times the median
-        (a lost frame) are left out; None with fewer than 8 intervals."""
+        (a lost frame) are left out, and so is the one farthest from the mean: a step of the
+        drive's latency once in the window (the DMU starting to stream, whose frames then go
+        first every period: 0.27 ms) is one such interval, a change of latency that δ
+        carries, not a spread (it made the prior 45 µs where the stamps spread by 12); a
+        spread from frame to frame moves many. None with fewer than 8 intervals."""
         out: list[float | None] = []
         for w in self._wheels:
             d = np.diff(np.array([p[0] for p in w]))
             if d.size:
                 d = d[d <= 1.5 * float(np.median(d))]
-            out.append(float(np.std(d) / math.sqrt(2.0)) if d.size >= 8 else None)
+            if d.size >= 8:
+                d = np.delete(d, int(np.argmax(np.abs(d - d.mean()))))
+            out.append(float(np.std(d) / math.sqrt(2.0)) if d.size >= 7 else None)
         return out
 
     def angle_variances(self, t: float, sample_var: Vec) -> Vec:

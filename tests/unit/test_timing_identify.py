@@ -97,7 +97,8 @@ def test_a_flying_start_reads_the_timing_spread_from_the_stamps() -> None:
         if i != 7:  # the right drive lost a frame: that interval is not timing
             init.add_wheel(1, 1.0 + 1e-3 * i + delay[i], 0.0)
     left, right = init.timing_spreads()
-    expected = float(np.std(np.diff(delay)) / np.sqrt(2.0))
+    d = np.diff(delay)  # the interval farthest from the mean left out
+    expected = float(np.std(np.delete(d, np.argmax(np.abs(d - d.mean())))) / np.sqrt(2.0))
     assert left == pytest.approx(expected, rel=1e-9)
     assert 7e-5 < left < 1.5e-4  # the bus's ~0.1 ms, not the 20 µs of the prior
     assert right is not None and 7e-5 < right < 1.5e-4
@@ -105,3 +106,19 @@ def test_a_flying_start_reads_the_timing_spread_from_the_stamps() -> None:
     for i in range(5):
         few.add_wheel(0, 1e-3 * i, 0.0)
     assert few.timing_spreads()[0] is None
+
+
+def test_a_step_of_the_latency_in_the_window_is_no_spread() -> None:
+    """The DMU starts streaming in the window's last millisecond: from then on its pair goes
+    first, and each drive frame is 0.27 ms later. One interval holds that step, a change of
+    latency (δ's), not a spread: the prior is the stamps' 12 µs, not 45."""
+    rng = np.random.default_rng(3)
+    k = np.arange(21)
+    jitter = rng.uniform(-2e-5, 2e-5, k.size)  # ±20 µs: σ 11.5 µs
+    init = FlyingInit()
+    for i in k:
+        init.add_wheel(0, 1.0 + 1e-3 * i + jitter[i] + (2.7e-4 if i == 20 else 0.0), 0.0)
+        init.add_wheel(1, 1.0 + 1e-3 * i + jitter[i], 0.0)
+    left, right = init.timing_spreads()
+    assert left is not None and right is not None
+    assert 6e-6 < left < 2e-5 and 6e-6 < right < 2e-5
