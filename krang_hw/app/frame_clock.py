@@ -166,15 +166,17 @@ class SequenceSteps:
     Across a gap in the DMU's stamps of Δ > ``STEP_S`` the counter moved by m (mod
     ``wrap``). A silent bus loses samples: Δ is (m + k·wrap) sample periods for some k ≥ 0,
     within ``tolerance`` (jitter, and the DMU's crystal against the host's). A step loses
-    none: the step is Δ - m periods. It is one only when every frame's stamp jumps at once
-    (the DMU alone falling silent while the drives go on is no step), and it is placed at
-    the first frame past the jump. The period is the median of the counter's single steps,
-    and nothing is told before ``min_intervals`` of them (a DMU whose counter does not count
-    tells nothing). A step that lands within ``tolerance`` of a whole number of counter
-    wraps (a chance of about 2·tolerance / (wrap · period): 1.6 % at 1 kHz) is taken for a
-    silence."""
+    none: the step is Δ - m periods, and m is 1 (2 if a sample was lost with it: any other m
+    is a counter reset, a robot powered off and on, and no step). It is one only when every
+    frame's stamp jumps at once (the DMU alone falling silent while the drives go on is no
+    step), and it is placed at the first frame past the jump. The period is the median of
+    the counter's single steps, and nothing is told before ``min_intervals`` of them (a DMU
+    whose counter does not count tells nothing). A step that lands within ``tolerance`` of
+    a whole number of counter wraps (a chance of about 2·tolerance / (wrap · period): 1.6 %
+    at 1 kHz) is taken for a silence."""
 
     KEEP = 1024  # single steps of the counter the period is the median of
+    MAX_MOVED = 2  # the counter's move across a step: one sample (and one lost with it)
 
     def __init__(self, dmu_id: int, wrap: int = 256, min_intervals: int = 32) -> None:
         self.dmu_id, self.wrap, self.min_intervals = dmu_id, wrap, min_intervals
@@ -231,6 +233,11 @@ class SequenceSteps:
         k = max(0, round((gap / period - moved) / self.wrap))
         if abs(gap - (moved + k * self.wrap) * period) <= self.tolerance(gap):
             return  # samples lost: a silence
+        if moved > self.MAX_MOVED:
+            # neither: a step loses no sample, so the counter moved by one (two, if one
+            # was lost with it). A counter that jumped elsewhere was reset: the DMU (the
+            # robot) powered off and on across a silence
+            return
         step = gap - moved * period
         if step <= STEP_S:
             return

@@ -211,3 +211,14 @@ def test_the_counter_scan_is_the_same_in_any_chunks(cuts: list[int]) -> None:
     whole = _scan(bus)
     assert sorted(whole) == [1500, 3000]
     assert _scan(bus, tuple(sorted(cuts))) == whole
+
+
+def test_a_counter_reset_across_a_silence_is_no_step() -> None:
+    """The robot powered off for 5 s: every frame stops, and the DMU's counter starts again
+    from 0. Its move across the gap is no whole number of samples, but no step either."""
+    t, ids, dlc, data, key, k = _bus(12000)
+    keep = (k < 1000) | (k >= 6000)
+    t, ids, dlc, data, key, k = (a[keep] for a in (t, ids, dlc, data, key, k))
+    after = (ids == DMU) & (k >= 6000)
+    data[after, 7] = (k[after] - 6000) % 256
+    assert _scan((t, ids, dlc, data, key, k)) == {}
