@@ -387,9 +387,11 @@ class FlyingInit:
             d = np.diff(np.array([p[0] for p in w]))
             if d.size:
                 d = d[d <= 1.5 * float(np.median(d))]
-            if d.size >= 8:
-                d = np.delete(d, int(np.argmax(np.abs(d - d.mean()))))
-            out.append(float(np.std(d) / math.sqrt(2.0)) if d.size >= 7 else None)
+            if d.size < 8:
+                out.append(None)
+                continue
+            d = np.delete(d, int(np.argmax(np.abs(d - d.mean()))))
+            out.append(float(np.std(d) / math.sqrt(2.0)))
         return out
 
     def angle_variances(self, t: float, sample_var: Vec) -> Vec:

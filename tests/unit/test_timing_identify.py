@@ -106,6 +106,10 @@ def test_a_flying_start_reads_the_timing_spread_from_the_stamps() -> None:
     for i in range(5):
         few.add_wheel(0, 1e-3 * i, 0.0)
     assert few.timing_spreads()[0] is None
+    seven = FlyingInit()  # 7 intervals: still too few, the farthest left out or not
+    for i in range(8):
+        seven.add_wheel(0, 1e-3 * i + delay[i], 0.0)
+    assert seven.timing_spreads()[0] is None
 
 
 def test_a_step_of_the_latency_in_the_window_is_no_spread() -> None:
