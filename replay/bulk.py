@@ -32,6 +32,7 @@ from krang_hw.app.frame_clock import SequenceSteps
 from krang_hw.dmu_codec import RATE_ID
 from replay.logs import (
     GZIP_ERRORS,
+    DaemonLogInfo,
     LogFrame,
     LogStats,
     candump_frame,
@@ -219,11 +220,17 @@ def _blocks(f: IO[bytes]) -> Iterator[bytes]:
         yield b"".join(buf)
 
 
+def clock_shifts_of(path: str | Path, info: DaemonLogInfo | None) -> dict[int, float]:
+    """The recording host's wall-clock steps forward in the log at ``path`` (frame ``seq`` →
+    step s, for ``Replay(clock_shifts=...)`` and ``krang play``): a daemon log's own record
+    of them (``info``, from ``daemon_log_info``), else told from the DMU's counter."""
+    return info.clock_shifts if info is not None else clock_steps_from_counter(path)
+
+
 def clock_steps_from_counter(path: str | Path) -> dict[int, float]:
     """A log with no record of the daemon's clock (candump, python-can's formats): the host
     wall clock's steps forward told from the DMU's sample counter (``frame_clock.
-    SequenceSteps``), frame ``seq`` → step s, for ``Replay(clock_shifts=...)``. One pass over
-    the log."""
+    SequenceSteps``), frame ``seq`` → step s. One pass over the log."""
     scan = SequenceSteps(RATE_ID)
     for ch in read_chunks(path):
         scan.feed(ch.t, ch.can_id, ch.dlc, ch.data, ch.seq)

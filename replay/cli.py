@@ -116,7 +116,6 @@ def run(args: argparse.Namespace) -> int:
             replay_kw["constants"] = info.drive_constants()
         replay_kw["begin_seq"] = info.begin_seq
         replay_kw["start_after_seq"] = info.start_after_seq
-        replay_kw["clock_shifts"] = info.clock_shifts
         start = args.start or info.start_mode or "flying"
         print(f"daemon log: its configuration and drive constants, estimator from frame "
               f"{info.begin_seq}, start '{start}'"
@@ -136,15 +135,15 @@ def run(args: argparse.Namespace) -> int:
             return 2
         if found:
             replay_kw["constants"] = found
-        # no monotonic time beside the stamps: the DMU's counter tells a step forward of
-        # the host's clock from a silent bus (frame_clock.SequenceSteps)
-        from replay.bulk import clock_steps_from_counter
+    # the recording host's clock steps forward: a daemon log's record of them; without one
+    # (no monotonic time beside the stamps) the DMU's counter tells a step from a silent bus
+    from replay.bulk import clock_shifts_of
 
-        try:
-            replay_kw["clock_shifts"] = clock_steps_from_counter(args.log)
-        except LogError as e:
-            print(f"krang replay: {e}", file=sys.stderr)
-            return 2
+    try:
+        replay_kw["clock_shifts"] = clock_shifts_of(args.log, info)
+    except LogError as e:
+        print(f"krang replay: {e}", file=sys.stderr)
+        return 2
     # identification is opt-in: the configured timing with the online spread estimate is
     # what the daemon runs, and the latency fit moves the latencies by a few µs at most
     timing = args.timing or "config"

@@ -120,8 +120,8 @@ def _read_candump(p: Path, gz: bool, st: LogStats) -> Iterator[LogFrame]:
             for n, line in enumerate(f, start=1):
                 lf = candump_frame(line, n, st)
                 if lf is not None:
-                    yield LogFrame(lf.frame, lf.tx, st.frames)
-                    st.frames += 1
+                    st.frames += 1  # counted before the consumer may stop at it
+                    yield LogFrame(lf.frame, lf.tx, st.frames - 1)
         except GZIP_ERRORS as e:
             warn_gzip_cut(p, e, st)
 
@@ -302,9 +302,9 @@ def _read_python_can(p: Path, fmt: str, gz: bool, st: LogStats) -> Iterator[LogF
             if not math.isfinite(m.timestamp):
                 st.bad_lines += 1
                 continue
-            yield LogFrame(Frame(m.arbitration_id, bytes(m.data), float(m.timestamp)),
-                           None if m.is_rx is None else not m.is_rx, st.frames)
             st.frames += 1
+            yield LogFrame(Frame(m.arbitration_id, bytes(m.data), float(m.timestamp)),
+                           None if m.is_rx is None else not m.is_rx, st.frames - 1)
 
 
 def _read_mcap(p: Path, gz: bool, st: LogStats) -> Iterator[LogFrame]:

@@ -149,11 +149,11 @@ def _clock_steps(log: str) -> tuple[frozenset[int], dict[int, float]]:
     (frame seq → s): a daemon log's own record of them, else the DMU's counter's."""
     from krang_hw.app.config import KrangConfig
     from krang_hw.protocol import KrangProtocol
-    from replay.bulk import clock_steps_from_counter
+    from replay.bulk import clock_shifts_of
     from replay.logs import daemon_log_info
 
     info = daemon_log_info(log)
     cfg = KrangConfig.loads(info.config_toml, log) if info is not None and info.config_toml \
         else KrangConfig.default()
     own = KrangProtocol(cfg.protocol_config()).own_ids
-    return own, (info.clock_shifts if info is not None else clock_steps_from_counter(log))
+    return own, clock_shifts_of(log, info)
