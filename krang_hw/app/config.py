@@ -339,7 +339,6 @@ def key_docs() -> dict[str, dict[str, str]]:
     toml_sections = {"mechanics": "robot", "drivetrain": "drivetrain", "imu": "imu"}
     section = None
     text = resources.files("estimator").joinpath("reference_robot.toml").read_text()
-    last: dict[str, str] = {}
     for line in text.splitlines():
         stripped = line.strip()
         if stripped.startswith("["):
@@ -347,9 +346,10 @@ def key_docs() -> dict[str, dict[str, str]]:
             continue
         if section and "=" in line and not stripped.startswith("#"):
             key = line.split("=", 1)[0].strip()
-            note = line.split("#", 1)[1].strip() if "#" in line else last.get(section, "")
+            # every key its own comment: one borrowed from the line above said ZZ_w was
+            # about the axle and the LSBs were turn-on biases
+            note = line.split("#", 1)[1].strip() if "#" in line else ""
             docs.setdefault(section, {})[key] = note
-            last[section] = note
     from estimator.ekf import EkfTuning
 
     src = inspect.getsource(EkfTuning)

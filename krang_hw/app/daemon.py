@@ -278,6 +278,7 @@ class Daemon:
         self.opt = options or DaemonOptions()
         self.stop_requested = threading.Event()
         self.exit_reason = ""
+        self.health_errors = 0  # health reports that raised (the main loop runs on)
         self.gate = CommandGate(reject_above_nm=float(config.tables["commands"]
                                                       ["reject_above_nm"]),
                                 max_age_s=float(config.tables["commands"]["max_age_s"]))
@@ -462,15 +463,18 @@ class Daemon:
         est = pipe.est
         if est is not None:
             ekf = est.feed.ekf
-            if ekf.t is None:
+            # read once: the I/O thread sets it to None when the filter restarts (a
+            # divergence), between any two lines here
+            ekf_t = ekf.t
+            if ekf_t is None:
                 # not started, or restarting after a divergence: the same keys, never ok;
                 # what the driver knows of the sensors says which are silent
                 eh = {**_NO_FILTER_FLAGS, "stale": silent_sensors,
                       "restarting": est.feed.restarting}
             else:
-                eh = {**ekf.health(ekf.t), "running": True, "restarting": False}
+                eh = {**ekf.health(ekf_t), "running": True, "restarting": False}
                 # a stalled IMU: silent sensors are stale by the host's clock, not the EKF's
-                silent = time.time() - ekf.t
+                silent = time.time() - ekf_t
                 if silent > ekf.tuning.stale_s:
                     eh["stale"] = sorted(set(eh.get("stale", [])) | {"gyro", "accel"})
                     eh["ok"] = False
@@ -490,7 +494,7 @@ class Daemon:
             if initialized or est.feed.restarting:
                 ok &= bool(eh["ok"])
         h["commands"] = {**self.gate.counts, "last_rejections": list(self.rejections)}
-        h["pipeline"] = dict(pipe.counts)
+        h["pipeline"] = {**pipe.counts, "health_errors": self.health_errors}
         h["gc"] = self.gc.stats()
         h["cpu"] = self.cpu.snapshot()
         h["latency_s"] = pipe.latency.percentiles()
@@ -652,9 +656,16 @@ class Daemon:
                 if self.driver is not None:  # in the I/O thread's next pause (_on_io_idle)
                     self._io_idle.wait(IDLE_WAIT_S)
                 self.gc.collect_young()
-                h = self.health()
-                if self.opt.status_line:
-                    _status_line(h, self.pipe.last_state)
+                try:
+                    h = self.health()
+                except Exception as exc:  # a health bug must not stop the robot's estimates
+                    self.health_errors += 1
+                    if self.health_errors == 1:
+                        print(f"krang run: health report failed ({exc!r}); counted, and "
+                              "the daemon runs on", file=sys.stderr)
+                else:
+                    if self.opt.status_line:
+                        _status_line(h, self.pipe.last_state)
                 next_health += period
                 if next_health < now:
                     next_health = now + period

@@ -165,6 +165,21 @@ def test_the_estimators_flags_say_the_same_keys_with_no_filter_running(run: dict
     assert after["flags"]["running"] and not after["flags"]["restarting"], after["flags"]
     # no step of the host's clock seen where there was none (frame_clock)
     assert after["clock_steps"] == 0 and after["last_clock_step_s"] is None, after
+    assert run["health"]["pipeline"]["health_errors"] == 0
+
+
+def test_a_failing_health_report_is_counted_and_the_daemon_runs_on(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    d = Daemon(KrangConfig.loads(""), DaemonOptions(duration_s=0.35))
+    d.pipe = type("NoPipe", (), {"last_state": None})()  # type: ignore[assignment]
+
+    def broken() -> dict:
+        raise TypeError("a bug in a health field")
+
+    d.health = broken  # type: ignore[method-assign]
+    assert d._loop() == 0 and d.exit_reason == "duration"
+    assert d.health_errors >= 3  # 10 Hz for 0.35 s: every report tried, none stopped it
+    assert capsys.readouterr().err.count("health report failed") == 1
 
 
 def test_only_the_authorized_controller_commands(run: dict) -> None:
