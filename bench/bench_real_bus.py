@@ -50,6 +50,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from estimator.ekf import chi2_quantile  # noqa: E402
+from estimator.params import RobotParams, TorqueDisturbance  # noqa: E402
 from krang_hw.app.bus_recorder import T0, BusTiming, Slip, record, truth_at, write_log  # noqa: E402
 from krang_hw.app.config import KrangConfig  # noqa: E402
 from krang_hw.sim.plant import Push  # noqa: E402
@@ -158,15 +159,24 @@ def _replay(log: Path, cfg: KrangConfig, truth: np.ndarray, p: dict) -> dict:
     return out
 
 
-def one_run(job: tuple[str, float, int, dict, bool, float]) -> dict:
+def one_run(job: tuple[str, float, int, dict, bool, float, dict]) -> dict:
     """One log, replayed with the configured frame timing (what the daemon does online)
     and, with ``identify``, with the timing identified from the log (`krang replay
-    --timing identify`). ``overrides``: [estimator] keys changed from the defaults."""
-    scen, rate, seed, overrides, identify, spread = job
+    --timing identify`). ``overrides``: [estimator] keys changed from the defaults;
+    ``plant``: the simulated robot's differences from the reference (``disturbance``:
+    (abs N·m, rel) of its wheel-torque disturbance; ``heavier``: its body's mass and
+    moments scaled by that factor, the model left as it is)."""
+    scen, rate, seed, overrides, identify, spread, plant = job
     p = plan(scen, seed)
+    dist: TorqueDisturbance | str = "reference"
+    if "disturbance" in plant:
+        ref = TorqueDisturbance.reference()
+        dist = TorqueDisturbance(*plant["disturbance"], corr_s=ref.corr_s)
+    robot = (RobotParams.reference().scaled(mass=plant["heavier"]) if "heavier" in plant
+             else None)
     rec = record(p["duration"], p["profile"], p["pushes"], seed=seed, imu_rate_hz=rate,
                  timing=BusTiming(ready_spread_s=spread), slip=p["slip"],
-                 initial_pitch=p["phi0"])
+                 initial_pitch=p["phi0"], disturbance=dist, plant_robot=robot)
     cfg = KrangConfig.default()
     cfg.tables["estimator"].update(overrides)
     identified, fit = None, None
@@ -266,6 +276,11 @@ def main() -> None:
                     help="an [estimator] key changed from the defaults (repeatable)")
     ap.add_argument("--no-identify", action="store_true",
                     help="only the configured timing (no identified-timing replay)")
+    ap.add_argument("--plant-disturbance", metavar="ABS,REL",
+                    help="the plant's wheel-torque disturbance, N·m and fraction of the "
+                         "torque (default: the reference robot's [disturbance])")
+    ap.add_argument("--plant-heavier", type=float, metavar="F",
+                    help="the plant's body mass and moments times F (the model stays)")
     ap.add_argument("--ready-spread", type=float, default=0.0, metavar="S",
                     help="each frame ready a further uniform 0..S s late (default 0: the "
                          "documented bus; 2e-4 is the stress variant of docs/results.md)")
@@ -277,7 +292,12 @@ def main() -> None:
         overrides[k] = list(val) if isinstance(val, tuple | list) else float(val)
     out = Path(args.out)
     (out / "real_bus_runs").mkdir(parents=True, exist_ok=True)
-    jobs = [(s, float(r), seed, overrides, not args.no_identify, args.ready_spread)
+    plant: dict = {}
+    if args.plant_disturbance:
+        plant["disturbance"] = tuple(float(v) for v in args.plant_disturbance.split(","))
+    if args.plant_heavier:
+        plant["heavier"] = args.plant_heavier
+    jobs = [(s, float(r), seed, overrides, not args.no_identify, args.ready_spread, plant)
             for seed in range(args.runs) for s in args.scenarios.split(",")
             for r in args.rates.split(",")]
 
@@ -292,6 +312,8 @@ def main() -> None:
             path_of((res["scenario"], res["rate"], res["seed"])).write_bytes(pickle.dumps(res))
     if overrides:
         print(f"[estimator] overrides: {overrides}")
+    if plant:
+        print(f"plant: {plant}")
     results = [pickle.loads(path_of(j).read_bytes()) for j in jobs]
     lines = [f"# Real-bus Monte Carlo, {args.runs} runs per scenario "
              f"({time.perf_counter() - t0:.0f} s), frames' ready spread "
