@@ -120,10 +120,13 @@ class EkfTuning:
     # small: shoves raise it through the push alarm (below), so quiet driving is not
     # estimated with a shove's uncertainty; its average over a few seconds is what φ cannot
     # be told from (2 N at 0.9 m is 0.18° of tilt), so it bounds a flying start's φ: worst
-    # of 10 runs at 200 Hz 0.114° at 5 N, 0.085° at 2 N (with the alarm's level kept); at
-    # 0.5 N (4 runs per scenario) flying starts' worst φ RMSE 0.050° → 0.017°, and
-    # krang-drive-1's innovations 370 nats likelier (docs/results.md, "The process noise")
-    push_sigma: float = 0.5  # N, stationary spread of the push force
+    # of 10 runs at 200 Hz 0.114° at 5 N, 0.085° at 2 N (with the alarm's level kept).
+    # At 1 N (10 runs a scenario) flying starts' worst φ RMSE 0.077° → 0.043° and
+    # krang-drive-1's innovations 241 nats likelier; 0.5 N does better still on a robot
+    # as modelled (0.026°, 388 nats) but the push is also where a centre of mass higher
+    # than the model's goes: with it 5 % higher, recover_tilt's φ RMSE 0.064° at 2 N,
+    # 0.087° at 1 N, 0.124° at 0.5 N (docs/results.md, "The process noise")
+    push_sigma: float = 1.0  # N, stationary spread of the push force
     push_time_s: float = 0.3  # its correlation time
     push_point: tuple[float, float, float] = (0.0, 0.9, 0.0)  # m, x1y1z1
     # small: the model is trusted, which is what makes the accelerometer bias along the
@@ -171,9 +174,9 @@ class EkfTuning:
     # 12.4 at 200 Hz, where fewer samples in the 10 ms smooth it less
     push_alarm_probability: float = 1e-4
     push_alarm_s: float = 0.01  # s, smoothing
-    # 160,000 × (0.5 N)²: the alarm's level, (200 N)² over the correlation time, as before
-    # (at 10,000 with 0.5 N, (50 N)², shoves gated more: worst 0.63 → 0.88 %)
-    push_alarm_gain: float = 160000.0  # × the push force's process noise during the alarm
+    # 40,000 × (1 N)²: the alarm's level, (200 N)² over the correlation time, as before
+    # (0.5 N at 10,000, (50 N)², gated shoves more: worst 0.63 → 0.88 %)
+    push_alarm_gain: float = 40000.0  # × the push force's process noise during the alarm
     # 300 × 0.05 N·m = 15 N·m a wheel, a yaw moment of 15 × L / R ≈ 42 N·m between the two:
     # a 100-N side shove at the push point 0.2-0.4 m ahead of or behind the axle (the body
     # leaning). At 20 a side shove locked the gyro out for the 30 ms until its recovery; at
