@@ -22,6 +22,8 @@ import numpy as np
 
 __all__ = ["read_run", "run_pipeline_demo"]
 
+KEEP_RUNS = 3  # the demo's logs kept from earlier runs (demo-out/logs)
+
 
 def _free_port() -> int:
     with socket.socket() as s:
@@ -100,8 +102,11 @@ def run_pipeline_demo(out_dir: str | Path = "demo-out", duration_s: float = 24.0
     out = Path(out_dir).resolve()
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
-    for old in logs.glob("*.mcap"):
+    # the last few runs' logs stay (a run that went wrong can be replayed after the next
+    # one), older ones go: 15 MB a run
+    for old in sorted(logs.glob("*.mcap"))[:-KEEP_RUNS]:
         old.unlink()
+    before = set(logs.glob("*.mcap"))
     port = _free_port()
     cfg_path = out / "demo.toml"
     cfg_path.write_text(
@@ -146,7 +151,7 @@ def run_pipeline_demo(out_dir: str | Path = "demo-out", duration_s: float = 24.0
         except subprocess.TimeoutExpired:
             ctl.kill()
     wall = time.monotonic() - t0
-    files = sorted(logs.glob("*.mcap"))
+    files = sorted(set(logs.glob("*.mcap")) - before)  # this run's
     if rc != 0 or not files:
         print(f"krang demo: the daemon exited with {rc}; see the lines above", file=sys.stderr)
         return 1
