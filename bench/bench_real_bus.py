@@ -42,6 +42,7 @@ import pickle
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -169,9 +170,10 @@ def one_run(job: tuple[str, float, int, dict, bool, float, dict]) -> dict:
     scen, rate, seed, overrides, identify, spread, plant = job
     p = plan(scen, seed)
     dist: TorqueDisturbance | str = "reference"
-    if "disturbance" in plant:
-        ref = TorqueDisturbance.reference()
-        dist = TorqueDisturbance(*plant["disturbance"], corr_s=ref.corr_s)
+    if "disturbance" in plant:  # its correlation time stays the reference's
+        abs_nm, rel = plant["disturbance"]
+        dist = replace(TorqueDisturbance.reference(), torque_abs_sigma=abs_nm,
+                       torque_rel_sigma=rel)
     robot = (RobotParams.reference().scaled(mass=plant["heavier"]) if "heavier" in plant
              else None)
     rec = record(p["duration"], p["profile"], p["pushes"], seed=seed, imu_rate_hz=rate,
