@@ -115,6 +115,12 @@ class EkfTuning:
     torque_common_sigma: float = 0.02  # of the commanded torque, both wheels alike
     friction_sigma: float = 0.002  # N·m·s/rad × |wheel rate relative to the body|
     torque_corr_s: float = 0.02  # s
+    # no torque command or measured current for this long (the bus or the log silent):
+    # the held torque's disturbance spread grows to torque_unknown_sigma. Longer than the
+    # drives' current TPDO period (1 ms by default; or the controller's command period when
+    # the TPDOs carry no current)
+    torque_stale_s: float = 0.005  # s without a torque command or current: torque unknown
+    torque_unknown_sigma: float = 2.0  # N·m per wheel, the unknown torque's spread
     efficiency_walk: float = 2e-4  # 1/√s (η, b: nearly constant; temperature, wear)
     friction_walk: float = 2e-3  # N·m·s/rad/√s
     # small: shoves raise it through the push alarm (below), so quiet driving is not
@@ -198,6 +204,10 @@ class EkfTuning:
     min_predict_s: float = 2e-4  # closer samples are applied without a predict
     max_step_s: float = 2e-3  # longer gaps are integrated in steps of this
     stale_s: float = 0.05  # a sensor silent for longer is reported stale
+    # no measurement at all for longer (bus or log silent, the controller's torques unseen):
+    # the feed starts the filter again in flight rather than keep an open-loop prediction
+    # of a balancing robot (a 30-ms gap is followed; 0.5 s left φ 6° off, σ 0.04°)
+    restart_after_gap_s: float = 0.1  # s without any measurement: restart in flight
     # initial spreads; φ and the biases are replaced by StandingInit.covariance when given
     init_sigma: tuple[float, ...] = (1e-4,  # SI, per state (docs/estimator.md)
                                       1e-4, 3e-3, 0.02, 0.02, 0.02,
@@ -883,6 +893,12 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
     def push_alarm(self) -> bool:
         """The push alarm is raised (``ekf_cycle._push_detector``)."""
         return bool(self._is[cyc.IS_PUSH_ALARM])
+
+    @property
+    def zero_rates(self) -> tuple[float, float]:
+        """rad/s, each wheel's rate to the body where the encoders' zero was taken (0 after
+        a standing start)."""
+        return float(self._tc[kern.ZERO_RATE]), float(self._tc[kern.ZERO_RATE + 1])
 
     @property
     def encoder_offset(self) -> list[float]:

@@ -63,6 +63,8 @@ CC_LATENCY_HOLD_BELOW = _cc.field()  # rad/s, the tuning's latency_hold_below_ra
 CC_LATENCY_HOLD_AVG = _cc.field()  # s, the tuning's latency_hold_avg_s
 CC_RECOVER_MAX_SIGMA = _cc.field(N)  # SI per state
 CC_RECOVER_MASK = _cc.field(N_SLOTS * N)  # 1: a recovery of that slot inflates the state
+CC_TORQUE_STALE = _cc.field()  # s, the tuning's torque_stale_s
+CC_TORQUE_UNKNOWN = _cc.field()  # N·m, the tuning's torque_unknown_sigma
 CC_ADAPT_TAU = _cc.field()  # s, time constant of the encoders' timing-spread estimate; 0: off
 CC_ADAPT_VAR = _cc.field(2)  # s², its floor and cap
 CC_SIZE = _cc.size
@@ -94,6 +96,7 @@ FS_ADAPT_N = _fs.field(2)  # the number of timing-spread samples so far, per enc
 # reference), and s, when that average was last moved; NaN: none yet
 FS_RATE_AVG = _fs.field(2)
 FS_RATE_AVG_T = _fs.field()
+FS_TAU_T = _fs.field()  # s, the time of the torque information in use; NaN: none yet
 FS_SIZE = _fs.size
 
 _is = _Layout()
@@ -128,6 +131,7 @@ def new_state() -> tuple[Vec, NDArray[np.int64], Vec, Vec, Vec]:
     fs[FS_ADAPT_T:FS_ADAPT_T + 2] = math.nan
     fs[FS_RATE_AVG:FS_RATE_AVG + 2] = math.nan
     fs[FS_RATE_AVG_T] = math.nan
+    fs[FS_TAU_T] = math.nan
     return (fs, np.zeros(IS_SIZE, dtype=np.int64), np.zeros((PEND_CAP, 3)),
             np.zeros((2, SEEN_CAP, 2)), np.zeros((N_SLOTS, OUT_SIZE)))
 
@@ -146,6 +150,8 @@ def constants(tuning: object, recover_states: tuple[NDArray[np.int64], ...],
     cc[CC_PUSH_ALARM_TORQUE_GAIN] = tuning.push_alarm_torque_gain  # type: ignore[attr-defined]
     cc[CC_PUSH_ALARM_HOLD] = tuning.push_alarm_hold_s  # type: ignore[attr-defined]
     cc[CC_TORQUE_ABS] = tuning.torque_abs_sigma  # type: ignore[attr-defined]
+    cc[CC_TORQUE_STALE] = tuning.torque_stale_s  # type: ignore[attr-defined]
+    cc[CC_TORQUE_UNKNOWN] = tuning.torque_unknown_sigma  # type: ignore[attr-defined]
     cc[CC_LATENCY_HOLD_BELOW] = tuning.latency_hold_below_rad_s  # type: ignore[attr-defined]
     cc[CC_LATENCY_HOLD_AVG] = tuning.latency_hold_avg_s  # type: ignore[attr-defined]
     cc[CC_RECOVER_MAX_SIGMA:CC_RECOVER_MAX_SIGMA + N] = recover_max_sigma
@@ -179,6 +185,26 @@ def advance(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F: Ve
     dt = t - fs[FS_T]
     if dt < cc[CC_MIN_PREDICT]:
         return
+    stale_from = fs[FS_TAU_T] + cc[CC_TORQUE_STALE]
+    if not t > stale_from:  # also with no torque information yet (NaN)
+        _steps(mc, tc, cc, x, P, tau, lin, F, Q, fs, ist, t)
+        return
+    if stale_from - fs[FS_T] >= cc[CC_MIN_PREDICT]:
+        _steps(mc, tc, cc, x, P, tau, lin, F, Q, fs, ist, stale_from)
+    # no torque seen for torque_stale_s: the bus or the log fell silent, and the controller's
+    # commands with it. The torque held since is a guess; its disturbance grows to
+    # torque_unknown_sigma (krang-drive-1's commands change by 0.65 N·m (std) in 30 ms,
+    # 1.9 N·m in 100 ms), so the filter's covariance says what the gap cost.
+    stale = tc.copy()
+    stale[kern.TORQUE_ABS] = max(tc[kern.TORQUE_ABS], cc[CC_TORQUE_UNKNOWN])
+    _steps(mc, stale, cc, x, P, tau, lin, F, Q, fs, ist, t)
+
+
+@njit(cache=True)
+def _steps(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F: Vec, Q: Vec,
+           fs: Vec, ist: NDArray[np.int64], t: float) -> None:
+    """Predict to ``t`` s in steps of at most max_step_s."""
+    dt = t - fs[FS_T]
     n = max(1, math.ceil(dt / cc[CC_MAX_STEP] - 1e-9))
     kern.predict(mc, tc, x, P, tau, dt / n, n, F, Q, lin)
     ist[IS_PREDICTS] += n
@@ -193,6 +219,7 @@ def _apply_oldest(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec,
     advance(mc, tc, cc, x, P, tau, lin, F, Q, fs, ist, pend[k, 0])
     tau[0] = pend[k, 1]
     tau[1] = pend[k, 2]
+    fs[FS_TAU_T] = pend[k, 0]
     ist[IS_PEND_HEAD] = (k + 1) % PEND_CAP
     ist[IS_PEND_LEN] -= 1
 
@@ -224,6 +251,8 @@ def set_torque(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F:
     if math.isnan(fs[FS_T]) or t <= fs[FS_T]:
         tau[0] = tau_l
         tau[1] = tau_r
+        if not t <= fs[FS_TAU_T]:  # the newest information (also the first: NaN)
+            fs[FS_TAU_T] = t
         return
     n = ist[IS_PEND_LEN]
     if n > 0:
@@ -608,6 +637,10 @@ def torque_measured(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Ve
     last = ts[TS_LAST_COMMAND_T]
     if not math.isnan(last) and t - last <= ts[TS_TIMEOUT]:
         ti[TI_MEASURED_IGNORED] += 1
+        # ... but it says the drive applies the held command still: the torque is known
+        # (not once ahead of the filter: a gap before it would then not count as one)
+        if t <= fs[FS_T] and not t <= fs[FS_TAU_T]:
+            fs[FS_TAU_T] = t
         return False
     k = ts[TS_PER_AMP]
     set_torque(mc, tc, cc, x, P, tau, lin, F, Q, fs, ist, pend, t, i_l * k, i_r * k)

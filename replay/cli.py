@@ -310,6 +310,12 @@ def _print_summary(s: dict[str, object], stats: LogStats, wall: float) -> None:
     print(f"  filter start: {s['start_kind']} at {s['started_at_s'] or 0.0:.3f} s; "
           f"{s['rows']} estimates; bus load {s['bus_load_percent']:.1f}% "
           "(worst-case stuffing)", file=err)
+    feed = s["feed"]
+    if feed["restarts"]:  # type: ignore[index]
+        gaps = feed["gap_restarts"]  # type: ignore[index]
+        print(f"  restarted in flight {feed['restarts']}×: {gaps} after a gap of more than "  # type: ignore[index]
+              f"restart_after_gap_s without any measurement, "
+              f"{feed['restarts'] - gaps} after diverging", file=err)  # type: ignore[index]
     for name, d in s["sensors"].items():  # type: ignore[union-attr]
         lo, hi = d["nis_band_95"]
         print(f"  {name:13s} {d['updates']:7d} updates, gated {d['gated']:5d} "

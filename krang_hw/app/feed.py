@@ -81,6 +81,27 @@ class Estimate:
     torque_source: str
 
 
+@dataclass(frozen=True)
+class _EncodersBefore:
+    """What the encoders' model of a filter that a gap stopped said, before it is forgotten:
+    the zero (rad), c, ζ (rad), the latency errors δ (s), the wheel rates ω₀ the zero was
+    taken at (rad/s) and the slips' offsets (rad)."""
+
+    zero: tuple[float, float]
+    c: float
+    zeta: float
+    delta: tuple[float, float]
+    omega0: tuple[float, float]
+    offset: tuple[float, float]
+
+    @classmethod
+    def of(cls, ekf: KrangEkf, ff: NDArray[np.float64]) -> _EncodersBefore:
+        x, zr = ekf.x, ekf.zero_rates
+        off = ekf.encoder_offset
+        return cls((float(ff[fk.FF_ZERO]), float(ff[fk.FF_ZERO + 1])), float(x[15]),
+                   float(x[20]), (float(x[18]), float(x[19])), zr, (off[0], off[1]))
+
+
 class EstimatorFeed:
     """Events in, estimates out. ``on_event`` returns True when the filter was updated."""
 
@@ -105,11 +126,16 @@ class EstimatorFeed:
         # encoders' zero, the last positions, currents and commands, counts
         self.ff, self.fc = fk.new_state(
             (float(tn.encoder_latency_s[0]), float(tn.encoder_latency_s[1])),
-            tn.imu_latency_s, MIN_SAMPLE_SPACING_S, tn.stale_s)
+            tn.imu_latency_s, MIN_SAMPLE_SPACING_S, tn.stale_s,
+            tn.restart_after_gap_s)
         self._v = np.zeros(6)
         self._out = np.empty(kern.OUT_SIZE)
         self._restarts_seen = 0  # fc[C_RESTARTS] when last restarted
         self._restarting = False  # diverged: the next start is a flying one
+        self._gaps_seen = 0  # fc[C_GAP_RESTARTS] when last restarted
+        # a restart after a gap: the encoders' model before it (their angles still say the
+        # pose); None after a divergence
+        self._before: _EncodersBefore | None = None
         fk.warm_up(self.ekf.kernel_arrays(), self.torque.ts, self.torque.ti, self.ff, self.fc)
 
     @property
@@ -174,7 +200,10 @@ class EstimatorFeed:
         self.ff[fk.FF_ZERO], self.ff[fk.FF_ZERO + 1] = float(zero[0]), float(zero[1])
         if self._restarting:
             self._restarting = False
-            self._go_on_from_kept()
+            if self._before is not None:
+                self._go_on_from_encoders(self._before)
+            else:
+                self._go_on_from_kept()
         self.start_kind = "flying"
         est = self.estimate()
         assert est is not None
@@ -196,8 +225,38 @@ class EstimatorFeed:
         self.ff[fk.FF_ZERO] -= br * x0 - bl * psi0
         self.ff[fk.FF_ZERO + 1] -= br * x0 + bl * psi0
 
+    def _go_on_from_encoders(self, before: _EncodersBefore) -> None:
+        """x and ψ of a restart after a gap: what the encoders rolled through it. Each
+        encoder's reading against the zero from before the gap is the old model's
+        BR x ± BL (ψ + ζ) + φ + c - (ω - ω₀) δ + its slips' offset (``ekf_kernel.
+        _wheel_row``), with that model's c, ζ, δ, ω₀ and offsets and the new start's φ and
+        wheel rates ω. Across 0.5 s of krang-drive-1 cut out, the kept rates put x 5.2 cm
+        and ψ 12° off."""
+        ekf, ff = self.ekf, self.ff
+        br, bl = ekf.wheel_geometry()
+        omega = ekf.zero_rates  # the new start's, where its zero was taken
+        rel = [float(ff[fk.FF_ZERO + i]) - before.zero[i] - before.offset[i]
+               + (omega[i] - before.omega0[i]) * before.delta[i] for i in (0, 1)]
+        x0 = (0.5 * (rel[0] + rel[1]) - float(ekf.x[2]) - before.c) / br
+        psi0 = 0.5 * (rel[1] - rel[0]) / bl - before.zeta
+        ekf.x[0], ekf.x[1] = x0, psi0
+        # x took the new start's φ error with it, σ_φ / BR: an offset of x against the
+        # encoders' c (δx = 1/BR, δc = -1) that their readings cannot see, so that the
+        # first encoder update does not take it away again
+        var = float(ekf.P[2, 2])
+        ekf.P[0, 0] += var / (br * br)
+        ekf.P[15, 15] += var
+        ekf.P[0, 15] -= var / br
+        ekf.P[15, 0] -= var / br
+        ff[fk.FF_ZERO] -= br * x0 - bl * psi0
+        ff[fk.FF_ZERO + 1] -= br * x0 + bl * psi0
+
     def _diverged(self) -> None:
-        """feed_event stopped a diverged filter: forget this start and restart in flight."""
+        """feed_event stopped a diverged filter (or one that a gap stopped): forget this
+        start and restart in flight."""
+        gap = int(self.fc[fk.C_GAP_RESTARTS]) != self._gaps_seen
+        self._gaps_seen = int(self.fc[fk.C_GAP_RESTARTS])
+        self._before = _EncodersBefore.of(self.ekf, self.ff) if gap else None
         self._restarts_seen = int(self.fc[fk.C_RESTARTS])
         self.ekf.forget()
         self.flying = FlyingInit(window_s=self.flying.window_s)

@@ -44,20 +44,22 @@ FF_MIN_SPACING = _ff.field()  # s, feed.MIN_SAMPLE_SPACING_S
 FF_OK_BUCKET = _ff.field()  # the OK_EVERY_S bucket the health flag was evaluated in; NaN
 FF_OK = _ff.field()  # 1.0: that flag was ok
 FF_STALE_S = _ff.field()  # s, the tuning's stale_s
+FF_MAX_GAP = _ff.field()  # s, the tuning's restart_after_gap_s
+FF_LAST_MEAS_T = _ff.field()  # s, the last measurement the running filter took; NaN: none
 # after the last update that had not diverged: x, ψ, ẋ, ψ̇ (m, rad, m/s, rad/s) and its time
 FF_KEPT = _ff.field(4)
 FF_KEPT_T = _ff.field()  # s
 FF_SIZE = _ff.size
 COUNTS = ("imu_updates", "position_updates", "currents", "commands", "late_dropped",
-          "before_init", "other", "bunched", "restarts")
+          "before_init", "other", "bunched", "restarts", "gap_restarts")
 (C_IMU, C_POSITION, C_CURRENTS, C_COMMANDS, C_LATE, C_BEFORE_INIT, C_OTHER, C_BUNCHED,
- C_RESTARTS) = range(len(COUNTS))
+ C_RESTARTS, C_GAP_RESTARTS) = range(len(COUNTS))
 
 _GYRO_ACCEL = (1 << cyc.GYRO) | (1 << cyc.ACCEL)
 
 
 def new_state(lat_enc: tuple[float, float], lat_imu: float, min_spacing_s: float,
-              stale_s: float) -> tuple[Vec, NDArray[np.int64]]:
+              stale_s: float, max_gap_s: float = math.inf) -> tuple[Vec, NDArray[np.int64]]:
     """(ff, fc) of a feed that has seen nothing."""
     ff = np.zeros(FF_SIZE)
     ff[FF_LAT_ENC:FF_LAT_ENC + 2] = lat_enc
@@ -68,22 +70,46 @@ def new_state(lat_enc: tuple[float, float], lat_imu: float, min_spacing_s: float
     ff[FF_OK_BUCKET] = math.nan
     ff[FF_KEPT_T] = math.nan
     ff[FF_STALE_S] = stale_s
+    ff[FF_MAX_GAP] = max_gap_s
+    ff[FF_LAST_MEAS_T] = math.nan
     return ff, np.zeros(len(COUNTS), dtype=np.int64)
 
 
 @njit(cache=True)
+def _lost(fs: Vec, ff: Vec, fc: NDArray[np.int64]) -> int:
+    """The filter stops: not initialized any more, the event is the first of a new flying
+    start (the caller's, as before the first start; x and ψ go on from FF_KEPT)."""
+    fs[cyc.FS_T] = math.nan
+    ff[FF_LAST_MEAS_T] = math.nan
+    fc[C_RESTARTS] += 1
+    return PRE_INIT
+
+
+@njit(cache=True)
+def _after_gap(fs: Vec, ff: Vec, fc: NDArray[np.int64], tm: float) -> bool:
+    """A measurement at ``tm`` s after more than restart_after_gap_s without any: the bus
+    or the log fell silent, and with it the controller's torques. Predicted open-loop
+    across the gap, a balancing robot's estimate is not worth keeping (0.5 s of
+    krang-drive-1 cut out: φ 6.2° off with σ 0.04°, ψ̇ 60 °/s off): it starts again in
+    flight from what the sensors say after the gap."""
+    if tm - ff[FF_LAST_MEAS_T] > ff[FF_MAX_GAP]:
+        fc[C_GAP_RESTARTS] += 1
+        _lost(fs, ff, fc)
+        return True
+    return False
+
+
+@njit(cache=True)
 def _applied(m: int, x: Vec, P: Vec, fs: Vec, ff: Vec, fc: NDArray[np.int64],
-             counter: int) -> int:
+             counter: int, tm: float) -> int:
     if m == cyc.LATE:  # too old: the EKF dropped it
         fc[C_LATE] += 1
         return IGNORED
     fc[counter] += 1
-    if cyc.diverged(x, P):
-        # lost for good: not initialized any more, this event is the first of a new flying
-        # start (the caller's, as before the first start; x and ψ go on from FF_KEPT)
-        fs[cyc.FS_T] = math.nan
-        fc[C_RESTARTS] += 1
-        return PRE_INIT
+    if cyc.diverged(x, P):  # lost for good
+        return _lost(fs, ff, fc)
+    if not tm <= ff[FF_LAST_MEAS_T]:  # the newest (also when NaN: the first)
+        ff[FF_LAST_MEAS_T] = tm
     ff[FF_KEPT], ff[FF_KEPT + 1], ff[FF_KEPT + 2], ff[FF_KEPT + 3] = x[0], x[1], x[3], x[4]
     ff[FF_KEPT_T] = fs[cyc.FS_T]
     return UPDATED
@@ -110,19 +136,22 @@ def feed_event(e: tuple, ts: Vec, ti: NDArray[np.int64], ff: Vec, fc: NDArray[np
         if math.isnan(fs[cyc.FS_T]):
             return PRE_INIT
         z = np.zeros(N_SENSOR_ROWS)
+        tm = t - (ff[FF_LAT_IMU] if kind == EV_IMU else ff[FF_LAT_ENC + side])
+        if _after_gap(fs, ff, fc, tm):
+            return PRE_INIT
         if kind == EV_IMU:
             off_g, off_a = SENSOR_OFFSETS[cyc.GYRO], SENSOR_OFFSETS[cyc.ACCEL]
             for i in range(3):
                 z[off_g + i] = v[i]
                 z[off_a + i] = v[3 + i]
             m = cyc.update(mc, tc, cc, x, P, tau, lin, F, Q, K, stats, last_t, fs, ist, pend,
-                           seen, outs, z, _GYRO_ACCEL, t - ff[FF_LAT_IMU], out)
-            return _applied(m, x, P, fs, ff, fc, C_IMU)
+                           seen, outs, z, _GYRO_ACCEL, tm, out)
+            return _applied(m, x, P, fs, ff, fc, C_IMU, tm)
         slot = cyc.ENC_L + side
         z[SENSOR_OFFSETS[slot]] = v[0] - ff[FF_ZERO + side]
         m = cyc.update(mc, tc, cc, x, P, tau, lin, F, Q, K, stats, last_t, fs, ist, pend,
-                       seen, outs, z, 1 << slot, t - ff[FF_LAT_ENC + side], out)
-        return _applied(m, x, P, fs, ff, fc, C_POSITION)
+                       seen, outs, z, 1 << slot, tm, out)
+        return _applied(m, x, P, fs, ff, fc, C_POSITION, tm)
     if kind == EV_CURRENT:
         fc[C_CURRENTS] += 1
         ff[FF_CURRENT + side] = v[0]

@@ -62,6 +62,10 @@ watchdog_s = {0.05 * scale}
 drive_timeout_s = {0.25 * scale}
 [imu]
 rate_hz = 100.0
+[estimator]
+# the guest's slowed world: frames {scale}× further apart than the bus sends them
+restart_after_gap_s = {0.1 * scale}
+torque_stale_s = {0.05 * scale}
 [commands]
 max_age_s = {0.5 * scale}
 [daemon]

@@ -500,3 +500,37 @@ def test_the_common_torque_error_moves_the_pitch_not_the_yaw() -> None:
     unequal = q(0.02, (10.0, -4.0)) - q(0.0, (10.0, -4.0))
     assert unequal[0, 1] == unequal[1, 0] == pytest.approx(0.02**2 * 10.0 * -4.0 * g)
     assert np.all(np.linalg.eigvalsh(q(0.02, (10.0, -4.0))) > 0.0)
+
+
+def _d_variance_after(t_end: float, torque_times: tuple[float, ...],
+                      currents_at: tuple[float, ...] = ()) -> float:
+    """P of d_L after predicting from 0 to ``t_end`` s in 1-ms steps, with torque commands
+    (and measured currents, through ``TorqueInput``) at the given times (s)."""
+    from estimator.online import TorqueInput
+
+    ekf = KrangEkf(ROBOT, IMU)
+    ekf.initialize(0.0, 0.0, np.zeros(3))
+    torque = TorqueInput(ekf, DRIVE.wheel_torque_per_amp())
+    ekf.set_torque(0.0, (1.0, 1.0))
+    torque.commanded(0.0, (1.0, 1.0))
+    for k in range(1, round(t_end * 1000) + 1):
+        t = k * 1e-3
+        ekf.predict_to(t)
+        if any(abs(t - s) < 1e-9 for s in torque_times):
+            torque.commanded(t, (1.0, 1.0))
+        if any(abs(t - s) < 1e-9 for s in currents_at):
+            torque.measured(t, (0.8, 0.8))
+    return float(ekf.P[16, 16])
+
+
+def test_a_torque_not_seen_for_torque_stale_s_becomes_unknown() -> None:
+    """Commands every millisecond keep the torque disturbance's spread at its quiet level;
+    with none for 50 ms (the bus silent) it grows to torque_unknown_sigma; measured currents
+    that say the drive still applies the held command keep it known."""
+    tn = EkfTuning()
+    quiet = _d_variance_after(0.05, tuple(k * 1e-3 for k in range(1, 51)))
+    assert quiet < (3 * tn.torque_abs_sigma) ** 2
+    silent = _d_variance_after(0.05, ())
+    assert silent > 0.5 * tn.torque_unknown_sigma ** 2
+    held = _d_variance_after(0.05, (), currents_at=tuple(k * 1e-3 for k in range(1, 51)))
+    assert held == pytest.approx(quiet, rel=0.05)

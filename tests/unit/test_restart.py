@@ -46,6 +46,18 @@ def _rows(rep: Replay, log: Path, poison_at: float | None = None) -> list[Row]:
     return rows
 
 
+def _assert_batched_is_the_same(log: Path, rep: Replay, rows: list[Row]) -> None:
+    """Replay's compiled batched loop on ``log`` makes the same counts and estimates, bit
+    for bit, as ``rep`` frame by frame."""
+    bat = Replay(start="flying")
+    got: list[Row] = []
+    bat.run_batched(read_chunks(log),
+                    on_rows=lambda b: got.extend(b.row(i) for i in range(len(b))))
+    assert bat.feed.counts == rep.feed.counts
+    assert [(r.t, r.state.tobytes(), r.sigma.tobytes()) for r in got] == [
+        (r.t, r.state.tobytes(), r.sigma.tobytes()) for r in rows]
+
+
 def test_a_non_finite_state_restarts_the_filter_in_flight(rec: Recording, tmp_path: Path) -> None:
     log = write_log(tmp_path / "drive.log", rec.lines)
     rep = Replay(start="flying")
@@ -105,13 +117,7 @@ def test_a_log_too_slow_to_be_physical_never_gives_an_impossible_state(
     assert np.isfinite(st).all()
     assert np.max(np.abs(st[:, 2])) <= cyc.PHI_LIMIT
     assert np.max(np.abs(st[:, 3])) <= cyc.SPEED_LIMIT
-    bat = Replay(start="flying")
-    got: list[Row] = []
-    bat.run_batched(read_chunks(log),
-                    on_rows=lambda b: got.extend(b.row(i) for i in range(len(b))))
-    assert bat.feed.counts == rep.feed.counts
-    assert [(r.t, r.state.tobytes(), r.sigma.tobytes()) for r in got] == [
-        (r.t, r.state.tobytes(), r.sigma.tobytes()) for r in rows]
+    _assert_batched_is_the_same(log, rep, rows)
 
 
 def test_the_daemons_frame_path_restarts_at_the_same_frame_as_replay(
@@ -137,3 +143,39 @@ def test_the_daemons_frame_path_restarts_at_the_same_frame_as_replay(
             got.append((e.t, e.state.tobytes()))
     assert est.feed.counts["restarts"] == 1
     assert got == want
+
+
+def _cut(lines: list[str], start: float, length: float) -> list[str]:
+    """The log without any frame for ``length`` s from ``start`` s after its first."""
+    t0 = float(_STAMP.match(lines[0]).group(1))  # type: ignore[union-attr]
+    return [ln for ln in lines
+            if not start <= float(_STAMP.match(ln).group(1)) - t0 < start + length]  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize("length, restarts", [(0.03, 0), (0.5, 1)])
+def test_a_gap_in_the_bus_restarts_the_filter_only_when_long(
+        rec: Recording, tmp_path: Path, length: float, restarts: int) -> None:
+    """No frame for 0.5 s while driving and turning (the bus down, the controller's torques
+    unseen): the filter starts again in flight after it, and x and ψ go on from what the
+    encoders rolled through the gap. 30 ms is followed without a restart. The batched loop
+    makes the same restarts bit for bit."""
+    log = write_log(tmp_path / "gap.log", _cut(rec.lines, 1.5, length))
+    rep = Replay(start="flying")
+    rows = _rows(rep, log)
+    assert rep.feed.counts["gap_restarts"] == restarts
+    assert rep.feed.counts["restarts"] == restarts
+    t = np.array([r.t_frame for r in rows])
+    st = np.array([r.state for r in rows])
+    sig = np.array([r.sigma for r in rows])
+    err = st - truth_at(rec.truth, t)
+    after = t >= rep.t0 + 1.5 + length
+    k = int(np.argmax(after))  # the first estimate after the gap
+    # x and ψ: what they were before the gap (about 1 mm, 0.01°), plus the new start's φ
+    # error through the encoders' model (σ_φ / BR); the kept rates would be centimetres off
+    assert abs(err[k, 0]) < 0.005 and abs(err[k, 1]) < 0.1 * DEG
+    z = np.abs(err[after]) / sig[after]
+    assert np.max(z[:, :6]) < 5.0  # consistent from the first estimate after it
+    later = t >= rep.t0 + 1.5 + length + 0.3
+    assert np.sqrt(np.mean(err[later, 2] ** 2)) < 0.1 * DEG
+    assert np.sqrt(np.mean(err[later, 3] ** 2)) < 0.02
+    _assert_batched_is_the_same(log, rep, rows)
