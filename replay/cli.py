@@ -316,6 +316,9 @@ def _print_summary(s: dict[str, object], stats: LogStats, wall: float) -> None:
         print(f"  restarted in flight {feed['restarts']}×: {gaps} after a gap of more than "  # type: ignore[index]
               f"restart_after_gap_s without any measurement, "
               f"{feed['restarts'] - gaps} after diverging", file=err)  # type: ignore[index]
+    if feed["encoder_jumps"]:  # type: ignore[index]
+        print(f"  {feed['encoder_jumps']} jumps of a drive's position counter taken out "  # type: ignore[index]
+              "(a drive that rebooted, or a corrupted frame)", file=err)
     for name, d in s["sensors"].items():  # type: ignore[union-attr]
         lo, hi = d["nis_band_95"]
         print(f"  {name:13s} {d['updates']:7d} updates, gated {d['gated']:5d} "

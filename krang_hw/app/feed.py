@@ -39,6 +39,7 @@ for that device (``encoder_latency_s`` per drive, ``imu_latency_s``).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -312,6 +313,8 @@ class EstimatorFeed:
         t = ev.t
         code = self._compiled(kind, side, t)
         if code == fk.PRE_INIT:
+            if kind == fk.EV_POSITION and v[0] != ev.value:  # a jump taken out
+                ev = dataclasses.replace(ev, value=float(v[0]))  # type: ignore[type-var]
             return self.before_init(ev)
         if code == fk.UPDATED:
             self.last_update = UpdateResults(t - self.ff[fk.FF_LAT_ENC + side], self._out)

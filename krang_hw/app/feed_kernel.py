@@ -23,7 +23,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from estimator import ekf_cycle as cyc
+from estimator import ekf_kernel as kern
 from estimator.ekf_kernel import N_SENSOR_ROWS, SENSOR_OFFSETS, _Layout
+from estimator.kane_kernel import BL
 from estimator.kernel_cache import njit
 
 Vec = NDArray[np.float64]
@@ -31,12 +33,20 @@ Vec = NDArray[np.float64]
 EV_IMU, EV_POSITION, EV_CURRENT, EV_COMMAND, EV_OTHER = range(5)
 IGNORED, UPDATED, PRE_INIT = range(3)  # feed_event's results
 OK_EVERY_S = 0.01  # s: the health flag is evaluated once per this much frame time
+# a wheel's position that moved by more than this since its last one (plus what its rate
+# then explains) jumped: its drive's counter was reset (a drive that rebooted counts from
+# 0 again) or the frame was corrupted; the wheel did not turn that far (50 rad/s is 12 m/s)
+JUMP_RAD = 0.05  # rad
+JUMP_RATE = 50.0  # rad/s
 
 _ff = _Layout()
 FF_LAT_ENC = _ff.field(2)  # s, per drive: measurement time = frame time - latency
 FF_LAT_IMU = _ff.field()  # s
 FF_ZERO = _ff.field(2)  # rad, the encoders' zero (their angles at initialization)
-FF_POSITION = _ff.field(2)  # rad, the last position per wheel; NaN: none yet
+FF_POSITION = _ff.field(2)  # rad, the last position per wheel, jumps taken out; NaN: none
+FF_RAW_POSITION = _ff.field(2)  # rad, ... as the drive sent it; NaN: none yet
+FF_JUMPS = _ff.field(2)  # rad, per wheel, the sum of the jumps of its position counter
+FF_WHEEL_RATE = _ff.field(2)  # rad/s, per wheel, between its last two positions
 FF_CURRENT = _ff.field(2)  # A, the last measured current per wheel
 FF_COMMANDED = _ff.field(2)  # A, the last current command seen per wheel
 FF_LAST_STAMP = _ff.field(2)  # s, the previous position's frame time per wheel
@@ -51,9 +61,9 @@ FF_KEPT = _ff.field(4)
 FF_KEPT_T = _ff.field()  # s
 FF_SIZE = _ff.size
 COUNTS = ("imu_updates", "position_updates", "currents", "commands", "late_dropped",
-          "before_init", "other", "bunched", "restarts", "gap_restarts")
+          "before_init", "other", "bunched", "restarts", "gap_restarts", "encoder_jumps")
 (C_IMU, C_POSITION, C_CURRENTS, C_COMMANDS, C_LATE, C_BEFORE_INIT, C_OTHER, C_BUNCHED,
- C_RESTARTS, C_GAP_RESTARTS) = range(len(COUNTS))
+ C_RESTARTS, C_GAP_RESTARTS, C_JUMPS) = range(len(COUNTS))
 
 _GYRO_ACCEL = (1 << cyc.GYRO) | (1 << cyc.ACCEL)
 
@@ -65,6 +75,7 @@ def new_state(lat_enc: tuple[float, float], lat_imu: float, min_spacing_s: float
     ff[FF_LAT_ENC:FF_LAT_ENC + 2] = lat_enc
     ff[FF_LAT_IMU] = lat_imu
     ff[FF_POSITION:FF_POSITION + 2] = math.nan
+    ff[FF_RAW_POSITION:FF_RAW_POSITION + 2] = math.nan
     ff[FF_LAST_STAMP:FF_LAST_STAMP + 2] = -math.inf
     ff[FF_MIN_SPACING] = min_spacing_s
     ff[FF_OK_BUCKET] = math.nan
@@ -116,6 +127,46 @@ def _applied(m: int, x: Vec, P: Vec, fs: Vec, ff: Vec, fc: NDArray[np.int64],
 
 
 @njit(cache=True)
+def _unjump(ff: Vec, fc: NDArray[np.int64], side: int, dt: float, v: Vec) -> bool:
+    """v[0], a wheel's position (rad) ``dt`` s after its last, with its counter's jumps
+    taken out (JUMP_RAD): a jump leaves the pose where the wheel's rate took it, so x and ψ
+    do not follow a drive that rebooted (they went 5.4 m and 888° off with the lockout
+    recovery that pulled them to the new count). True when it jumped."""
+    raw, prev = v[0], ff[FF_RAW_POSITION + side]
+    ff[FF_RAW_POSITION + side] = raw
+    jumped = False
+    if not math.isnan(prev):
+        step = raw - prev
+        rate = ff[FF_WHEEL_RATE + side]
+        if abs(step - rate * dt) > JUMP_RAD + JUMP_RATE * dt:
+            ff[FF_JUMPS + side] += step - rate * dt
+            fc[C_JUMPS] += 1
+            jumped = True
+        elif dt > 0.0:
+            ff[FF_WHEEL_RATE + side] = step / dt
+    v[0] = raw - ff[FF_JUMPS + side]
+    ff[FF_POSITION + side] = v[0]
+    return jumped
+
+
+@njit(cache=True)
+def _zero_moved(mc: Vec, tc: Vec, P: Vec, side: int, dt: float) -> None:
+    """A jump taken out guessed the wheel's motion over its ``dt`` s from the rate before
+    (``_unjump``): that encoder's zero is now off by the guess's error, about two counts'
+    quantization and 0.5 rad/s of rate over dt. Its variance goes into c and ζ, the
+    encoders' common zero and their difference (the left reading moves by δc - BL δζ, the
+    right by δc + BL δζ), so that the filter lets the encoder move its zero rather than
+    gate it (ten gated updates a jump without)."""
+    var = 24.0 * tc[kern.VAR_ENC] + (0.5 * dt) ** 2
+    sign = -1.0 if side == 0 else 1.0
+    bl = mc[BL]
+    P[15, 15] += 0.25 * var
+    P[20, 20] += 0.25 * var / (bl * bl)
+    P[15, 20] += sign * 0.25 * var / bl
+    P[20, 15] += sign * 0.25 * var / bl
+
+
+@njit(cache=True)
 def feed_event(e: tuple, ts: Vec, ti: NDArray[np.int64], ff: Vec, fc: NDArray[np.int64],
                kind: int, side: int, t: float, v: Vec, out: Vec) -> int:
     """One event (module docstring); UPDATED when it updated the filter (``out`` then
@@ -131,7 +182,8 @@ def feed_event(e: tuple, ts: Vec, ti: NDArray[np.int64], ff: Vec, fc: NDArray[np
         if t - last < ff[FF_MIN_SPACING]:
             fc[C_BUNCHED] += 1
             return IGNORED
-        ff[FF_POSITION + side] = v[0]
+        if _unjump(ff, fc, side, t - last, v) and not math.isnan(fs[cyc.FS_T]):
+            _zero_moved(mc, tc, P, side, t - last)
     if kind in (EV_IMU, EV_POSITION):
         if math.isnan(fs[cyc.FS_T]):
             return PRE_INIT

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import re
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -178,4 +179,44 @@ def test_a_gap_in_the_bus_restarts_the_filter_only_when_long(
     later = t >= rep.t0 + 1.5 + length + 0.3
     assert np.sqrt(np.mean(err[later, 2] ** 2)) < 0.1 * DEG
     assert np.sqrt(np.mean(err[later, 3] ** 2)) < 0.02
+    _assert_batched_is_the_same(log, rep, rows)
+
+
+def _jumped(lines: list[str], reset_at: float, spike_at: float) -> list[str]:
+    """The left drive's position counter reset to 0 at ``reset_at`` s (a drive that
+    rebooted counts from there) and one corrupted position frame at ``spike_at`` s."""
+    t0 = float(_STAMP.match(lines[0]).group(1))  # type: ignore[union-attr]
+    out, base, spiked = [], None, False
+    for ln in lines:
+        t = float(_STAMP.match(ln).group(1)) - t0  # type: ignore[union-attr]
+        head, data = ln.rsplit("#", 1)
+        if head.endswith(" 2E3"):
+            sw, pos = struct.unpack("<Hi", bytes.fromhex(data))
+            if t >= reset_at:
+                base = pos if base is None else base
+                pos -= base
+            if t >= spike_at and not spiked:
+                pos, spiked = pos + 400_000, True
+            ln = f"{head}#{struct.pack('<Hi', sw, pos).hex().upper()}"
+        out.append(ln)
+    return out
+
+
+def test_a_jump_of_a_position_counter_leaves_the_pose_where_it_was(
+        rec: Recording, tmp_path: Path) -> None:
+    """The left drive's counter restarts from 0 while the robot drives and turns, and a
+    corrupted frame reads 100 motor turns off once: three jumps, taken out, so x and ψ do
+    not follow them (the lockout recovery pulled them metres and hundreds of degrees
+    off), and nothing is gated for long."""
+    log = write_log(tmp_path / "jump.log", _jumped(rec.lines, 1.2, 1.8))
+    rep = Replay(start="flying")
+    rows = _rows(rep, log)
+    assert rep.feed.counts["encoder_jumps"] == 3
+    assert rep.feed.counts["restarts"] == 0
+    t = np.array([r.t_frame for r in rows])
+    err = np.array([r.state for r in rows]) - truth_at(rec.truth, t)
+    assert np.max(np.abs(err[:, 0])) < 0.003  # m
+    assert np.max(np.abs(err[:, 1])) < 0.1 * DEG
+    left = rep.feed.ekf.sensor_counts["encoder_left"]
+    assert left["gated"] <= 5
     _assert_batched_is_the_same(log, rep, rows)
