@@ -77,6 +77,8 @@ ADAPT_AFTER_RECOVERY_S = 1.0  # s without learning after a lockout recovery
 # the configured spread weighs as this many samples: the first ones average with it (a
 # running mean), and only after CC_ADAPT_TAU's worth of them does the average forget
 ADAPT_PRIOR_N = 10.0
+ADAPT_MAX_PRIOR = 10.0  # S beyond this many times the encoder's own noise: not a sample
+ADAPT_MAX_DT_S = 0.01  # s, the most time one sample stands for
 
 _fs = _Layout()
 FS_T = _fs.field()  # s, the filter's time; NaN before initialization
@@ -294,9 +296,18 @@ def _adapt_timing(tc: Vec, cc: Vec, fs: Vec, out: Vec, t: float, i: int) -> None
     fs[FS_ADAPT_T + i] = t
     if math.isnan(last):
         return
+    own = tc[kern.VAR_ENC] + w * w * v  # the encoder's own noise, quantization and timing
+    if S > ADAPT_MAX_PRIOR * own:  # noqa: SIM300 (S is the innovation covariance)
+        # the state's own uncertainty makes S (after a gap in the bus, a restart): y says
+        # how wrong the state is, not how the frames are timed. One such sample 80 ms after
+        # the last, weighted by that time, took the spread to its floor, and the encoders
+        # were gated for 10 ms a gap
+        return
     n = fs[FS_ADAPT_N + i] + k
     fs[FS_ADAPT_N + i] = n
-    a = min(1.0, k * max(max(0.0, t - last) / cc[CC_ADAPT_TAU], 1.0 / (n + ADAPT_PRIOR_N)))
+    # a sample weighs the time since the last, up to ADAPT_MAX_DT_S: a gap is no average
+    dt = min(max(0.0, t - last), ADAPT_MAX_DT_S)
+    a = min(1.0, k * max(dt / cc[CC_ADAPT_TAU], 1.0 / (n + ADAPT_PRIOR_N)))
     v += a * (sample - v)
     v = min(cc[CC_ADAPT_VAR + 1], max(cc[CC_ADAPT_VAR], v))
     tc[kern.VAR_ENC_TIME + i] = v

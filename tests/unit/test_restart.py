@@ -153,7 +153,7 @@ def _cut(lines: list[str], start: float, length: float) -> list[str]:
             if not start <= float(_STAMP.match(ln).group(1)) - t0 < start + length]  # type: ignore[union-attr]
 
 
-@pytest.mark.parametrize("length, restarts", [(0.03, 0), (0.5, 1)])
+@pytest.mark.parametrize("length, restarts", [(0.03, 0), (0.08, 0), (0.5, 1)])
 def test_a_gap_in_the_bus_restarts_the_filter_only_when_long(
         rec: Recording, tmp_path: Path, length: float, restarts: int) -> None:
     """No frame for 0.5 s while driving and turning (the bus down, the controller's torques
@@ -176,6 +176,8 @@ def test_a_gap_in_the_bus_restarts_the_filter_only_when_long(
     assert abs(err[k, 0]) < 0.005 and abs(err[k, 1]) < 0.1 * DEG
     z = np.abs(err[after]) / sig[after]
     assert np.max(z[:, :6]) < 5.0  # consistent from the first estimate after it
+    counts = rep.feed.ekf.sensor_counts
+    assert counts["encoder_left"]["gated"] + counts["encoder_right"]["gated"] <= 2, counts
     later = t >= rep.t0 + 1.5 + length + 0.3
     assert np.sqrt(np.mean(err[later, 2] ** 2)) < 0.1 * DEG
     assert np.sqrt(np.mean(err[later, 3] ** 2)) < 0.02
@@ -220,3 +222,27 @@ def test_a_jump_of_a_position_counter_leaves_the_pose_where_it_was(
     left = rep.feed.ekf.sensor_counts["encoder_left"]
     assert left["gated"] <= 5
     _assert_batched_is_the_same(log, rep, rows)
+
+
+def test_the_encoders_timing_spread_learns_nothing_from_a_gap(
+        rec: Recording, tmp_path: Path) -> None:
+    """The first encoder updates after 80 ms without frames have an S made of the state's
+    own uncertainty: they say how wrong the state is, not how the frames are timed. The
+    spread learned before the gap (11-13 µs) stays; one such sample, weighted by the 80 ms
+    since the last, took it to its 1-µs floor, and on krang-drive-1 the encoders were then
+    gated for 10 ms after each gap."""
+    log = write_log(tmp_path / "gap.log", _cut(rec.lines, 1.5, 0.08))
+    rep = Replay(start="flying")
+    spreads: dict[str, tuple[float | None, float | None]] = {}
+    for lf in read_log(log):
+        if rep.t0 is None:
+            rep.t0 = lf.frame.timestamp
+        if rep.frame(lf) is None:
+            continue
+        t = lf.frame.timestamp - rep.t0
+        key = "before" if t < 1.5 else "after" if t > 1.59 else None
+        if key and (key == "before" or key not in spreads):
+            spreads[key] = rep.feed.ekf.encoder_time_sigma()
+    for before, after in zip(spreads["before"], spreads["after"], strict=True):
+        assert before is not None and after is not None
+        assert after > 0.8 * before, spreads
