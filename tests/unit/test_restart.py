@@ -127,14 +127,23 @@ def test_the_daemons_frame_path_restarts_at_the_same_frame_as_replay(
     publishes the replay's states, bit for bit, and none from the poisoned update."""
     log = write_log(tmp_path / "drive.log", rec.lines)
     want = [(r.t_frame, r.state.tobytes()) for r in _rows(Replay(start="flying"), log, 1.2)]
+    est, got = _daemon_path(log, poison_at=1.2)
+    assert est.feed.counts["restarts"] == 1
+    assert got == want
+
+
+def _daemon_path(log: Path, poison_at: float | None = None
+                 ) -> tuple[FrameEstimator, list[tuple[float, bytes]]]:
+    """The daemon's frame path on ``log``: its estimator and the (t, state bytes) it
+    publishes, ẋ poisoned with NaN at ``poison_at`` s when given."""
     est = FrameEstimator(KrangConfig.default(), start="flying")
     got: list[tuple[float, bytes]] = []
-    t0, poisoned = None, False
+    t0 = None
     for lf in read_log(log):
         t0 = lf.frame.timestamp if t0 is None else t0
-        if not poisoned and lf.frame.timestamp - t0 >= 1.2:
+        if poison_at is not None and lf.frame.timestamp - t0 >= poison_at:
             est.feed.ekf.x[3] = math.nan
-            poisoned = True
+            poison_at = None
         r = est.frame_code(lf.frame)
         updated = (r >= 0 and est.route >= frk.R_DMU and r % 4 == fk.UPDATED) or (
             r == -1 and est.step.imu_update)
@@ -142,8 +151,7 @@ def test_the_daemons_frame_path_restarts_at_the_same_frame_as_replay(
             e = est.estimate()
             assert e is not None
             got.append((e.t, e.state.tobytes()))
-    assert est.feed.counts["restarts"] == 1
-    assert got == want
+    return est, got
 
 
 def _cut(lines: list[str], start: float, length: float) -> list[str]:
@@ -246,3 +254,16 @@ def test_the_encoders_timing_spread_learns_nothing_from_a_gap(
     for before, after in zip(spreads["before"], spreads["after"], strict=True):
         assert before is not None and after is not None
         assert after > 0.8 * before, spreads
+
+
+def test_the_daemons_frame_path_restarts_after_a_gap_as_replay(
+        rec: Recording, tmp_path: Path) -> None:
+    """The daemon's path (``FrameEstimator.frame_code``) on a log with 0.5 s cut out restarts
+    at the same frame as replay and publishes its states bit for bit, x and ψ carried on
+    by the encoders alike."""
+    log = write_log(tmp_path / "gap.log", _cut(rec.lines, 1.5, 0.5))
+    rep = Replay(start="flying")
+    want = [(r.t_frame, r.state.tobytes()) for r in _rows(rep, log)]
+    est, got = _daemon_path(log)
+    assert est.feed.counts["gap_restarts"] == rep.feed.counts["gap_restarts"] == 1
+    assert got == want
