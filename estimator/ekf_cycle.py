@@ -648,9 +648,11 @@ def torque_measured(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Ve
     last = ts[TS_LAST_COMMAND_T]
     if not math.isnan(last) and t - last <= ts[TS_TIMEOUT]:
         ti[TI_MEASURED_IGNORED] += 1
-        # ... but it says the drive applies the held command still: the torque is known
-        # (not once ahead of the filter: a gap before it would then not count as one)
-        if t <= fs[FS_T] and not t <= fs[FS_TAU_T]:
+        # ... but it says the drive applies the held command still: the torque is known.
+        # A drive's current frame comes just after its position's, ahead of the filter's
+        # time by µs to a millisecond; one further ahead than torque_stale_s is the first
+        # after a gap, which must still count as one
+        if t <= fs[FS_T] + cc[CC_TORQUE_STALE] and not t <= fs[FS_TAU_T]:
             fs[FS_TAU_T] = t
         return False
     k = ts[TS_PER_AMP]

@@ -519,7 +519,9 @@ def _d_variance_after(t_end: float, torque_times: tuple[float, ...],
         if any(abs(t - s) < 1e-9 for s in torque_times):
             torque.commanded(t, (1.0, 1.0))
         if any(abs(t - s) < 1e-9 for s in currents_at):
-            torque.measured(t, (0.8, 0.8))
+            # as on the bus: the current's frame just after the position's, dated after
+            # the filter's time
+            torque.measured(t + 2e-5, (0.8, 0.8))
     return float(ekf.P[16, 16])
 
 
