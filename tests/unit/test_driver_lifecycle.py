@@ -193,4 +193,8 @@ def test_a_trip_held_up_by_the_io_thread_is_reported_as_late_as_it_reached_the_b
     # on the bus: the right zero the held-up time after the left one, and no later than the
     # send's return said (the command left the bus at or after the watchdog's start)
     assert t_zero_r - t_zero_l >= 0.095, (t_zero_l - t_cmd, t_zero_r - t_cmd)
-    assert t_zero_r - t_cmd <= 0.2 + sent + 0.001, (t_zero_r - t_cmd, sent)
+    # (5 ms of slack: the bus stamps are the wall clock, python-can's virtual bus's, and the
+    # driver's deadline and lateness the monotonic one; with 1 ms it failed once in CI by
+    # 0.2 ms, on a host whose clocks are disciplined by NTP. The hold-up it is about is
+    # 100 ms.)
+    assert t_zero_r - t_cmd <= 0.2 + sent + 0.005, (t_zero_r - t_cmd, sent)
