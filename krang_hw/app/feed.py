@@ -82,11 +82,16 @@ class Estimate:
     torque_source: str
 
 
+# x, ψ and the encoders' c and ζ: the states an offset of the pose against the encoders moves
+_POSE_OFFSETS = (0, 1, 15, 20)
+
+
 @dataclass(frozen=True)
 class _EncodersBefore:
     """What the encoders' model of a filter that a gap stopped said, before it is forgotten:
     the zero (rad), c, ζ (rad), the latency errors δ (s), the wheel rates ω₀ the zero was
-    taken at (rad/s) and the slips' offsets (rad)."""
+    taken at (rad/s), the slips' offsets (rad), and the covariance of x and ψ (m², m·rad,
+    rad²)."""
 
     zero: tuple[float, float]
     c: float
@@ -94,13 +99,15 @@ class _EncodersBefore:
     delta: tuple[float, float]
     omega0: tuple[float, float]
     offset: tuple[float, float]
+    pose_cov: tuple[float, float, float]  # P[0,0], P[0,1], P[1,1]
 
     @classmethod
     def of(cls, ekf: KrangEkf, ff: NDArray[np.float64]) -> _EncodersBefore:
         x, zr = ekf.x, ekf.zero_rates
         off = ekf.encoder_offset
         return cls((float(ff[fk.FF_ZERO]), float(ff[fk.FF_ZERO + 1])), float(x[15]),
-                   float(x[20]), (float(x[18]), float(x[19])), zr, (off[0], off[1]))
+                   float(x[20]), (float(x[18]), float(x[19])), zr, (off[0], off[1]),
+                   (float(ekf.P[0, 0]), float(ekf.P[0, 1]), float(ekf.P[1, 1])))
 
 
 class EstimatorFeed:
@@ -249,6 +256,15 @@ class EstimatorFeed:
         ekf.P[15, 15] += var
         ekf.P[0, 15] -= var / br
         ekf.P[15, 0] -= var / br
+        # ... and a restart knows x and ψ no better than the filter before the gap did: the
+        # encoders' zero, ζ and δ it carries on from are that filter's. Offsets of x against
+        # c (δc = -BR δx) and of ψ against ζ (δζ = -δψ), so that the encoders, which read
+        # BR x + c and ψ + ζ, do not take them away (the 150-ms gaps of krang-drive-1 left
+        # ψ 4e-4 rad off with the new start's σ of 2e-5)
+        xx, xp, pp = before.pose_cov
+        j = np.array([[1.0, 0.0], [0.0, 1.0], [-br, 0.0], [0.0, -1.0]])
+        idx = np.ix_(_POSE_OFFSETS, _POSE_OFFSETS)
+        ekf.P[idx] += j @ np.array([[xx, xp], [xp, pp]]) @ j.T
         ff[fk.FF_ZERO] -= br * x0 - bl * psi0
         ff[fk.FF_ZERO + 1] -= br * x0 + bl * psi0
 

@@ -184,6 +184,11 @@ def test_a_gap_in_the_bus_restarts_the_filter_only_when_long(
     assert abs(err[k, 0]) < 0.005 and abs(err[k, 1]) < 0.1 * DEG
     z = np.abs(err[after]) / sig[after]
     assert np.max(z[:, :6]) < 5.0  # consistent from the first estimate after it
+    if restarts:  # a restart knows x and ψ no better than the filter before the gap did,
+        # to the run's end (the encoders, which see only the pose against their zero, do
+        # not take that back)
+        last = int(np.argmax(t >= rep.t0 + 1.5)) - 1
+        assert np.all(sig[after][:, :2] >= sig[last, :2]), (sig[last, :2], sig[after][:, :2].min(0))
     counts = rep.feed.ekf.sensor_counts
     assert counts["encoder_left"]["gated"] + counts["encoder_right"]["gated"] <= 2, counts
     later = t >= rep.t0 + 1.5 + length + 0.3
