@@ -150,13 +150,24 @@ class EkfTuning:
     # spread times the wheel rate adds to the quantization (σ² = σ_q² + (θ̇ σ_t)²)
     encoder_latency_s: tuple[float, float] = (4e-4, 4e-4)  # s, left and right drive
     imu_latency_s: float = 4e-4  # s
-    encoder_time_sigma_s: tuple[float, float] = (2e-5, 2e-5)  # s, left and right
+    # s, left and right. Frames dated on their drive's fitted schedule (the feed's
+    # frame_schedule, the default) are off it by the fit's error alone, about 1-2 µs once it
+    # has a few hundred frames (krang-drive-1 learns 1.3 / 2.2 µs); a frame dated by its
+    # stamp carries the host's jitter, 20 µs there (KrangConfig.ekf_tuning then sets
+    # 2e-5, unless the key is set)
+    encoder_time_sigma_s: tuple[float, float] = (3e-6, 3e-6)  # s, left and right
     # ... learned online from each encoder's innovations while its wheel turns (ekf_cycle.
     # _adapt_timing) over this many seconds, within the range (0: the spread stays as set)
     encoder_time_adapt_s: float = 5.0  # s
     # the floor is near 0: a drive first in the bus's priority order, stamped by its own
     # clock, can be 3 µs (krang-drive-1's left); the cap keeps a lost filter from unlearning
     encoder_time_sigma_range_s: tuple[float, float] = (1e-6, 5e-4)  # s, floor and cap
+    # a flying start takes the spread's prior from its window's measurement times (true) or
+    # keeps encoder_time_sigma_s (false). Those times spread as the frames do: by their
+    # stamps' jitter while the feed's schedules still gather their first frames (a replay
+    # from a log's first frame), by about 110 µs on stamps queued behind the DMU at 200 Hz,
+    # by the fits' few µs once the schedules hold
+    encoder_time_prior_from_window: bool = True
     # ... and the configured latency's own error δ (states 18-19): its prior spread and walk
     latency_sigma_s: float = 2e-4  # s
     # each device times its frames by its own crystal, so which frames a drive's queue
@@ -685,7 +696,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         phi = self.robot.phi_from_q_imu(math.atan2(f1[2], f1[1]))
         self.initialize(t, phi, np.zeros(3))
         self.x[3], self.x[4], self.x[5] = xd, psid, phid
-        if tn.encoder_time_adapt_s > 0.0:
+        if tn.encoder_time_adapt_s > 0.0 and tn.encoder_time_prior_from_window:
             # the timing spread's prior from the window's stamps rather than the configured
             # one: with the DMU at 200 Hz the bus's is about 110 µs, not 20, and learning it
             # from the innovations takes seconds (and a wheel that turns)

@@ -332,6 +332,14 @@ def _print_summary(s: dict[str, object], stats: LogStats, wall: float) -> None:
     show = [k for k in ("0x040", "0x050", "0x2E3", "0x2EA", "0x2E2", "0x2E9") if k in ids]  # type: ignore[operator]
     rates = ", ".join(f"{k} {ids[k]['rate_hz']:.0f} Hz σΔt {ids[k]['jitter_s'] * 1e6:.0f} µs"  # type: ignore[index]
                       for k in show)
-    print(f"  rates: {rates}", file=err)
+    print(f"  rates (the estimator's frame times): {rates}", file=err)
+    sch = s.get("schedules") or {}
+    if sch:
+        line = ", ".join(f"{k} {1e6 * v['period_s']:.3f} µs, "  # type: ignore[index]
+                         f"stamps σ {1e6 * v['stamp_jitter_s']:.1f} µs"  # type: ignore[index]
+                         for k, v in sch.items())  # type: ignore[union-attr]
+        print(f"  sensor frames on their devices' schedules (krang_hw.app.frame_schedule): "
+              f"{line}; {s['schedule_outliers']} dated by their slot alone, "
+              f"{s['schedule_relocks']} fits started again", file=err)
     print(f"replayed {dur:.1f} s in {wall:.1f} s ({dur / max(wall, 1e-9):.1f}x real time)",
           file=err)

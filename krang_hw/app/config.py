@@ -58,6 +58,11 @@ _PROTOCOL_DEFAULTS: dict[str, dict[str, Any]] = {
 }
 
 _START_MODES = ("stand", "auto", "flying")
+# the EKF's frame-timing keys for frames dated by their stamps ([estimator] frame_schedule
+# false), where they differ from its defaults for frames on their devices' schedules
+_STAMPED_TIMING: dict[str, Any] = {"encoder_time_sigma_s": (2e-5, 2e-5)}
+# [estimator] keys of the feed and the frames' times, not of the EKF's tuning
+_FEED_KEYS = ("init_s", "command_timeout_s", "frame_schedule")
 _ZENOH_MODES = ("peer", "client", "router")
 
 # unit and meaning of every protocol, daemon and I/O key; [robot], [drivetrain], [imu] take
@@ -155,7 +160,8 @@ class KrangConfig:
 
         est: dict[str, Any] = {k: list(v) if isinstance(v, tuple) else v
                                for k, v in asdict(EkfTuning()).items()}
-        tables["estimator"] = {"init_s": 1.0, "command_timeout_s": 0.1, **est}
+        tables["estimator"] = {"init_s": 1.0, "command_timeout_s": 0.1,
+                               "frame_schedule": True, **est}
         return cls(tables)
 
     @classmethod
@@ -257,7 +263,14 @@ class KrangConfig:
 
         t = {k: tuple(float(x) for x in v) if isinstance(v, list) else v
              for k, v in self.tables["estimator"].items()
-             if k not in ("init_s", "command_timeout_s")}
+             if k not in _FEED_KEYS}
+        if not self.tables["estimator"].get("frame_schedule", True):
+            # frames dated by their stamps: the timing spread is the host's jitter; a key
+            # set in the file stays as set
+            base = EkfTuning()
+            for k, v in _STAMPED_TIMING.items():
+                if t.get(k) == getattr(base, k):
+                    t[k] = v
         return EkfTuning(**t)
 
     def estimator_feed(self, start: str = "stand") -> EstimatorFeed:
@@ -356,7 +369,10 @@ def key_docs() -> dict[str, dict[str, str]]:
     est: dict[str, str] = {"init_s": "s of still IMU samples for the standing "
                                      "initialization",
                            "command_timeout_s": "s, without a fresh command the EKF "
-                                                "integrates the measured currents"}
+                                                "integrates the measured currents",
+                           "frame_schedule": "true: the sensors' frames dated on their "
+                                             "devices' fitted periodic schedule, not by "
+                                             "their jittered stamps (frame_schedule.py)"}
     pending = ""
     for tok in tokenize.generate_tokens(io.StringIO(src).readline):
         if tok.type == tokenize.COMMENT:

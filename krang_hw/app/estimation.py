@@ -32,6 +32,7 @@ from krang_hw.app.config import KrangConfig
 from krang_hw.app.feed import Estimate, EstimatorFeed
 from krang_hw.app.feed_kernel import OK_EVERY_S
 from krang_hw.app.frame_clock import FrameClock
+from krang_hw.app.frame_schedule import FrameSchedule
 from krang_hw.frames import Frame
 from krang_hw.imu_stream import ImuSample
 from krang_hw.protocol import Event, KrangProtocol, Side
@@ -69,7 +70,12 @@ class FrameEstimator:
         self.ps = frk.ProtocolState(proto)  # the protocol's state while frames are compiled
         self.feed: EstimatorFeed = config.estimator_feed(start=start)
         # the frames' stamps → the estimator's time; the host's own frames do not keep it
-        self.clock = FrameClock(proto.own_ids)
+        # ... and the sensors' frames (the drives' positions, the DMU's) on their devices'
+        # schedules, without the stamps' jitter
+        sensor_routes = (frk.R_POSITION, frk.R_POSITION + 8, frk.R_DMU, frk.R_DMU + 1)
+        sensors = np.flatnonzero(np.isin(self.ps.routes, sensor_routes)).tolist()
+        scheduled = bool(config.tables["estimator"].get("frame_schedule", True))
+        self.clock = FrameClock(proto.own_ids, FrameSchedule(sensors if scheduled else ()))
         self.t = 0.0  # the last frame's on it (frame_code)
         self.frames = 0
         self._v = np.zeros(9)

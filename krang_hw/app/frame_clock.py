@@ -48,6 +48,8 @@ from collections.abc import Iterable
 import numpy as np
 from numpy.typing import NDArray
 
+from krang_hw.app.frame_schedule import FrameSchedule
+
 __all__ = ["CONFIRM", "DRIFT", "STEP_S", "FrameClock", "SequenceSteps", "StepDetector"]
 
 # s: older than the newest frame by more than this is no reordering a bus makes. The EKF
@@ -65,9 +67,15 @@ class FrameClock:
     time. ``steps`` lists each step as (frame time where it happened s, step s: negative for
     a clock that went back)."""
 
-    __slots__ = ("_first", "_n", "_own", "_own_arr", "newest", "offset", "steps")
+    __slots__ = ("_first", "_n", "_own", "_own_arr", "_sched_arr", "newest", "offset",
+                 "schedule", "steps")
 
-    def __init__(self, own_ids: Iterable[int] = ()) -> None:
+    def __init__(self, own_ids: Iterable[int] = (),
+                 schedule: FrameSchedule | None = None) -> None:
+        """``schedule``: the sensors' frames then dated on their devices' schedules
+        (``frame_schedule``), after the clock's steps."""
+        self.schedule = schedule or FrameSchedule()
+        self._sched_arr = np.array(sorted(self.schedule.ids), dtype=np.int64)
         self._own = frozenset(own_ids)
         self._own_arr = np.array(sorted(self._own), dtype=np.int64)
         self.offset = 0.0  # s, added to every stamp
@@ -78,6 +86,10 @@ class FrameClock:
 
     def time(self, stamp: float, can_id: int) -> float:
         """The estimator's time of a frame ``can_id`` stamped ``stamp`` s."""
+        return self.schedule.time(self._stepped(stamp, can_id), can_id)
+
+    def _stepped(self, stamp: float, can_id: int) -> float:
+        """``stamp`` with the clock's steps undone."""
         t = stamp + self.offset
         if can_id in self._own:
             return t  # the host's own: it does not keep the time
@@ -109,10 +121,25 @@ class FrameClock:
 
     def times(self, stamps: NDArray[np.float64],
               can_ids: NDArray[np.int64]) -> NDArray[np.float64]:
-        """``time`` of each frame in turn: the same values, the state carried on. Returns
-        ``stamps`` itself while the clock never stepped (the batched replay's chunks); a
-        chunk with no new step is one addition of the offset, frame by frame only one
-        that holds a candidate."""
+        """``time`` of each frame in turn: the same values, the state carried on. A chunk
+        with no new step is one addition of the offset (or ``stamps`` itself while the
+        clock never stepped), frame by frame only one that holds a candidate; then the
+        scheduled IDs' frames one by one."""
+        return self._scheduled(self._stepped_all(stamps, can_ids), can_ids)
+
+    def _scheduled(self, t: NDArray[np.float64],
+                   can_ids: NDArray[np.int64]) -> NDArray[np.float64]:
+        idx = np.flatnonzero(np.isin(can_ids, self._sched_arr)) if len(self._sched_arr) else ()
+        if not len(idx):
+            return t
+        out = t.copy()
+        time = self.schedule.time
+        for i in idx.tolist():
+            out[i] = time(float(t[i]), int(can_ids[i]))
+        return out
+
+    def _stepped_all(self, stamps: NDArray[np.float64],
+                     can_ids: NDArray[np.int64]) -> NDArray[np.float64]:
         if self._n == 0:
             t = stamps if self.offset == 0.0 else stamps + self.offset
             keep = t[~np.isin(can_ids, self._own_arr)]
@@ -124,7 +151,7 @@ class FrameClock:
             if bool(np.all(keep >= run - STEP_S)):
                 self.newest = max(newest, float(keep.max()))
                 return t
-        return np.array([self.time(float(s), int(c))
+        return np.array([self._stepped(float(s), int(c))
                          for s, c in zip(stamps, can_ids, strict=True)])
 
 

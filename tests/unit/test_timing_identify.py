@@ -68,20 +68,28 @@ def test_turning_wheels_learn_a_spread_in_range_and_the_replay_stays_ungated(
     assert max(gated.values()) < 0.01, gated
 
 
-def test_a_wheel_too_slow_to_learn_from_takes_the_other_drives_spread(tmp_path: Path) -> None:
+@pytest.mark.parametrize("scheduled", [False, True])
+def test_a_wheel_too_slow_to_learn_from_takes_the_other_drives_spread(
+        tmp_path: Path, scheduled: bool) -> None:
     # the inner wheel of a tight turn rolls at about 0.1 rad/s relative to the body, under
     # what the spread is learned from; with the DMU at 200 Hz its pair delays every fifth
-    # drive frame by 0.26 ms on the documented bus, a spread of about 0.1 ms that the outer
-    # wheel learns. Kept at the configured 20 µs, the inner wheel's encoder was gated in
-    # 3.5% of its updates once a shove spun it up (bench_real_bus flying_shove@200, seed 1)
+    # drive frame by 0.26 ms on the documented bus. Dated by their stamps, that is a spread
+    # of about 0.1 ms that the outer wheel learns; kept at the configured 20 µs, the inner
+    # wheel's encoder was gated in 3.5% of its updates once a shove spun it up
+    # (bench_real_bus flying_shove@200, seed 1). Dated on their drives' schedules
+    # (frame_schedule), the queued frames are at their slots, and both learn a few µs
     rec = record(4.0, Profile(accel=((0.2, 1.2, 0.5),), yaw_rate=((1.0, 10.0, 0.6),)),
                  seed=5, imu_rate_hz=200.0, timing=BusTiming())
-    rep = Replay(KrangConfig.default(), start="flying")
+    cfg = KrangConfig.loads(f"[estimator]\nframe_schedule = {str(scheduled).lower()}\n")
+    rep = Replay(cfg, start="flying")
     rep.run(read_log(write_log(tmp_path / "tight.log", rec.lines)), t_from=2.0)  # in the turn
     left, right = rep.feed.ekf.encoder_time_sigma()
     print(f"\nσ_t left {left}, right {right}")
     assert left is not None and right is not None
-    assert right > 5e-5  # the bus's, not the 20 µs prior
+    if scheduled:
+        assert right < 1e-5
+    else:
+        assert right > 5e-5  # the bus's, not the 20 µs prior
     assert abs(left - right) < 0.3 * right
 
 
