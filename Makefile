@@ -54,6 +54,7 @@ bench: $(STAMP)
 	$(PY) bench/bench_ekf_speed.py
 	$(PY) bench/bench_messages.py
 	$(PY) bench/bench_dispatch.py
+	$(PY) bench/bench_frame_schedule.py
 	$(PY) bench/bench_daemon.py
 	$(PY) bench/bench_replay.py --out bench-out
 
