@@ -162,12 +162,6 @@ class EkfTuning:
     # the floor is near 0: a drive first in the bus's priority order, stamped by its own
     # clock, can be 3 µs (krang-drive-1's left); the cap keeps a lost filter from unlearning
     encoder_time_sigma_range_s: tuple[float, float] = (1e-6, 5e-4)  # s, floor and cap
-    # a flying start takes the spread's prior from its window's measurement times (true) or
-    # keeps encoder_time_sigma_s (false). Those times spread as the frames do: by their
-    # stamps' jitter while the feed's schedules still gather their first frames (a replay
-    # from a log's first frame), by about 110 µs on stamps queued behind the DMU at 200 Hz,
-    # by the fits' few µs once the schedules hold
-    encoder_time_prior_from_window: bool = True
     # ... and the configured latency's own error δ (states 18-19): its prior spread and walk
     latency_sigma_s: float = 2e-4  # s
     # each device times its frames by its own crystal, so which frames a drive's queue
@@ -696,10 +690,12 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         phi = self.robot.phi_from_q_imu(math.atan2(f1[2], f1[1]))
         self.initialize(t, phi, np.zeros(3))
         self.x[3], self.x[4], self.x[5] = xd, psid, phid
-        if tn.encoder_time_adapt_s > 0.0 and tn.encoder_time_prior_from_window:
-            # the timing spread's prior from the window's stamps rather than the configured
-            # one: with the DMU at 200 Hz the bus's is about 110 µs, not 20, and learning it
-            # from the innovations takes seconds (and a wheel that turns)
+        if tn.encoder_time_adapt_s > 0.0:
+            # the timing spread's prior from the window's times rather than the configured
+            # one: they spread as the frames do, by about 110 µs on stamps queued behind the
+            # DMU at 200 Hz, by the stamps' jitter while the feed's schedules gather their
+            # first frames (a replay from a log's first frame), by the fits' few µs once they
+            # hold; learning it from the innovations takes seconds (and a wheel that turns)
             lo, hi = tn.encoder_time_sigma_range_s
             for i, s in enumerate(init.timing_spreads()):
                 if s is not None:

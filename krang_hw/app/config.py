@@ -58,9 +58,9 @@ _PROTOCOL_DEFAULTS: dict[str, dict[str, Any]] = {
 }
 
 _START_MODES = ("stand", "auto", "flying")
-# the EKF's frame-timing keys for frames dated by their stamps ([estimator] frame_schedule
-# false), where they differ from its defaults for frames on their devices' schedules
-_STAMPED_TIMING: dict[str, Any] = {"encoder_time_sigma_s": (2e-5, 2e-5)}
+# s: the encoders' timing spread for frames dated by their stamps ([estimator]
+# frame_schedule false): the host's jitter, where the default is the schedules' fit error
+_STAMPED_TIME_SIGMA_S = (2e-5, 2e-5)
 # [estimator] keys of the feed and the frames' times, not of the EKF's tuning
 _FEED_KEYS = ("init_s", "command_timeout_s", "frame_schedule")
 _ZENOH_MODES = ("peer", "client", "router")
@@ -264,14 +264,16 @@ class KrangConfig:
         t = {k: tuple(float(x) for x in v) if isinstance(v, list) else v
              for k, v in self.tables["estimator"].items()
              if k not in _FEED_KEYS}
-        if not self.tables["estimator"].get("frame_schedule", True):
-            # frames dated by their stamps: the timing spread is the host's jitter; a key
-            # set in the file stays as set
-            base = EkfTuning()
-            for k, v in _STAMPED_TIMING.items():
-                if t.get(k) == getattr(base, k):
-                    t[k] = v
+        key = "encoder_time_sigma_s"
+        if not self.frame_schedule and t.get(key) == getattr(EkfTuning(), key):
+            t[key] = _STAMPED_TIME_SIGMA_S  # a spread set in the file stays as set
         return EkfTuning(**t)
+
+    @property
+    def frame_schedule(self) -> bool:
+        """[estimator] frame_schedule: the sensors' frames dated on their devices' fitted
+        schedules (``frame_schedule.FrameSchedule``), not by their stamps."""
+        return bool(self.tables["estimator"].get("frame_schedule", True))
 
     def estimator_feed(self, start: str = "stand") -> EstimatorFeed:
         """The EKF driven by the protocol's events, configured from [robot], [drivetrain],

@@ -74,8 +74,8 @@ class FrameEstimator:
         # schedules, without the stamps' jitter
         sensor_routes = (frk.R_POSITION, frk.R_POSITION + 8, frk.R_DMU, frk.R_DMU + 1)
         sensors = np.flatnonzero(np.isin(self.ps.routes, sensor_routes)).tolist()
-        scheduled = bool(config.tables["estimator"].get("frame_schedule", True))
-        self.clock = FrameClock(proto.own_ids, FrameSchedule(sensors if scheduled else ()))
+        self.clock = FrameClock(proto.own_ids,
+                                FrameSchedule(sensors if config.frame_schedule else ()))
         self.t = 0.0  # the last frame's on it (frame_code)
         self.frames = 0
         self._v = np.zeros(9)

@@ -248,20 +248,14 @@ class EstimatorFeed:
         x0 = (0.5 * (rel[0] + rel[1]) - float(ekf.x[2]) - before.c) / br
         psi0 = 0.5 * (rel[1] - rel[0]) / bl - before.zeta
         ekf.x[0], ekf.x[1] = x0, psi0
-        # x took the new start's φ error with it, σ_φ / BR: an offset of x against the
-        # encoders' c (δx = 1/BR, δc = -1) that their readings cannot see, so that the
-        # first encoder update does not take it away again
-        var = float(ekf.P[2, 2])
-        ekf.P[0, 0] += var / (br * br)
-        ekf.P[15, 15] += var
-        ekf.P[0, 15] -= var / br
-        ekf.P[15, 0] -= var / br
-        # ... and a restart knows x and ψ no better than the filter before the gap did: the
-        # encoders' zero, ζ and δ it carries on from are that filter's. Offsets of x against
-        # c (δc = -BR δx) and of ψ against ζ (δζ = -δψ), so that the encoders, which read
-        # BR x + c and ψ + ζ, do not take them away (the 150-ms gaps of krang-drive-1 left
-        # ψ 4e-4 rad off with the new start's σ of 2e-5)
+        # Offsets of the pose against the encoders, which read BR x + c and ψ + ζ and so
+        # cannot see them: of x against c (δc = -BR δx) and of ψ against ζ (δζ = -δψ), so
+        # that the first encoder updates do not take them away. x took the new start's φ
+        # error with it (σ_φ / BR); and a restart knows x and ψ no better than the filter
+        # before the gap did, whose zero, ζ and δ it carries on from (the 150-ms gaps of
+        # krang-drive-1 left ψ 4e-4 rad off with the new start's σ of 2e-5)
         xx, xp, pp = before.pose_cov
+        xx += float(ekf.P[2, 2]) / (br * br)
         j = np.array([[1.0, 0.0], [0.0, 1.0], [-br, 0.0], [0.0, -1.0]])
         idx = np.ix_(_POSE_OFFSETS, _POSE_OFFSETS)
         ekf.P[idx] += j @ np.array([[xx, xp], [xp, pp]]) @ j.T

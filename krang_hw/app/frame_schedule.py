@@ -20,16 +20,15 @@ goes.
 
 A stamp further than ``OUTLIER_FRACTION`` of a period off its slot (a frame that queued
 behind others on the bus) is dated by its slot without moving the fit, once the fit has
-``TRUST`` frames. ``RELOCK`` of them
-in a row are a lasting step of the frames' latency (they queue behind a device that began
-to send: the DMU after its start-up moves the drives' frames 0.26 ms later), not of the
-grid the devices sample on (a device's clock does not jump without a restart, and a
-restart is a silence): a new line is fitted to the stamps, and until it has ``ALIGN``
-frames the times stay on the old grid; then the new line takes over, the step between the
-two taken off from there on, so the times never step. A filter running through such a
-step saw one otherwise (recover_tilt of bench_real_bus, whose DMU starts with its log:
-φ RMSE 0.07° instead of 0.02°). A silence of more than ``MAX_GAP_S`` starts the fit again
-on the stamps as they come.
+``TRUST`` frames. ``RELOCK`` of them in a row are a lasting step of the frames' latency
+(they queue behind a device that began to send: the DMU after its start-up moves the
+drives' frames 0.26 ms later), not of the grid the devices sample on (a device's clock
+does not jump without a restart, and a restart is a silence): a new line is fitted to the
+stamps, and until it has ``ALIGN`` frames the times stay on the old grid; then the new
+line takes over, the step between the two taken off from there on, so the times never
+step. A filter running through such a step saw one otherwise (recover_tilt of
+bench_real_bus, whose DMU starts with its log: φ RMSE 0.07° instead of 0.02°). A silence
+of more than ``MAX_GAP_S`` starts the fit again on the stamps as they come.
 
 Pure and stateful, on the stamps alone, in Python floats: the daemon and replay (per frame
 or batched) give the same times bit for bit.
