@@ -94,8 +94,15 @@ def _bus(rep: Replay, out: Path) -> None:
     names = [f"0x{c:03X}" for c in ids]
     axes[0].bar(names, [rep.ids[c].rate_hz for c in ids])
     axes[0].set_ylabel("frames/s")
-    axes[1].bar(names, [rep.ids[c].jitter_s * 1e6 for c in ids], label="σ(Δt)")
+    axes[1].bar(names, [rep.ids[c].jitter_s * 1e6 for c in ids],
+                label="σ(Δt) of the estimator's times")
     axes[1].bar(names, [rep.ids[c].max_gap * 1e6 for c in ids], alpha=0.3, label="max gap")
+    # the sensors' frames are dated on their devices' schedules: the bus's own jitter is
+    # their stamps' spread about them
+    sch = rep.est.clock.schedule.summary()
+    if sch:
+        axes[1].bar(names, [sch[c][1] * 1e6 if c in sch else 0.0 for c in ids], alpha=0.6,
+                    label="stamps' σ about the device's schedule")
     axes[1].set_yscale("log")
     axes[1].set_ylabel("µs")
     axes[1].legend(fontsize=7)
