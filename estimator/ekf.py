@@ -162,12 +162,18 @@ class EkfTuning:
     # the floor is near 0: a drive first in the bus's priority order, stamped by its own
     # clock, can be 3 µs (krang-drive-1's left); the cap keeps a lost filter from unlearning
     encoder_time_sigma_range_s: tuple[float, float] = (1e-6, 5e-4)  # s, floor and cap
+    # ... and only downwards (KrangConfig sets it when frames are on their devices' fitted
+    # schedules: their times' error is the fit's, which shrinks as it gathers frames)
+    encoder_time_adapt_falls: bool = False  # the learned spread only falls
     # ... and the configured latency's own error δ (states 18-19): its prior spread and walk
     latency_sigma_s: float = 2e-4  # s
     # each device times its frames by its own crystal, so which frames a drive's queue
     # behind drifts and its latency with it: 30 µs/√s, 0.1 ms over 10 s. It was 0.1 ms/√s
     # while δ drifted on the noise of a steady wheel (held since: below); at 10 µs/√s
-    # turning is over-confident in ψ (docs/estimator.md, "δ holds while the wheel is steady")
+    # turning is over-confident in ψ (docs/estimator.md, "δ holds while the wheel is steady").
+    # KrangConfig takes 10 µs/√s for frames on their fitted schedules (krang-drive-1's
+    # encoder NIS 0.95 → 0.99; the ψ of bench_real_bus's turns then shows the IMU's own
+    # latency error, docs/results.md)
     latency_walk: float = 3e-5  # s/√s: how fast a drive's latency may drift
     # ... and δ holds while its wheel's rate (to the body) is within this of its average over
     # latency_hold_avg_s: x absorbs (ω − ω₀) δ while ω stays, so only a change of ω tells δ,

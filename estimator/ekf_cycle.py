@@ -67,6 +67,7 @@ CC_TORQUE_STALE = _cc.field()  # s, the tuning's torque_stale_s
 CC_TORQUE_UNKNOWN = _cc.field()  # N·m, the tuning's torque_unknown_sigma
 CC_ADAPT_TAU = _cc.field()  # s, time constant of the encoders' timing-spread estimate; 0: off
 CC_ADAPT_VAR = _cc.field(2)  # s², its floor and cap
+CC_ADAPT_FALLS = _cc.field()  # 1: the learned spread only falls (frames on a fitted schedule)
 CC_SIZE = _cc.size
 # a sample's spread goes as S²/ω⁴: below ADAPT_FULL_RATE it is weighted by (ω/ADAPT_FULL_RATE)⁴
 # (the quantization, not the timing, makes most of S there), below ADAPT_MIN_RATE not used
@@ -160,6 +161,7 @@ def constants(tuning: object, recover_states: tuple[NDArray[np.int64], ...],
     cc[CC_ADAPT_TAU] = tuning.encoder_time_adapt_s  # type: ignore[attr-defined]
     lo, hi = tuning.encoder_time_sigma_range_s  # type: ignore[attr-defined]
     cc[CC_ADAPT_VAR], cc[CC_ADAPT_VAR + 1] = lo * lo, hi * hi
+    cc[CC_ADAPT_FALLS] = 1.0 if tuning.encoder_time_adapt_falls else 0.0  # type: ignore[attr-defined]
     mask = cc[CC_RECOVER_MASK:CC_RECOVER_MASK + N_SLOTS * N].reshape(N_SLOTS, N)
     for slot, ix in enumerate(recover_states):
         mask[slot, ix] = 1.0
@@ -308,14 +310,22 @@ def _adapt_timing(tc: Vec, cc: Vec, fs: Vec, out: Vec, t: float, i: int) -> None
     # a sample weighs the time since the last, up to ADAPT_MAX_DT_S: a gap is no average
     dt = min(max(0.0, t - last), ADAPT_MAX_DT_S)
     a = min(1.0, k * max(dt / cc[CC_ADAPT_TAU], 1.0 / (n + ADAPT_PRIOR_N)))
+    v_was = v
     v += a * (sample - v)
     v = min(cc[CC_ADAPT_VAR + 1], max(cc[CC_ADAPT_VAR], v))
+    if cc[CC_ADAPT_FALLS] != 0.0:
+        # frames dated on a fitted schedule: their timing error is the fit's, which only
+        # shrinks as it gathers frames; what else moves y² (δ while the wheel speeds up,
+        # a young filter) is not timing (krang-drive-1's right learned 5 µs at 11 s, where
+        # its schedule is within 1 µs: encoder NIS 0.91)
+        v = min(v, v_was)
     tc[kern.VAR_ENC_TIME + i] = v
     # the two drives' frames queue on one bus behind the same frames: until the other
     # drive has learned its own (the inner wheel of a turn rolls too slowly to learn from),
     # it takes this one's rather than the configured prior (a 200 Hz DMU's pair delays
     # every fifth drive frame 0.26 ms: a spread of about 0.1 ms, not 20 µs)
-    if fs[FS_ADAPT_N + 1 - i] < ADAPT_PRIOR_N:
+    if fs[FS_ADAPT_N + 1 - i] < ADAPT_PRIOR_N and (
+            cc[CC_ADAPT_FALLS] == 0.0 or v < tc[kern.VAR_ENC_TIME + 1 - i]):
         tc[kern.VAR_ENC_TIME + 1 - i] = v
 
 

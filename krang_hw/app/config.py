@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import copy
 import tomllib
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -58,9 +59,30 @@ _PROTOCOL_DEFAULTS: dict[str, dict[str, Any]] = {
 }
 
 _START_MODES = ("stand", "auto", "flying")
-# s: the encoders' timing spread for frames dated by their stamps ([estimator]
-# frame_schedule false): the host's jitter, where the default is the schedules' fit error
-_STAMPED_TIME_SIGMA_S = (2e-5, 2e-5)
+# [estimator] keys whose default depends on how the sensors' frames are dated: (by their
+# stamps, on their devices' fitted schedules), taken while the key is not set in the file.
+# The spread: the host's jitter (20 µs), or the fits' error (3 µs, learned down from
+# there). The latency's walk: a queue behind other frames that moves drifts a stamp's
+# latency, the schedule's line follows it slowly, and on krang-drive-1, whose latency is
+# constant, 30 µs/√s left the encoders' NIS at 0.95, 10 µs/√s at 0.99 (docs/results.md)
+_BY_DATING: dict[str, tuple[Any, Any]] = {
+    "encoder_time_sigma_s": ((2e-5, 2e-5), (3e-6, 3e-6)),
+    "encoder_time_adapt_falls": (False, True),
+    "latency_walk": (3e-5, 1e-5),
+}
+
+
+def _follow_dating(est: dict[str, Any], given: Iterable[str]) -> None:
+    """The [estimator] keys of _BY_DATING that ``given`` (the file's) does not hold, as
+    its frame_schedule has them: the tables then hold what the filter runs on, and a
+    configuration written out (a log's) reads back to it."""
+    scheduled = int(bool(est.get("frame_schedule", True)))
+    for key, values in _BY_DATING.items():
+        if key not in given:
+            v = values[scheduled]
+            est[key] = list(v) if isinstance(v, tuple) else v
+
+
 # [estimator] keys of the feed and the frames' times, not of the EKF's tuning
 _FEED_KEYS = ("init_s", "command_timeout_s", "frame_schedule")
 _ZENOH_MODES = ("peer", "client", "router")
@@ -162,6 +184,7 @@ class KrangConfig:
                                for k, v in asdict(EkfTuning()).items()}
         tables["estimator"] = {"init_s": 1.0, "command_timeout_s": 0.1,
                                "frame_schedule": True, **est}
+        _follow_dating(tables["estimator"], ())
         return cls(tables)
 
     @classmethod
@@ -207,6 +230,7 @@ class KrangConfig:
                     raise ValueError(f"{path}: [{section}] {key} must be a "
                                      f"{type(default).__name__}, got {value!r}")
                 base[section][key] = value
+        _follow_dating(base["estimator"], user.get("estimator", {}))
         cfg = cls(base)
         cfg.validate(str(path))
         return cfg
@@ -264,9 +288,6 @@ class KrangConfig:
         t = {k: tuple(float(x) for x in v) if isinstance(v, list) else v
              for k, v in self.tables["estimator"].items()
              if k not in _FEED_KEYS}
-        key = "encoder_time_sigma_s"
-        if not self.frame_schedule and t.get(key) == getattr(EkfTuning(), key):
-            t[key] = _STAMPED_TIME_SIGMA_S  # a spread set in the file stays as set
         return EkfTuning(**t)
 
     @property

@@ -78,9 +78,22 @@ def test_open_bus_error_says_what_to_do() -> None:
 def test_estimator_section(tmp_path: Path) -> None:
     """[estimator] holds the EKF's tuning: defaults are EkfTuning's, overrides reach the
     filter, and a list of the wrong length is refused with the key named."""
+    from dataclasses import replace
+
     from estimator.ekf import EkfTuning
 
-    assert KrangConfig.default().ekf_tuning() == EkfTuning()
+    # EkfTuning's defaults, but for the keys that follow how the frames are dated (on the
+    # schedules by default); a key the file sets stays as set either way
+    assert KrangConfig.default().ekf_tuning() == replace(
+        EkfTuning(), latency_walk=1e-5, encoder_time_adapt_falls=True)
+    stamped = KrangConfig.loads("[estimator]\nframe_schedule = false\n").ekf_tuning()
+    assert stamped == replace(EkfTuning(), encoder_time_sigma_s=(2e-5, 2e-5))
+    kept = KrangConfig.loads("[estimator]\nlatency_walk = 3e-5\n").ekf_tuning()
+    assert kept.latency_walk == 3e-5 and kept.encoder_time_adapt_falls
+    # written out (a log's configuration), it reads back to what the filter ran on
+    again = KrangConfig.loads(KrangConfig.loads("[estimator]\nframe_schedule = false\n")
+                              .to_toml()).ekf_tuning()
+    assert again == stamped
     f = tmp_path / "k.toml"
     f.write_text("[estimator]\ntorque_abs_sigma = 0.08\ninit_s = 2.0\n"
                  "accel_noise_density = [1e-4, 1e-4, 2e-4]\n")
