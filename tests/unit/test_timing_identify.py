@@ -134,3 +134,40 @@ def test_a_step_of_the_latency_in_the_window_is_no_spread() -> None:
     left, right = init.timing_spreads()
     assert left is not None and right is not None
     assert 6e-6 < left < 2e-5 and 6e-6 < right < 2e-5
+
+
+@pytest.mark.parametrize("falls", [False, True])
+def test_on_a_schedule_the_learned_spread_only_falls(falls: bool) -> None:
+    # the learner's rule itself (ekf_cycle._adapt_timing) on the EKF's own arrays: samples
+    # of a wheel at 5 rad/s whose innovations say 20 µs, then 0.5 µs. Learning both ways it
+    # rises, then falls; on a fitted schedule (encoder_time_adapt_falls) it only falls
+    import math
+
+    from estimator import ekf_cycle as cyc
+    from estimator import ekf_kernel as kern
+    from estimator.ekf import EkfTuning, KrangEkf
+    from estimator.params import ImuParams, RobotParams
+
+    ekf = KrangEkf(RobotParams.reference(), ImuParams.reference(),
+                   EkfTuning(encoder_time_adapt_falls=falls, encoder_time_adapt_s=0.1))
+    tc, cc, fs = ekf._tc, ekf._cc, ekf._fs
+    out = np.zeros(kern.OUT_SIZE)
+    off = cyc.SENSOR_OFFSETS[cyc.ENC_L]
+    w, start = 5.0, math.sqrt(tc[kern.VAR_ENC_TIME])
+    out[kern.OUT_W] = w
+    spreads = []
+    t = 0.0
+    for sigma_t in (20e-6,) * 300 + (0.5e-6,) * 3000:
+        own = tc[kern.VAR_ENC] + w * w * tc[kern.VAR_ENC_TIME]
+        out[kern.OUT_S + off * kern.N_SENSOR_ROWS + off] = own
+        # an innovation of exactly the size that spread gives
+        out[kern.OUT_Y + off] = math.sqrt(tc[kern.VAR_ENC] + (w * sigma_t) ** 2)
+        t += 1e-3
+        cyc._adapt_timing(tc, cc, fs, out, t, 0)
+        spreads.append(math.sqrt(tc[kern.VAR_ENC_TIME]))
+    s = np.array(spreads)
+    assert s[-1] < start  # the 0.5-µs samples take it down either way
+    if falls:
+        assert np.all(np.diff(s) <= 0.0) and s.max() <= start
+    else:
+        assert s.max() > 2.0 * start
