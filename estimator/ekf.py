@@ -162,9 +162,10 @@ class EkfTuning:
     # the floor is near 0: a drive first in the bus's priority order, stamped by its own
     # clock, can be 3 µs (krang-drive-1's left); the cap keeps a lost filter from unlearning
     encoder_time_sigma_range_s: tuple[float, float] = (1e-6, 5e-4)  # s, floor and cap
-    # ... and only downwards (KrangConfig sets it when frames are on their devices' fitted
-    # schedules: their times' error is the fit's, which shrinks as it gathers frames)
-    encoder_time_adapt_falls: bool = False  # the learned spread only falls
+    # the encoders' times are on their devices' fitted schedules (KrangConfig sets it with
+    # frame_schedule): their error is the fit's, which shrinks as it gathers frames, so the
+    # learned spread only falls
+    encoder_times_on_schedule: bool = False  # times on fitted schedules: the spread only falls
     # ... and the configured latency's own error δ (states 18-19): its prior spread and walk
     latency_sigma_s: float = 2e-4  # s
     # each device times its frames by its own crystal, so which frames a drive's queue

@@ -40,6 +40,10 @@ SEEN_CAP = 256  # innovations kept per wheel during a slip
 # SLIP_OTHER_RECENT_S; the slip ends when the least-squares slope of the encoder's innovations
 # over SLIP_SETTLE_S is under SLIP_RATE_END rad/s, or after SLIP_MAX_S
 SLIP_STREAK = 10  # 10 ms at 1 kHz: 3 let stamp jitter start phantom slips
+# ... over which the gated innovation must have grown by this many encoder σ: a slipping
+# wheel's runs away (bench_real_bus slip@200: 5-13 mrad over the streak), a state left off
+# by a shove gives a steady one (flying_shove@200: 0.45 mrad, within ±0.08 over 10 updates)
+SLIP_GROWTH_SIGMAS = 10.0
 SLIP_OTHER_RECENT_S = 0.005
 SLIP_SETTLE_S = 0.03
 SLIP_RATE_END = 0.01
@@ -91,6 +95,7 @@ FS_LAST_RECOVERY_T = _fs.field()  # s
 FS_GATED_SINCE = _fs.field(N_SLOTS)  # s; NaN: the last update was accepted
 FS_LAST_NIS = _fs.field(N_SLOTS)
 FS_SLIP_SINCE = _fs.field(2)  # s; NaN: no slip under way
+FS_SLIP_Y0 = _fs.field(2)  # rad, the gated innovation's size at its streak's start
 FS_ENC_OFFSET = _fs.field(2)  # rad, each encoder's offset after slips
 FS_LAST_OUT_T = _fs.field(N_SLOTS)  # s; NaN: never updated
 FS_ADAPT_T = _fs.field(2)  # s, each encoder's last timing-spread sample; NaN: none yet
@@ -161,7 +166,7 @@ def constants(tuning: object, recover_states: tuple[NDArray[np.int64], ...],
     cc[CC_ADAPT_TAU] = tuning.encoder_time_adapt_s  # type: ignore[attr-defined]
     lo, hi = tuning.encoder_time_sigma_range_s  # type: ignore[attr-defined]
     cc[CC_ADAPT_VAR], cc[CC_ADAPT_VAR + 1] = lo * lo, hi * hi
-    cc[CC_ADAPT_FALLS] = 1.0 if tuning.encoder_time_adapt_falls else 0.0  # type: ignore[attr-defined]
+    cc[CC_ADAPT_FALLS] = 1.0 if tuning.encoder_times_on_schedule else 0.0  # type: ignore[attr-defined]
     mask = cc[CC_RECOVER_MASK:CC_RECOVER_MASK + N_SLOTS * N].reshape(N_SLOTS, N)
     for slot, ix in enumerate(recover_states):
         mask[slot, ix] = 1.0
@@ -415,13 +420,15 @@ def _slipping(mc: Vec, tc: Vec, x: Vec, tau: Vec, lin: Vec, fs: Vec, ist: NDArra
 
 @njit(cache=True)
 def _slip_detector(fs: Vec, ist: NDArray[np.int64], outs: Vec, t: float, i: int,
-                   accepted: bool, ahead: bool) -> None:
+                   accepted: bool, ahead: bool, y: float, grow_min: float) -> None:
     """A wheel slips (loses traction: its encoder runs fast) when its encoder is gated
     SLIP_STREAK times in a row, each time ``ahead`` of the model (it read more than the
     model in the wheel's own direction: a frame stamped late reads behind, a spinning wheel
     ahead), while the other wheel's is accepted and the IMU agrees with the model (no
-    shove). From then on that encoder is left out (``_slipping``), and the lockout
-    recovery, which would pull x and ψ to the slipping wheel, is not run for it."""
+    shove), and its innovation ``y`` (rad) has grown by ``grow_min`` (rad) over the streak
+    (a steady one is a state left off, for the lockout recovery). From then on that encoder
+    is left out (``_slipping``), and the lockout recovery, which would pull x and ψ to the
+    slipping wheel, is not run for it."""
     other = ENC_L + 1 - i
     t_other = fs[FS_LAST_OUT_T + other]
     other_ok = (not math.isnan(t_other) and t - t_other < SLIP_OTHER_RECENT_S
@@ -430,8 +437,12 @@ def _slip_detector(fs: Vec, ist: NDArray[np.int64], outs: Vec, t: float, i: int,
         ist[IS_SLIP_STREAK + i] = 0
         return
     ist[IS_SLIP_STREAK + i] += 1
+    if ist[IS_SLIP_STREAK + i] == 1:
+        fs[FS_SLIP_Y0 + i] = abs(y)
     if ist[IS_SLIP_STREAK + i] >= SLIP_STREAK:
         ist[IS_SLIP_STREAK + i] = 0
+        if abs(y) - fs[FS_SLIP_Y0 + i] < grow_min:
+            return
         fs[FS_SLIP_SINCE + i] = t
         ist[IS_SEEN_HEAD + i] = 0
         ist[IS_SEEN_LEN + i] = 0
@@ -612,8 +623,10 @@ def update(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F: Vec
         slot = ENC_L + i
         if present & (1 << slot):
             # ahead: the encoder read more than the model in the wheel's own direction
-            ahead = out[kern.OUT_Y + SENSOR_OFFSETS[slot]] * out[kern.OUT_W + i] > 0.0
-            _slip_detector(fs, ist, outs, t, i, out[kern.OUT_ACCEPTED + slot] != 0.0, ahead)
+            y = out[kern.OUT_Y + SENSOR_OFFSETS[slot]]
+            ahead = y * out[kern.OUT_W + i] > 0.0
+            _slip_detector(fs, ist, outs, t, i, out[kern.OUT_ACCEPTED + slot] != 0.0, ahead,
+                           y, SLIP_GROWTH_SIGMAS * math.sqrt(tc[kern.VAR_ENC]))
             # not during a slip or a push alarm, nor for a while after a lockout recovery:
             # its inflated P is no one's error, and y² − H P Hᵀ would pull σ_t to its floor
             if (cc[CC_ADAPT_TAU] > 0.0 and ist[IS_PUSH_ALARM] == 0

@@ -67,7 +67,7 @@ _START_MODES = ("stand", "auto", "flying")
 # constant, 30 µs/√s left the encoders' NIS at 0.95, 10 µs/√s at 0.99 (docs/results.md)
 _BY_DATING: dict[str, tuple[Any, Any]] = {
     "encoder_time_sigma_s": ((2e-5, 2e-5), (3e-6, 3e-6)),
-    "encoder_time_adapt_falls": (False, True),
+    "encoder_times_on_schedule": (False, True),
     "latency_walk": (3e-5, 1e-5),
 }
 

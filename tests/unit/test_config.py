@@ -85,11 +85,11 @@ def test_estimator_section(tmp_path: Path) -> None:
     # EkfTuning's defaults, but for the keys that follow how the frames are dated (on the
     # schedules by default); a key the file sets stays as set either way
     assert KrangConfig.default().ekf_tuning() == replace(
-        EkfTuning(), latency_walk=1e-5, encoder_time_adapt_falls=True)
+        EkfTuning(), latency_walk=1e-5, encoder_times_on_schedule=True)
     stamped = KrangConfig.loads("[estimator]\nframe_schedule = false\n").ekf_tuning()
     assert stamped == replace(EkfTuning(), encoder_time_sigma_s=(2e-5, 2e-5))
     kept = KrangConfig.loads("[estimator]\nlatency_walk = 3e-5\n").ekf_tuning()
-    assert kept.latency_walk == 3e-5 and kept.encoder_time_adapt_falls
+    assert kept.latency_walk == 3e-5 and kept.encoder_times_on_schedule
     # written out (a log's configuration), it reads back to what the filter ran on
     again = KrangConfig.loads(KrangConfig.loads("[estimator]\nframe_schedule = false\n")
                               .to_toml()).ekf_tuning()

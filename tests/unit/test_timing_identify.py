@@ -140,7 +140,7 @@ def test_a_step_of_the_latency_in_the_window_is_no_spread() -> None:
 def test_on_a_schedule_the_learned_spread_only_falls(falls: bool) -> None:
     # the learner's rule itself (ekf_cycle._adapt_timing) on the EKF's own arrays: samples
     # of a wheel at 5 rad/s whose innovations say 20 µs, then 0.5 µs. Learning both ways it
-    # rises, then falls; on a fitted schedule (encoder_time_adapt_falls) it only falls
+    # rises, then falls; on a fitted schedule (encoder_times_on_schedule) it only falls
     import math
 
     from estimator import ekf_cycle as cyc
@@ -149,7 +149,7 @@ def test_on_a_schedule_the_learned_spread_only_falls(falls: bool) -> None:
     from estimator.params import ImuParams, RobotParams
 
     ekf = KrangEkf(RobotParams.reference(), ImuParams.reference(),
-                   EkfTuning(encoder_time_adapt_falls=falls, encoder_time_adapt_s=0.1))
+                   EkfTuning(encoder_times_on_schedule=falls, encoder_time_adapt_s=0.1))
     tc, cc, fs = ekf._tc, ekf._cc, ekf._fs
     out = np.zeros(kern.OUT_SIZE)
     off = cyc.SENSOR_OFFSETS[cyc.ENC_L]

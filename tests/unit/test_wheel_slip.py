@@ -83,3 +83,29 @@ def test_a_slow_slip_is_one_slip_and_x_psi_stay_consistent(tmp_path) -> None:
     e = err[-1, :2] - err[0, :2]
     sigma = np.sqrt(np.diag(rep.feed.ekf.P)[:2])
     assert np.all(np.abs(e) < 3.0 * sigma), (e, sigma)
+
+
+@pytest.mark.parametrize("growth", [0.0, 1e-3])
+def test_a_steady_gated_innovation_is_no_slip(growth: float) -> None:
+    # the detector's rule itself (ekf_cycle._slip_detector) on the EKF's own arrays: the
+    # left encoder gated ahead of the model SLIP_STREAK times in a row while the right is
+    # accepted and no push alarm is up. An innovation that stays (0.45 mrad: the state a
+    # shove left off, bench_real_bus flying_shove@200) is no slip, the lockout recovery's;
+    # one that runs away (1 mrad over the streak: a wheel spinning) is
+    from estimator import ekf_cycle as cyc
+    from estimator import ekf_kernel as kern
+    from estimator.ekf import KrangEkf
+    from estimator.params import ImuParams, RobotParams
+
+    ekf = KrangEkf(RobotParams.reference(), ImuParams.reference())
+    fs, ist, outs = ekf._fs, ekf._is, ekf._outs
+    right = cyc.ENC_R
+    outs[right, kern.OUT_ACCEPTED + right] = 1.0
+    grow_min = cyc.SLIP_GROWTH_SIGMAS * ekf.tuning.encoder_sigma
+    t = 1.0
+    for k in range(cyc.SLIP_STREAK):
+        t += 1e-3
+        fs[cyc.FS_LAST_OUT_T + right] = t
+        y = 4.5e-4 + growth * k / (cyc.SLIP_STREAK - 1)
+        cyc._slip_detector(fs, ist, outs, t, 0, False, True, y, grow_min)
+    assert ist[cyc.IS_SLIPS] == (1 if growth else 0)
