@@ -160,6 +160,11 @@ def _replay(log: Path, cfg: KrangConfig, truth: np.ndarray, p: dict) -> dict:
     return out
 
 
+def _toml(v: bool | float | list) -> str:
+    """An override's value as TOML."""
+    return str(v).lower() if isinstance(v, bool) else repr(v)
+
+
 def one_run(job: tuple[str, float, int, dict, bool, float, dict]) -> dict:
     """One log, replayed with the configured frame timing (what the daemon does online)
     and, with ``identify``, with the timing identified from the log (`krang replay
@@ -179,8 +184,9 @@ def one_run(job: tuple[str, float, int, dict, bool, float, dict]) -> dict:
     rec = record(p["duration"], p["profile"], p["pushes"], seed=seed, imu_rate_hz=rate,
                  timing=BusTiming(ready_spread_s=spread), slip=p["slip"],
                  initial_pitch=p["phi0"], disturbance=dist, plant_robot=robot)
-    cfg = KrangConfig.default()
-    cfg.tables["estimator"].update(overrides)
+    # as a file's [estimator] would set them: the keys that follow frame_schedule do
+    cfg = KrangConfig.loads("[estimator]\n" + "".join(
+        f"{k} = {_toml(v)}\n" for k, v in overrides.items()))
     identified, fit = None, None
     with tempfile.TemporaryDirectory() as d:
         log = write_log(Path(d) / "run.log", rec.lines)
@@ -287,11 +293,15 @@ def main() -> None:
                     help="each frame ready a further uniform 0..S s late (default 0: the "
                          "documented bus; 2e-4 is the stress variant of docs/results.md)")
     args = ap.parse_args()
-    overrides = {}
+    overrides: dict = {}
+    defaults = KrangConfig.default().tables["estimator"]
     for kv in args.set:
         k, v = kv.split("=", 1)
         val = ast.literal_eval(v)  # a number, or a list for the per-drive keys
-        overrides[k] = list(val) if isinstance(val, tuple | list) else float(val)
+        if isinstance(defaults.get(k), bool):  # frame_schedule=0 / True
+            overrides[k] = bool(val)
+        else:
+            overrides[k] = list(val) if isinstance(val, tuple | list) else float(val)
     out = Path(args.out)
     (out / "real_bus_runs").mkdir(parents=True, exist_ok=True)
     plant: dict = {}
