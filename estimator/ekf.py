@@ -153,8 +153,8 @@ class EkfTuning:
     # s, left and right. Frames dated on their drive's fitted schedule (the feed's
     # frame_schedule, the default) are off it by the fit's error alone, about 1-2 µs once it
     # has a few hundred frames (krang-drive-1 learns 1.3 / 2.2 µs); a frame dated by its
-    # stamp carries the host's jitter, 20 µs there (KrangConfig.ekf_tuning then sets
-    # 2e-5, unless the key is set)
+    # stamp carries the host's jitter, 20 µs there (KrangConfig then takes 2e-5 with
+    # frame_schedule false, unless the key is set: config._BY_DATING)
     encoder_time_sigma_s: tuple[float, float] = (3e-6, 3e-6)  # s, left and right
     # ... learned online from each encoder's innovations while its wheel turns (ekf_cycle.
     # _adapt_timing) over this many seconds, within the range (0: the spread stays as set)

@@ -36,8 +36,8 @@ def test_recovery_from_a_tilt_on_the_first_frame_keeps_the_heading_consistent(
     # speeding up, frames 0.15/0.3 ms late, queued, 20 µs of stamp jitter; on the
     # documented bus with the frames on their schedules (the default), and with each frame
     # ready a further 0-0.2 ms late (the stress variant) dated by its stamps. The stress
-    # variant on the schedules is NOT consistent yet: ψ's e²/σ² 21, 0.36 mrad off with σ
-    # 0.053 (docs/estimator.md, "The frames on their devices' schedules")
+    # variant on the schedules is NOT consistent yet: ψ's e²/σ² 31, 0.33 mrad off with σ
+    # 0.025 (21 before δ's walk on the schedules fell to 10 µs/√s; docs/results.md)
     rec = record(3.0, Profile(accel=((0.0, 1.0, 1.0),)), seed=5,
                  timing=BusTiming(ready_spread_s=spread), initial_pitch=math.radians(5.0))
     log = write_log(tmp_path / "tilt.log", rec.lines)
