@@ -45,7 +45,9 @@ BACKENDS = ("native", "uml", "vm")
 # UML 3 (was 2): on a 2-core host half as fast as the one 2 was set on, the daemon's tests
 # in the one-CPU guest saw their I/O thread held up 77 ms (unscaled), drive start-ups timed
 # out after a fault reset
-TIME_SCALE = {"native": 1.0, "uml": 3.0, "vm-kvm": 1.0, "vm-tcg": 20.0}
+# TCG 30 (was 20): a guest whose probe said 16.4x slower failed 2 daemon tests at 20, its
+# virtual Krang 19 times hopelessly behind (5,978 frames lost), the suite 2,092 s
+TIME_SCALE = {"native": 1.0, "uml": 3.0, "vm-kvm": 1.0, "vm-tcg": 30.0}
 PROBE_TIMEOUT_S = {"uml": 60.0, "vm-kvm": 20.0}
 DEFAULT_TIMEOUT_S = 50 * 60.0  # the guest is ended after this, well inside CI's 90 minutes
 # A guest that has not started CMD this long after its monitor started is taken as hung at boot,
@@ -66,13 +68,15 @@ VM_CAN_MODULES = ("can_raw", "can_bcm", "vcan")
 # a CI host's guest ran the HIL tests in 972-1018 s where others took 500-770, and at scale
 # 10 its daemon tests saw drives lost for 2.5 s, fault resets that never ended and frames
 # lost). So the scale follows the guest's measured speed: one unit of scale per
-# GUEST_SLOWDOWN_PER_SCALE of slowdown, never below the backend's TIME_SCALE (TCG: 20, was
-# 10), at most MAX_TIME_SCALE.
+# GUEST_SLOWDOWN_PER_SCALE of slowdown, never below the backend's TIME_SCALE (TCG: 30, was
+# 20 and 10), at most MAX_TIME_SCALE. The probe is a poor predictor of the suite's speed:
+# 35x passed at 23.5 and 16.4x failed at 20 (2026-12-21, an AVX-512 host), so the floor
+# carries the margin.
 # (12 and 1.5x gave 12.5 for a guest 18.1x slower, and there the fault-reset test failed:
 # the virtual Krang 143 times hopelessly behind. The suite's time barely grows with the
 # scale, its fixed costs dominate: 791-836 s at 12.5-23.5.)
 GUEST_SLOWDOWN_PER_SCALE = 1.0
-MAX_TIME_SCALE = 30.0
+MAX_TIME_SCALE = 45.0
 
 
 def speed_probe_s(repeats: int = 5) -> float:
