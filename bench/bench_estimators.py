@@ -41,6 +41,7 @@ from estimator.baselines import (
     ComplementaryFilter,
     OriginalKrangKf,
 )
+from estimator.ekf import EkfTuning
 from estimator.online import EkfStateSource
 from estimator.params import DriveTrain, ImuParams, RobotParams
 from krang_hw.sim.scenarios import SCENARIOS, run_closed_loop
@@ -55,7 +56,10 @@ DEG = 180 / math.pi
 def make_source(name: str):
     robot, imu, drive = RobotParams.reference(), ImuParams.reference(), DriveTrain.reference()
     if name.startswith("EKF"):
-        src = EkfStateSource(robot, imu, drive)
+        # this simulator dates the IMU's samples exactly (no latency error: with one drawn
+        # N(0, 0.115 ms), recover_tilt's φ RMSE went 0.036 -> 0.062°, docs/results.md), so
+        # the published σ has no time base to carry
+        src = EkfStateSource(robot, imu, drive, EkfTuning(imu_latency_sigma_s=0.0))
         src.keep_log = True
         return src
     f = {"original 2-state KF": OriginalKrangKf, "complementary": ComplementaryFilter}.get(name)
@@ -84,9 +88,8 @@ def one_run(job: tuple[str, str, int, bool]) -> dict:
            "rmse": np.sqrt(np.mean(err**2, axis=0)), "end": np.abs(err[-1, :2])}
     if name.startswith("EKF"):
         X = np.array(src.log_x)
-        P = np.array(src.log_P)
         e = X[:, :6] - tr[:, :6]
-        Pm = P[:, :6, :6]
+        Pm = np.array(src.log_cov)  # the published covariance, with the time base's error
         out["nees"] = np.einsum("ti,ti->t", e, np.linalg.solve(Pm, e[:, :, None])[:, :, 0])
         out["sigma"] = np.sqrt(np.einsum("tii->ti", Pm))
         nis = np.array(src.log_nis)  # per step: encoders, gyro, accel

@@ -115,7 +115,7 @@ def _replay(log: Path, cfg: KrangConfig, truth: np.ndarray, p: dict) -> dict:
     def on_row(row) -> None:
         t.append(row.t_frame)
         est.append(row.state)
-        cov.append(rep.feed.ekf.P[:6, :6].copy())
+        cov.append(rep.feed.ekf.reported_covariance())
 
     # each sensor's NIS from SETTLED_S after the start on too: the flying start's first
     # seconds, while it learns the drives' latencies, are below 1 (a covariance that says how

@@ -150,6 +150,11 @@ class EkfTuning:
     # spread times the wheel rate adds to the quantization (σ² = σ_q² + (θ̇ σ_t)²)
     encoder_latency_s: tuple[float, float] = (4e-4, 4e-4)  # s, left and right drive
     imu_latency_s: float = 4e-4  # s
+    # ... and how far off that may be: frames trail their sampling instant by 0.2-0.6 ms on
+    # Krang's bus (its exact instant is not documented), 0.4 ms ± 0.2 uniform: 0.115 ms. The
+    # drives' latencies are estimated against the IMU's (δ), so this error is the whole
+    # estimate's time base: it goes into the reported σ (kern.reported_sigma_into), not P
+    imu_latency_sigma_s: float = 1.15e-4  # s
     # s, left and right. Frames dated on their drive's fitted schedule (the feed's
     # frame_schedule, the default) are off it by the fit's error alone, about 1-2 µs once it
     # has a few hundred frames (krang-drive-1 learns 1.3 / 2.2 µs); a frame dated by its
@@ -620,6 +625,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         tc[kern.VAR_GYRO] = tn.gyro_sigma**2
         tc[kern.VAR_ACC] = tn.accel_sigma**2
         tc[kern.VAR_ENC_TIME:kern.VAR_ENC_TIME + 2] = np.square(tn.encoder_time_sigma_s)
+        tc[kern.VAR_TIME_BASE] = tn.imu_latency_sigma_s**2
         q = tc[kern.Q_RATE:kern.Q_RATE + N_STATE]  # process noise per second, slow states
         q[3:6] = np.square(tn.accel_noise_density)
         q[6:9] = tn.gyro_bias_walk**2
@@ -657,6 +663,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
             P[np.ix_(_INIT_IX, _INIT_IX)] = cov
         self.P = _tie_encoder_zero(P)
         self._tc[kern.ZERO_RATE:kern.ZERO_RATE + 2] = 0.0  # the zero taken at rest
+        self._tc[kern.TIME_BASE_RATE0:kern.TIME_BASE_RATE0 + 2] = 0.0  # the pose's, too
         self.F = self._F = np.eye(N_STATE)
         self._linearize()
 
@@ -697,6 +704,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         phi = self.robot.phi_from_q_imu(math.atan2(f1[2], f1[1]))
         self.initialize(t, phi, np.zeros(3))
         self.x[3], self.x[4], self.x[5] = xd, psid, phid
+        self.pose_zero_rates = (xd, psid)
         if tn.encoder_time_adapt_s > 0.0:
             # the timing spread's prior from the window's times rather than the configured
             # one: they spread as the frames do, by about 110 µs on stamps queued behind the
@@ -755,6 +763,35 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
     @property
     def covariance(self) -> Vec:
         return self.P.copy()
+
+    def reported_sigma(self) -> Vec:
+        """σ of (x, ψ, φ, ẋ, ψ̇, φ̇) in m, rad, rad, m/s, rad/s, rad/s as published: P's,
+        with the time base's error (``imu_latency_sigma_s``) times each one's rate."""
+        x, P, _ = self._arrays()
+        out = np.empty(6)
+        kern.reported_sigma_into(self._tc, x, P, self._lin, out)
+        return out
+
+    def reported_covariance(self) -> Vec:
+        """The (6, 6) covariance of (x, ψ, φ, ẋ, ψ̇, φ̇) whose diagonal ``reported_sigma``
+        squares: P's, plus σ_t² r rᵀ with r the six states' rates (m/s, rad/s, rad/s, m/s²,
+        rad/s², rad/s²; x's and ψ's less their rates at the pose's zero)."""
+        x, P, _ = self._arrays()
+        r = np.empty(6)
+        kern.time_base_rates(self._tc, x, self._lin, r)
+        return P[:6, :6] + self._tc[kern.VAR_TIME_BASE] * np.outer(r, r)
+
+    @property
+    def pose_zero_rates(self) -> tuple[float, float]:
+        """(ẋ m/s, ψ̇ rad/s) when the pose's zero was taken: the published σ of x and ψ
+        grows with the rates' change since (``reported_sigma``). A restart that goes on in
+        the first start's frame sets them back."""
+        tc = self._tc
+        return float(tc[kern.TIME_BASE_RATE0]), float(tc[kern.TIME_BASE_RATE0 + 1])
+
+    @pose_zero_rates.setter
+    def pose_zero_rates(self, rates: tuple[float, float]) -> None:
+        self._tc[kern.TIME_BASE_RATE0], self._tc[kern.TIME_BASE_RATE0 + 1] = rates
 
     def _arrays(self) -> tuple[Vec, Vec, Vec]:
         """x, P and tau as the kernels take them (float64, C order), mending assignments

@@ -74,6 +74,13 @@ VAR_ACC = _tc.field()  # (m/s²)²
 Q_RATE = _tc.field(N)  # process noise per second of each state (diagonal)
 GATES = _tc.field(13)  # χ² gate by measurement dimension 0..12
 VAR_ENC_TIME = _tc.field(2)  # s², left/right timestamp spread of the drives' frames
+# s², the spread of the IMU's latency error: the estimate's time base, which no state holds
+# (reported_sigma_into)
+VAR_TIME_BASE = _tc.field()
+# m/s, rad/s: ẋ and ψ̇ when the pose's zero was taken (the first start's: a restart goes on
+# in its frame). x and ψ count from that pose, which the same shift dated ε off, so theirs
+# is off by (rate - this) ε
+TIME_BASE_RATE0 = _tc.field(2)
 ZERO_RATE = _tc.field(2)  # rad/s, left/right wheel rate (to the body) where the zero was taken
 # s, how far the sample being applied lies after the filter's time (set by ekf_cycle.update
 # around the update, 0 otherwise): a sample closer than min_predict_s, or late, is applied
@@ -180,11 +187,46 @@ def _qdd_now(mc: Vec, tc: Vec, x: Vec, tau: Vec, lin: Vec, out: Vec) -> None:
         for i in range(3):
             out[i] = lin[LIN_QDD + i]
         return
+    qdd_first_order(x, lin, out)
+
+
+@njit(cache=True)
+def qdd_first_order(x: Vec, lin: Vec, out: Vec) -> None:
+    """qdd at ``x`` from the last linearization, to first order (lin untouched)."""
     for i in range(3):
         acc = lin[LIN_QDD + i]
         for k in range(N):
             acc += lin[LIN_J + N * i + k] * (x[k] - lin[LIN_X + k])
         out[i] = acc
+
+
+@njit(cache=True)
+def reported_sigma_into(tc: Vec, x: Vec, P: Vec, lin: Vec, out: Vec) -> None:
+    """The reported σ of (x, ψ, φ, ẋ, ψ̇, φ̇) (m, rad, rad, m/s, rad/s, rad/s) into out[:6]:
+    √ of P's diagonal plus (rate × σ_t)², with σ_t² = tc[VAR_TIME_BASE]. Every sensor is
+    dated by its latency against the IMU's, so an error ε of the IMU's latency shifts the
+    whole estimate in time, consistently with every measurement: no update can see it, and
+    the state at the reported time is off by its rate times ε (ψ at 1.5 rad/s: 0.15 mrad
+    a 0.1 ms). The positions' rates are the state's (x's and ψ's less those at the pose's
+    zero, TIME_BASE_RATE0), the rates' the model's qdd."""
+    v = tc[VAR_TIME_BASE]
+    r = np.empty(6)
+    time_base_rates(tc, x, lin, r)
+    for i in range(6):
+        out[i] = math.sqrt(P[i, i] + v * r[i] * r[i])
+
+
+@njit(cache=True)
+def time_base_rates(tc: Vec, x: Vec, lin: Vec, out: Vec) -> None:
+    """How fast each of (x, ψ, φ, ẋ, ψ̇, φ̇) moves off with a shift of the time base, into
+    out[:6]: ẋ and ψ̇ less their values at the pose's zero, φ̇, and the model's qdd."""
+    out[0] = x[3] - tc[TIME_BASE_RATE0]
+    out[1] = x[4] - tc[TIME_BASE_RATE0 + 1]
+    out[2] = x[5]
+    acc = np.empty(3)
+    qdd_first_order(x, lin, acc)
+    for i in range(3):
+        out[3 + i] = acc[i]
 
 
 @njit(cache=True)

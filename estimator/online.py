@@ -30,7 +30,7 @@ class EkfStateSource:
         self.torque_per_amp = drivetrain.wheel_torque_per_amp()
         self.robot = robot
         self._t_cmd: float | None = None
-        self.log_P: list[Vec] = []
+        self.log_cov: list[Vec] = []  # the published (6, 6): KrangEkf.reported_covariance
         self.log_x: list[Vec] = []
         self.log_nis: list[tuple[float, float, float]] = []  # encoders, gyro, accel
         self.keep_log = False
@@ -61,7 +61,7 @@ class EkfStateSource:
     def _log(self) -> None:
         if self.keep_log:
             self.log_x.append(self.ekf.x.copy())
-            self.log_P.append(self.ekf.P.copy())
+            self.log_cov.append(self.ekf.reported_covariance())
 
 
 class TorqueInput:

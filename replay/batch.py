@@ -99,7 +99,7 @@ def push_row(e: tuple, ff: F64, ti: I64, rs: F64, rows_t: F64, rows_x: F64, rows
     rows_t[r] = fs[cyc.FS_T]
     for i in range(6):
         rows_x[r, i] = x[i]
-        rows_sig[r, i] = math.sqrt(P[i, i])
+    kern.reported_sigma_into(e[1], x, P, e[6], rows_sig[r])
     rows_ok[r] = 1 if fk.ok_flag(e, ff) else 0
     rows_src[r] = ti[cyc.TI_SOURCE]
     rs[RS_ROWS] = r + 1

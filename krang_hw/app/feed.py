@@ -140,6 +140,7 @@ class EstimatorFeed:
         self._out = np.empty(kern.OUT_SIZE)
         self._restarts_seen = 0  # fc[C_RESTARTS] when last restarted
         self._restarting = False  # diverged: the next start is a flying one
+        self._pose_zero_rates = (0.0, 0.0)  # the first start's, kept through a restart
         self._gaps_seen = 0  # fc[C_GAP_RESTARTS] when last restarted
         # a restart after a gap: the encoders' model before it (their angles still say the
         # pose); None after a divergence
@@ -208,6 +209,7 @@ class EstimatorFeed:
         self.ff[fk.FF_ZERO], self.ff[fk.FF_ZERO + 1] = float(zero[0]), float(zero[1])
         if self._restarting:
             self._restarting = False
+            self.ekf.pose_zero_rates = self._pose_zero_rates  # x and ψ go on in its frame
             if self._before is not None:
                 self._go_on_from_encoders(self._before)
             else:
@@ -269,6 +271,7 @@ class EstimatorFeed:
         self._gaps_seen = int(self.fc[fk.C_GAP_RESTARTS])
         self._before = _EncodersBefore.of(self.ekf, self.ff) if gap else None
         self._restarts_seen = int(self.fc[fk.C_RESTARTS])
+        self._pose_zero_rates = self.ekf.pose_zero_rates
         self.ekf.forget()
         self.flying = FlyingInit(window_s=self.flying.window_s)
         self.start_kind = None
@@ -369,4 +372,4 @@ class EstimatorFeed:
         ekf = self.ekf
         if ekf.t is None:
             return None
-        return Estimate(ekf.t, ekf.state, np.sqrt(np.diag(ekf.P)[:6]), self.torque.source)
+        return Estimate(ekf.t, ekf.state, ekf.reported_sigma(), self.torque.source)

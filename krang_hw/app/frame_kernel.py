@@ -380,9 +380,9 @@ ROW_SIZE = 15
 @njit(cache=True)
 def state_row(a: FrameArgs, row: F64) -> bool:
     """The numbers of a state message into ``row`` (ROW_*): ``EstimatorFeed.estimate``'s
-    time, state and σ (√ of P's diagonal), ``feed_kernel.ok_flag`` and the torque source, in
-    one call for the 1,000 states a second (10.0 µs in Python objects, an ``Estimate`` and
-    its arrays). False, ``row`` untouched, before the filter runs."""
+    time, state and σ (``ekf_kernel.reported_sigma_into``), ``feed_kernel.ok_flag`` and the
+    torque source, in one call for the 1,000 states a second (10.0 µs in Python objects,
+    an ``Estimate`` and its arrays). False, ``row`` untouched, before the filter runs."""
     e = a.e
     x, P, fs = e[3], e[4], e[12]
     t = fs[cyc.FS_T]
@@ -391,7 +391,7 @@ def state_row(a: FrameArgs, row: F64) -> bool:
     row[ROW_T] = t
     for i in range(6):
         row[ROW_X + i] = x[i]
-        row[ROW_SIGMA + i] = math.sqrt(P[i, i])
+    kern.reported_sigma_into(e[1], x, P, e[6], row[ROW_SIGMA:ROW_SIGMA + 6])
     row[ROW_OK] = 1.0 if fk.ok_flag(e, a.ff) else 0.0
     row[ROW_SOURCE] = a.ti[cyc.TI_SOURCE]
     return True

@@ -536,3 +536,33 @@ def test_a_torque_not_seen_for_torque_stale_s_becomes_unknown() -> None:
     assert silent > 0.5 * tn.torque_unknown_sigma ** 2
     held = _d_variance_after(0.05, (), currents_at=tuple(k * 1e-3 for k in range(1, 51)))
     assert held == pytest.approx(quiet, rel=0.05)
+
+
+def test_the_reported_sigma_carries_the_time_base() -> None:
+    """An error ε of the IMU's latency shifts the whole estimate in time: the published σ of
+    each of (x, ψ, φ, ẋ, ψ̇, φ̇) adds its rate times σ_t (the rates' rates are the model's
+    qdd), and at rest it is P's."""
+    ekf = moving_ekf()
+    st = ekf.tuning.imu_latency_sigma_s
+    assert st > 0.0
+    sig, P = ekf.reported_sigma(), ekf.P
+    acc = np.empty(3)
+    kern.qdd_first_order(ekf.x, ekf._lin, acc)
+    rates = np.concatenate([ekf.x[3:6], acc])
+    np.testing.assert_allclose(sig ** 2, np.diag(P)[:6] + (rates * st) ** 2, rtol=1e-12)
+    # ψ̇ 0.5 rad/s: ψ's σ grows by 0.5 σ_t in quadrature, more than its own σ here
+    assert sig[1] ** 2 - P[1, 1] == pytest.approx((0.5 * st) ** 2, rel=1e-9)
+    C = ekf.reported_covariance()
+    np.testing.assert_allclose(np.diag(C), sig ** 2, rtol=1e-12)
+    assert np.all(np.linalg.eigvalsh(C - P[:6, :6]) > -1e-18)  # only adds
+    # x and ψ count from the pose where the filter started, which the same shift dated ε
+    # off: started at these rates (a flying start), theirs move off only as the rates change
+    ekf.pose_zero_rates = (0.8, 0.5)
+    moved = ekf.reported_sigma()
+    np.testing.assert_array_equal(moved[:2], np.sqrt(np.diag(P)[:2]))
+    np.testing.assert_array_equal(moved[2:], sig[2:])
+
+    still = KrangEkf(ROBOT, IMU, EkfTuning(imu_latency_sigma_s=0.0))
+    still.initialize(0.0, 0.02, np.zeros(3))
+    still._linearize()
+    np.testing.assert_array_equal(still.reported_sigma(), np.sqrt(np.diag(still.P)[:6]))
