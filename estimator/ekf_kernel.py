@@ -210,10 +210,9 @@ def reported_sigma_into(tc: Vec, x: Vec, P: Vec, lin: Vec, out: Vec) -> None:
     a 0.1 ms). The positions' rates are the state's (x's and ψ's less those at the pose's
     zero, TIME_BASE_RATE0), the rates' the model's qdd."""
     v = tc[VAR_TIME_BASE]
-    r = np.empty(6)
-    time_base_rates(tc, x, lin, r)
+    time_base_rates(tc, x, lin, out)  # the rates first, then σ in their place
     for i in range(6):
-        out[i] = math.sqrt(P[i, i] + v * r[i] * r[i])
+        out[i] = math.sqrt(P[i, i] + v * out[i] * out[i])
 
 
 @njit(cache=True)
@@ -223,10 +222,7 @@ def time_base_rates(tc: Vec, x: Vec, lin: Vec, out: Vec) -> None:
     out[0] = x[3] - tc[TIME_BASE_RATE0]
     out[1] = x[4] - tc[TIME_BASE_RATE0 + 1]
     out[2] = x[5]
-    acc = np.empty(3)
-    qdd_first_order(x, lin, acc)
-    for i in range(3):
-        out[3 + i] = acc[i]
+    qdd_first_order(x, lin, out[3:6])
 
 
 @njit(cache=True)
