@@ -333,13 +333,13 @@ def _print_summary(s: dict[str, object], stats: LogStats, wall: float) -> None:
     rates = ", ".join(f"{k} {ids[k]['rate_hz']:.0f} Hz σΔt {ids[k]['jitter_s'] * 1e6:.0f} µs"  # type: ignore[index]
                       for k in show)
     print(f"  rates (the estimator's frame times): {rates}", file=err)
-    sch = s.get("schedules") or {}
-    if sch:
-        line = ", ".join(f"{k} {1e6 * v['period_s']:.3f} µs, "  # type: ignore[index]
-                         f"stamps σ {1e6 * v['stamp_jitter_s']:.1f} µs"  # type: ignore[index]
-                         for k, v in sch.items())  # type: ignore[union-attr]
+    fs = s["frame_schedule"]
+    if fs["ids"]:  # type: ignore[index]
+        line = ", ".join(f"{k} {1e6 * v['period_s']:.3f} µs, "
+                         f"stamps σ {1e6 * v['stamp_jitter_s']:.1f} µs"
+                         for k, v in fs["ids"].items())  # type: ignore[index]
         print(f"  sensor frames on their devices' schedules (krang_hw.app.frame_schedule): "
-              f"{line}; {s['schedule_outliers']} dated by their slot alone, "
-              f"{s['schedule_relocks']} fits started again", file=err)
+              f"{line}; {fs['outliers']} dated by their slot alone, "  # type: ignore[index]
+              f"{fs['relocks']} fits started again", file=err)  # type: ignore[index]
     print(f"replayed {dur:.1f} s in {wall:.1f} s ({dur / max(wall, 1e-9):.1f}x real time)",
           file=err)

@@ -387,12 +387,7 @@ class Replay:
                 "push_alarms": self.feed.ekf.counts["push_alarms"],
                 "clock_steps": [{"at_s": at - (self.t0 or 0.0), "step_s": step}
                                 for at, step in self.est.clock.steps],
-                "schedules": {f"0x{cid:03X}": {"period_s": per, "stamp_jitter_s": jit,
-                                               "frames": m}
-                              for cid, (per, jit, m) in sorted(
-                                  self.est.clock.schedule.summary().items())},
-                "schedule_outliers": self.est.clock.schedule.outliers,
-                "schedule_relocks": self.est.clock.schedule.relocks,
+                "frame_schedule": self.est.clock.schedule.report(),
                 "directions": dict(self.directions)}
 
 

@@ -493,11 +493,7 @@ class Daemon:
                                                     if est.clock.steps else None),
                               # the sensors' frames on their devices' schedules
                               # (frame_schedule): the stamps' jitter it takes out
-                              "frame_schedule": {
-                                  "stamp_jitter_s": {f"0x{cid:03X}": jit for cid, (_, jit, _)
-                                                     in est.clock.schedule.summary().items()},
-                                  "outliers": est.clock.schedule.outliers,
-                                  "relocks": est.clock.schedule.relocks}}
+                              "frame_schedule": est.clock.schedule.report()}
             if initialized or est.feed.restarting:
                 ok &= bool(eh["ok"])
         h["commands"] = {**self.gate.counts, "last_rejections": list(self.rejections)}

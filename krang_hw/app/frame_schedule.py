@@ -99,6 +99,14 @@ class FrameSchedule:
                 out[cid] = (self._period[i], math.sqrt(r2 / m), int(m))
         return out
 
+    def report(self) -> dict[str, object]:
+        """``summary`` for people and JSON, as the daemon's health and the replay's summary
+        both give it: ``ids`` {"0x040": {"period_s", "stamp_jitter_s", "frames"}} (s, s,
+        count), ``outliers`` and ``relocks`` (counts)."""
+        return {"ids": {f"0x{cid:03X}": {"period_s": per, "stamp_jitter_s": jit, "frames": m}
+                        for cid, (per, jit, m) in sorted(self.summary().items())},
+                "outliers": self.outliers, "relocks": self.relocks}
+
     def time(self, t: float, can_id: int) -> float:
         """The time of frame ``can_id`` stamped ``t`` s (after the clock's steps): on its
         schedule if tracked."""

@@ -166,7 +166,7 @@ def test_the_estimators_flags_say_the_same_keys_with_no_filter_running(run: dict
     # no step of the host's clock seen where there was none (frame_clock)
     assert after["clock_steps"] == 0 and after["last_clock_step_s"] is None, after
     # the virtual drives and DMU send on the simulated clock: their frames are on schedules
-    scheduled = set(after["frame_schedule"]["stamp_jitter_s"])
+    scheduled = set(after["frame_schedule"]["ids"])
     assert scheduled == {"0x040", "0x050", "0x2E3", "0x2EA"}, after
     assert run["health"]["pipeline"]["health_errors"] == 0
 

@@ -39,6 +39,10 @@ def test_the_jitter_of_the_stamps_goes_and_the_latency_stays() -> None:
     assert jitter == pytest.approx(20e-6, rel=0.05)
     assert fitted == 20_000 - LOCK
     assert s.outliers == 0 and s.relocks == 0
+    # what the daemon's health and the replay's summary publish: the same numbers, by name
+    assert s.report() == {"ids": {f"0x{ID:03X}": {"period_s": period, "stamp_jitter_s": jitter,
+                                                   "frames": fitted}},
+                          "outliers": 0, "relocks": 0}
 
 
 def test_the_period_is_measured_not_assumed() -> None:
