@@ -23,7 +23,8 @@ Scenarios (random per run, seeded):
 
 and the closed-loop library's five (``krang_hw.sim.scenarios``: balance_push, accel_brake,
 spin, circle, recover_tilt) as they are, now with the real bus's timing; each with the DMU
-at 1 kHz and at 200 Hz (``@200``). Per scenario: φ, ẋ, x RMSE (after the
+at 1 kHz, 500 Hz and 200 Hz (``@500``, ``@200``; its rate is not documented, and at 500 Hz
+every other drive frame queues behind its pair). Per scenario: φ, ẋ, x RMSE (after the
 first 0.5 s of the replay; x relative to where the filter started), the mean 6-state NEES,
 per sensor the mean NIS and the fraction of gated updates, recoveries, push alarms and
 slips; for shoves x and ẋ errors 0.5 s after the shove ends (the x error the shove added);
@@ -66,7 +67,7 @@ SCENARIOS = ("quiet", "shove", "turn", "flying", "flying_shove", "slip", *LIBRAR
 # each scenario's random stream, as when its runs in docs/results.md were drawn (slip's since
 # 2026-12-14, flying_shove's on 2026-12-18: the two share one, each uses it its own way)
 _RNG_KEY = {"quiet": 0, "shove": 1, "turn": 2, "flying": 3, "flying_shove": 4, "slip": 4}
-RATES = (1000.0, 200.0)
+RATES = (1000.0, 500.0, 200.0)  # Hz, the DMU's: not documented
 DURATION = 12.0
 SETTLED_S = 2.0  # s after the start: the settled part's NIS (the turning target's second count)
 SENSORS = ("gyro", "accel", "encoder_left", "encoder_right")
@@ -206,12 +207,13 @@ def _fmt_table(results: list[dict]) -> list[str]:
              "| e²/σ² x, ψ, φ, ẋ, ψ̇, φ̇ | gated % max per sensor | recoveries | push alarms | slips "
              "| fell |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    rates = sorted({r["rate"] for r in results}, reverse=True)
     for scen in SCENARIOS:
-        for rate in RATES:
+        for rate in rates:
             rs = [r for r in results if r["scenario"] == scen and r["rate"] == rate]
             if not rs:
                 continue
-            name = scen if rate == 1000.0 else f"{scen}@200"
+            name = scen if rate == 1000.0 else f"{scen}@{rate:g}"
             phi = [r["phi_rmse"] / DEG for r in rs]
             nis = [np.mean([r["sensors"][n]["mean_nis"] for r in rs]) for n in SENSORS]
             gated = max(100 * r["sensors"][n]["gated_fraction"] for r in rs for n in SENSORS)
@@ -250,10 +252,9 @@ def _fmt_targets(results: list[dict]) -> list[str]:
                    f"{max(r['fly_phi'] for r in fl) / DEG:.4f}° |")
         out.append(f"| flying start: ẋ within 2 cm/s 1 s after | "
                    f"{100 * max(r['fly_xd'] for r in fl):.2f} cm/s |")
-    r200 = [r for r in results if r["rate"] == 200.0]
-    if r200:
-        w = max(r200, key=lambda r: r["phi_rmse"])
-        out.append(f"| DMU at 200 Hz: φ RMSE ≤ 0.1° | {w['phi_rmse'] / DEG:.4f}° "
+    for rate in sorted({r["rate"] for r in results if r["rate"] < 1000.0}, reverse=True):
+        w = max((r for r in results if r["rate"] == rate), key=lambda r: r["phi_rmse"])
+        out.append(f"| DMU at {rate:g} Hz: φ RMSE ≤ 0.1° | {w['phi_rmse'] / DEG:.4f}° "
                    f"({w['scenario']}) |")
     tu = [r for r in results if r["scenario"] == "turn"]
     for n in SENSORS:
@@ -277,7 +278,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--scenarios", default=",".join(SCENARIOS))
-    ap.add_argument("--rates", default="1000,200")
+    ap.add_argument("--rates", default=",".join(f"{r:g}" for r in RATES))
     ap.add_argument("--jobs", type=int, default=mp.cpu_count())
     ap.add_argument("--out", default="bench-out")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",

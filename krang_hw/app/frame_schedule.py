@@ -36,7 +36,6 @@ or batched) give the same times bit for bit.
 
 from __future__ import annotations
 
-import itertools
 import math
 import statistics
 from collections.abc import Iterable
@@ -167,9 +166,7 @@ class FrameSchedule:
 
     def _gather(self, i: int, t: float) -> float:
         """The first LOCK stamps, as they are (or on the old grid after a lasting step);
-        then the line through them: the period is their intervals' median (a frame that
-        queued behind others moves two intervals of LOCK - 1, a lost one doubles one), the
-        line the least-squares fit of those within OUTLIER_FRACTION of it."""
+        then the line through them (``_lock_line``)."""
         first = self._first[i]
         if first and t <= first[-1]:
             return t - self._shift[i]
@@ -177,24 +174,14 @@ class FrameSchedule:
         if len(first) < LOCK:
             return self._on_grid(i, t) if self._old[i] is not None else t - self._shift[i]
         org = first[0]
-        rel = [v - org for v in first]
-        period = statistics.median(b - a for a, b in itertools.pairwise(rel))
-        if not MIN_PERIOD_S <= period <= MAX_PERIOD_S:
+        line = _lock_line([v - org for v in first])
+        if line is None:
             self._restart(i, t)
             return t - self._shift[i]
-        k = [math.floor(v / period + 0.5) for v in rel]
-        base = statistics.median(v - j * period for v, j in zip(rel, k, strict=True))
-        fit = [(j, v) for v, j in zip(rel, k, strict=True)
-               if abs(v - (base + j * period)) <= OUTLIER_FRACTION * period]
-        m = len(fit)
-        kk = sum(j for j, _ in fit) / m
-        tt = sum(v for _, v in fit) / m
-        sxx = sum((j - kk) ** 2 for j, _ in fit)
-        if m >= 2 and sxx > 0.0:
-            period = sum((j - kk) * (v - tt) for j, v in fit) / sxx
+        period, p, m = line
         self._org[i] = org
         self._period[i] = period
-        self._p[i] = tt + (k[-1] - kk) * period  # the line at this frame's slot
+        self._p[i] = p
         self._n[i] = max(m, LOCK)
         first.clear()
         return self._on_grid(i, org + self._p[i])
@@ -206,3 +193,35 @@ class FrameSchedule:
         self._n[i], self._miss[i] = 0, 0
         self._first[i][:] = [t]
         self._old[i] = None
+
+
+def _lock_line(rel: list[float]) -> tuple[float, float, int] | None:
+    """The line through LOCK stamps (s from the first): (period s, the line at the last
+    stamp's slot s, stamps fitted), or None when no period in [MIN_PERIOD_S, MAX_PERIOD_S]
+    fits. A first period is the median of the intervals over one, two and three frames (a
+    frame that queued behind others moves two intervals of LOCK - 1, a lost one doubles
+    one; but when every other frame queues, as a 1-kHz drive's behind a 500-Hz DMU's pair
+    does, 0.26 ms, the one-frame intervals alternate 1.26 / 0.74 ms and their median is
+    either); each first period numbers the stamps' slots, and the least-squares line of
+    those within OUTLIER_FRACTION of a period of it is fitted. The line that keeps the most
+    stamps wins, the earlier on a tie."""
+    best: tuple[float, float, int] | None = None
+    for span in (1, 2, 3):
+        period = statistics.median((b - a) / span
+                                   for a, b in zip(rel[:-span], rel[span:], strict=True))
+        if not MIN_PERIOD_S <= period <= MAX_PERIOD_S:
+            continue
+        k = [math.floor(v / period + 0.5) for v in rel]
+        base = statistics.median(v - j * period for v, j in zip(rel, k, strict=True))
+        fit = [(j, v) for v, j in zip(rel, k, strict=True)
+               if abs(v - (base + j * period)) <= OUTLIER_FRACTION * period]
+        m = len(fit)
+        if best is not None and m <= best[2]:
+            continue
+        kk = sum(j for j, _ in fit) / m
+        tt = sum(v for _, v in fit) / m
+        sxx = sum((j - kk) ** 2 for j, _ in fit)
+        if m >= 2 and sxx > 0.0:
+            period = sum((j - kk) * (v - tt) for j, v in fit) / sxx
+        best = (period, tt + (k[-1] - kk) * period, m)
+    return best

@@ -66,6 +66,26 @@ def test_a_frame_that_queued_behind_others_is_dated_by_its_slot() -> None:
     assert s.relocks == 0
 
 
+@pytest.mark.parametrize("start", [0, 1])
+def test_every_other_frame_queued_does_not_halve_the_period(start: int) -> None:
+    """A 1-kHz drive behind a 500-Hz DMU: every other frame queued 0.26 ms behind the DMU's
+    pair, so the first intervals alternate 1.26 / 0.74 ms and their median is one or the
+    other (a flying start at 500 Hz locked on 0.75 ms and gated 89 % of the encoders).
+    The schedule is the devices' 1 ms, and every frame lands on its own slot."""
+    sample, stamps = _stamps(4000, seed=5)
+    stamps[start::2] += 2.6e-4
+    s = FrameSchedule([ID])
+    out = _run(s, stamps)
+    assert s.summary()[ID][0] == pytest.approx(1e-3, rel=1e-5)
+    late = out - sample
+    # the line halfway between the two (the mean latency is the EKF's to take), within
+    # 0.05 ms of it while the fit is young, 10 µs once it has 1000 frames
+    assert np.max(np.abs(late[LOCK:] - np.mean(late[1000:]))) < 5e-5
+    assert np.max(np.abs(late[1000:] - np.mean(late[1000:]))) < 1e-5
+    assert s.relocks == 0
+    assert np.all(np.diff(out[LOCK - 1:]) > 0.9e-3)  # once locked: one frame a slot
+
+
 def test_a_gap_keeps_the_schedule_and_a_long_one_starts_it_again() -> None:
     sample, stamps = _stamps(6000, seed=3)
     keep = np.ones(6000, dtype=bool)
