@@ -218,9 +218,13 @@ class VirtualDrive:
             return
         period_s = self.od[(0x2120, 0)].value / 1000.0
         mask = self.od[(0x2121, 0)].value
-        if period_s <= 0 or now < self._next_tpdo:
+        # the plant's time and the timer's sum their steps with different roundings: a
+        # timer of two plant steps, 1e-16 s "early", fired a step late from then on, and its
+        # frames' sampling grid jumped by 1 ms every few seconds (the DMU's check has it too)
+        if period_s <= 0 or now + 1e-9 < self._next_tpdo:
             return
-        self._next_tpdo = max(now, self._next_tpdo + period_s) if self._next_tpdo else now
+        self._next_tpdo = (max(now, self._next_tpdo + period_s) if self._next_tpdo
+                           else now + period_s)
         sc = self.scaling
         sw = self.statusword
         raw = {Pdo.POSITION: sc.encode_position(self.position)[0],

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from krang_hw import ds402
@@ -11,8 +12,16 @@ from krang_hw.ds402 import Command, DriveState
 from krang_hw.frames import Frame, ProtocolError
 from krang_hw.imu_stream import STREAM_TRANSITIONS, ImuStream, StreamEvent, StreamState
 from krang_hw.protocol import ProtocolConfig
-from krang_hw.startup import DriveStartup, StartupParams, StartupState, startup_steps
-from krang_hw.virtual.devices import VirtualDrive
+from krang_hw.startup import (
+    TIMER1_CYCLE,
+    TIMER1_MASK,
+    TIMER1_POSITION_CURRENT,
+    DriveStartup,
+    StartupParams,
+    StartupState,
+    startup_steps,
+)
+from krang_hw.virtual.devices import NmtState, VirtualDrive
 from tests.unit.harness import PureBus
 
 
@@ -220,3 +229,23 @@ def test_pairing_gaps_duplicates_unpaired_status() -> None:
     feed(0x50, 10)
     assert s.gaps == 1 + 5
     assert s.counters()["samples"] == 4
+
+
+@pytest.mark.parametrize("period_ms", [1, 2, 3])
+def test_the_virtual_drives_timer_keeps_its_grid(period_ms: int) -> None:
+    """Timer 1 every ``period_ms`` on a plant clock that sums 1-ms steps: one position TPDO
+    every period_ms steps for 20 s. With the timer's own sum compared exactly, a 2-ms timer
+    fired a step late whenever the two sums' roundings put the plant 1e-16 s early, and its
+    frames' grid jumped by 1 ms every few seconds (a drive's timer does not)."""
+    d = VirtualDrive(0x20)
+    d.nmt = NmtState.OPERATIONAL
+    d.od[(TIMER1_CYCLE, 0)].value = period_ms
+    d.od[(TIMER1_MASK, 0)].value = TIMER1_POSITION_CURRENT
+    d.od[(0x1802, 1)].value = 0x2A0  # the position TPDO enabled
+    t, steps = 0.0, []
+    for k in range(1, 20_001):
+        t += 1e-3
+        d.tick(t)
+        steps += [k for f in d.due(t) if f.can_id == 0x2A0]
+    assert len(steps) > 20_000 // period_ms - 2
+    assert set(np.diff(steps)) == {period_ms}
