@@ -95,6 +95,7 @@ __all__ = [
 Vec = NDArray[np.float64]
 N_STATE = 21
 DEG = math.pi / 180.0
+MAD_TO_SIGMA = 1.4826  # a normal sample's σ per median absolute deviation
 
 
 @dataclass(frozen=True)
@@ -405,16 +406,20 @@ class FlyingInit:
             out[i] = float(tc @ (a - a.mean()) / (tc @ tc))
         return out
 
-    def timing_spreads(self) -> list[float | None]:
+    def timing_spreads(self, robust: bool = False) -> list[float | None]:
         """s, each wheel's frame-timing spread σ_t from its samples' stamps alone: the
         drives sample on a regular clock, so a stamp's deviation from that grid is the
         timing error the encoder model needs, and an interval between two stamps carries
-        two of them (σ_t = std of the intervals / √2). Intervals over 1.5 times the median
-        (a lost frame) are left out, and so is the one farthest from the mean: a step of the
-        drive's latency once in the window (the DMU starting to stream, whose frames then go
-        first every period: 0.27 ms) is one such interval, a change of latency that δ
-        carries, not a spread (it made the prior 45 µs where the stamps spread by 12); a
-        spread from frame to frame moves many. None with fewer than 8 intervals."""
+        two of them (σ_t = the intervals' scale / √2). Intervals over 1.5 times the median
+        (a lost frame) are left out. The scale is their std, the one farthest from the mean
+        left out: a step of the drive's latency once in the window (the DMU starting to
+        stream, whose frames then go first every period: 0.27 ms) is one such interval, a
+        change of latency that δ carries, not a spread (it made the prior 45 µs where the
+        stamps spread by 12); a frame queued behind the DMU's pair moves two, and on stamps
+        it is a spread (every fifth at 200 Hz: about 0.1 ms). ``robust``, for frames dated
+        on their schedules, where a queued frame is at its slot: 1.4826 × the intervals'
+        median absolute deviation, which a queued frame does not move (at 200 Hz the std
+        said 57 µs where the stamps spread by 20). None with fewer than 8 intervals."""
         out: list[float | None] = []
         for w in self._wheels:
             d = np.diff(np.array([p[0] for p in w]))
@@ -422,6 +427,10 @@ class FlyingInit:
                 d = d[d <= 1.5 * float(np.median(d))]
             if d.size < 8:
                 out.append(None)
+                continue
+            if robust:
+                mad = float(np.median(np.abs(d - np.median(d))))
+                out.append(MAD_TO_SIGMA * mad / math.sqrt(2.0))
                 continue
             d = np.delete(d, int(np.argmax(np.abs(d - d.mean()))))
             out.append(float(np.std(d) / math.sqrt(2.0)))
@@ -709,10 +718,11 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
             # the timing spread's prior from the window's times rather than the configured
             # one: they spread as the frames do, by about 110 µs on stamps queued behind the
             # DMU at 200 Hz, by the stamps' jitter while the feed's schedules gather their
-            # first frames (a replay from a log's first frame), by the fits' few µs once they
-            # hold; learning it from the innovations takes seconds (and a wheel that turns)
+            # first frames (a replay from a log's first frame; on schedules the queued ones
+            # left out: they go to their slots), by the fits' few µs once they hold;
+            # learning it from the innovations takes seconds (and a wheel that turns)
             lo, hi = tn.encoder_time_sigma_range_s
-            for i, s in enumerate(init.timing_spreads()):
+            for i, s in enumerate(init.timing_spreads(tn.encoder_times_on_schedule)):
                 if s is not None:
                     self._tc[kern.VAR_ENC_TIME + i] = min(hi, max(lo, s)) ** 2
         # the feed extrapolates the encoders' zero to t at these rates, with the configured

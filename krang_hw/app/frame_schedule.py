@@ -50,9 +50,12 @@ OUTLIER_FRACTION = 0.2  # of a period: 10 σ of krang-drive-1's jitter at 1 kHz
 RELOCK = 10  # outliers in a row: a lasting step of the latency, the line fitted again
 LOCK = 12  # frames taken as they are before a line is fitted to them
 ALIGN = 200  # frames of a new line before it takes over from the old grid (2.8 µs off)
-# frames in a fit before it judges a stamp an outlier: a young line extrapolates its
-# period's error (12 stamps with 0-0.2 ms of queueing: 5 µs a frame, 0.5 ms in 100), and
-# gating the stamps that would correct it froze it there (202 outliers, a false relock)
+# frames in a fit before it judges every stamp off by OUTLIER_FRACTION an outlier: a young
+# line extrapolates its period's error (12 stamps with 0-0.2 ms of queueing: 5 µs a frame,
+# 0.5 ms in 100), and gating the stamps that would correct it froze it there (202
+# outliers, a false relock). Before, only one in a row is: a frame queued behind the DMU's
+# pair (every fifth at 200 Hz, 0.26 ms) is one, and taken into the young fit it moved the
+# drives' times by tens of µs over their first 0.1 s
 TRUST = 100
 MAX_GAP_S = 1.0  # s: a longer silence starts the fit again
 MIN_PERIOD_S, MAX_PERIOD_S = 1e-4, 0.1  # s: a median interval outside is not a period
@@ -128,7 +131,8 @@ class FrameSchedule:
             return t - self._shift[i]
         slot = self._p[i] + k * period
         r = rel - slot
-        if abs(r) > OUTLIER_FRACTION * period and self._n[i] >= TRUST:
+        if abs(r) > OUTLIER_FRACTION * period and (self._n[i] >= TRUST
+                                                   or self._miss[i] == 0):
             self.outliers += 1
             self._miss[i] += 1
             self._p[i] = slot

@@ -110,6 +110,11 @@ def test_a_flying_start_reads_the_timing_spread_from_the_stamps() -> None:
     assert left == pytest.approx(expected, rel=1e-9)
     assert 7e-5 < left < 1.5e-4  # the bus's ~0.1 ms, not the 20 µs of the prior
     assert right is not None and 7e-5 < right < 1.5e-4
+    # on the frames' schedules a queued frame goes to its slot: the stamps' own jitter is the
+    # spread (robust: the intervals' median absolute deviation), not the queue's
+    r_left, r_right = init.timing_spreads(robust=True)
+    assert r_left is not None and 1e-5 < r_left < 3e-5
+    assert r_right is not None and 1e-5 < r_right < 3e-5
     few = FlyingInit()
     for i in range(5):
         few.add_wheel(0, 1e-3 * i, 0.0)
