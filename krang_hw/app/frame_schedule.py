@@ -36,6 +36,7 @@ or batched) give the same times bit for bit.
 
 from __future__ import annotations
 
+import itertools
 import math
 import statistics
 from collections.abc import Iterable
@@ -59,6 +60,7 @@ ALIGN = 200  # frames of a new line before it takes over from the old grid (2.8 
 TRUST = 100
 MAX_GAP_S = 1.0  # s: a longer silence starts the fit again
 MIN_PERIOD_S, MAX_PERIOD_S = 1e-4, 0.1  # s: a median interval outside is not a period
+MAD_TO_SIGMA = 1.4826  # a normal sample's σ per median absolute deviation
 
 
 class FrameSchedule:
@@ -206,26 +208,59 @@ def _lock_line(rel: list[float]) -> tuple[float, float, int] | None:
     frame that queued behind others moves two intervals of LOCK - 1, a lost one doubles
     one; but when every other frame queues, as a 1-kHz drive's behind a 500-Hz DMU's pair
     does, 0.26 ms, the one-frame intervals alternate 1.26 / 0.74 ms and their median is
-    either); each first period numbers the stamps' slots, and the least-squares line of
-    those within OUTLIER_FRACTION of a period of it is fitted. The line that keeps the most
-    stamps wins, the earlier on a tie."""
-    best: tuple[float, float, int] | None = None
+    either); each numbers the stamps' slots, and the one that puts the most stamps within
+    OUTLIER_FRACTION of a period of the slots' Theil-Sen line wins (the earlier on a tie).
+    Its line is the least-squares fit of those, refitted without the stamps more than 3
+    robust σ off it (``_refit``)."""
+    best: tuple[int, float, list[int], list[bool]] | None = None
     for span in (1, 2, 3):
         period = statistics.median((b - a) / span
                                    for a, b in zip(rel[:-span], rel[span:], strict=True))
         if not MIN_PERIOD_S <= period <= MAX_PERIOD_S:
             continue
         k = [math.floor(v / period + 0.5) for v in rel]
-        base = statistics.median(v - j * period for v, j in zip(rel, k, strict=True))
-        fit = [(j, v) for v, j in zip(rel, k, strict=True)
-               if abs(v - (base + j * period)) <= OUTLIER_FRACTION * period]
+        # the slots' line by Theil-Sen (the median of the pairwise slopes): a queued frame
+        # tilts a least-squares line through its neighbours, most at the window's ends
+        slope = statistics.median((b - a) / (kb - ka) for (ka, a), (kb, b)
+                                  in itertools.combinations(zip(k, rel, strict=True), 2)
+                                  if kb != ka)
+        base = statistics.median(v - j * slope for v, j in zip(rel, k, strict=True))
+        keep = [abs(v - (base + j * slope)) <= OUTLIER_FRACTION * period
+                for v, j in zip(rel, k, strict=True)]
+        if best is None or sum(keep) > sum(best[3]):
+            best = (span, period, k, keep)
+    if best is None:
+        return None
+    _, period, k, keep = best
+    return _refit(rel, k, keep, period)
+
+
+def _refit(rel: list[float], k: list[int], keep: list[bool], period: float
+           ) -> tuple[float, float, int]:
+    """The least-squares line through the kept stamps at their slots ``k``, fitted again
+    without those more than 3 σ off it (σ robust: 1.4826 × the kept residuals' median
+    absolute deviation, at least 1 % of a period), at most three times: a frame queued
+    0.26 ms behind the DMU's pair is within OUTLIER_FRACTION of a line the other frames'
+    jitter tilts (0.2 ms), and fitted with them it put a young schedule's times up to 90 µs
+    off (1 kHz drives, 200 Hz DMU, 20 µs of jitter); every other frame queued (500 Hz)
+    spreads the residuals evenly and none goes."""
+    line = (period, 0.0, 0)
+    for _ in range(4):
+        fit = [(j, v) for v, j, ok in zip(rel, k, keep, strict=True) if ok]
         m = len(fit)
-        if best is not None and m <= best[2]:
-            continue
         kk = sum(j for j, _ in fit) / m
         tt = sum(v for _, v in fit) / m
         sxx = sum((j - kk) ** 2 for j, _ in fit)
         if m >= 2 and sxx > 0.0:
             period = sum((j - kk) * (v - tt) for j, v in fit) / sxx
-        best = (period, tt + (k[-1] - kk) * period, m)
-    return best
+        line = (period, tt + (k[-1] - kk) * period, m)
+        r = [v - (tt + (j - kk) * period) for v, j in zip(rel, k, strict=True)]
+        kept = [x for x, ok in zip(r, keep, strict=True) if ok]
+        med = statistics.median(kept)
+        sigma = max(MAD_TO_SIGMA * statistics.median(abs(x - med) for x in kept),
+                    0.01 * period)
+        again = [ok and abs(x) <= 3.0 * sigma for x, ok in zip(r, keep, strict=True)]
+        if again == keep or sum(again) < LOCK // 2:
+            break
+        keep = again
+    return line

@@ -86,6 +86,22 @@ def test_every_other_frame_queued_does_not_halve_the_period(start: int) -> None:
     assert np.all(np.diff(out[LOCK - 1:]) > 0.9e-3)  # once locked: one frame a slot
 
 
+def test_a_young_schedule_is_not_moved_by_the_queued_frames() -> None:
+    """A 1-kHz drive behind a 200-Hz DMU from its first stamp: every fifth frame queued
+    0.26 ms. Its first 100 frames on the schedule, while the fit is young, within 40 µs of
+    the sampling grid (20 phases and jitters of 20 µs; taken into the lock's and the young
+    fit's lines the queued frames put them up to 108 µs off, 89 µs in half the runs)."""
+    worst = []
+    for seed in range(20):
+        sample, stamps = _stamps(LOCK + TRUST, seed=seed)
+        stamps[seed % 5::5] += 2.6e-4
+        s = FrameSchedule([ID])
+        late = _run(s, stamps) - sample - 4e-4
+        worst.append(np.max(np.abs(late[LOCK:])))
+    assert max(worst) < 4e-5
+    assert np.median(worst) < 2.5e-5
+
+
 def test_a_gap_keeps_the_schedule_and_a_long_one_starts_it_again() -> None:
     sample, stamps = _stamps(6000, seed=3)
     keep = np.ones(6000, dtype=bool)
