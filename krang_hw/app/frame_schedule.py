@@ -212,7 +212,7 @@ def _lock_line(rel: list[float]) -> tuple[float, float, int] | None:
     OUTLIER_FRACTION of a period of the slots' Theil-Sen line wins (the earlier on a tie).
     Its line is the least-squares fit of those, refitted without the stamps more than 3
     robust σ off it (``_refit``)."""
-    best: tuple[int, float, list[int], list[bool]] | None = None
+    best: tuple[float, list[int], list[bool]] | None = None
     for span in (1, 2, 3):
         period = statistics.median((b - a) / span
                                    for a, b in zip(rel[:-span], rel[span:], strict=True))
@@ -227,15 +227,12 @@ def _lock_line(rel: list[float]) -> tuple[float, float, int] | None:
         base = statistics.median(v - j * slope for v, j in zip(rel, k, strict=True))
         keep = [abs(v - (base + j * slope)) <= OUTLIER_FRACTION * period
                 for v, j in zip(rel, k, strict=True)]
-        if best is None or sum(keep) > sum(best[3]):
-            best = (span, period, k, keep)
-    if best is None:
-        return None
-    _, period, k, keep = best
-    return _refit(rel, k, keep, period)
+        if best is None or sum(keep) > sum(best[2]):
+            best = (period, k, keep)
+    return None if best is None else _refit(rel, *best)
 
 
-def _refit(rel: list[float], k: list[int], keep: list[bool], period: float
+def _refit(rel: list[float], period: float, k: list[int], keep: list[bool]
            ) -> tuple[float, float, int]:
     """The least-squares line through the kept stamps at their slots ``k``, fitted again
     without those more than 3 σ off it (σ robust: 1.4826 × the kept residuals' median

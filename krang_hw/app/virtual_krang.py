@@ -42,7 +42,7 @@ from krang_hw.frame_reader import frame_reader
 from krang_hw.frames import Frame
 from krang_hw.sim.plant import IX, Plant, Push
 from krang_hw.sim.sensors import ImuModel
-from krang_hw.virtual.devices import VirtualDmu, VirtualDrive
+from krang_hw.virtual.devices import TIMER_TOLERANCE_S, VirtualDmu, VirtualDrive
 
 __all__ = ["VirtualKrang"]
 
@@ -167,7 +167,7 @@ class VirtualKrang:
             self.left.tick(t)
             self.right.tick(t)
             out = self.left.due(t) + self.right.due(t)
-            if t + 1e-9 >= self._next_imu:
+            if t + TIMER_TOLERANCE_S >= self._next_imu:
                 self._next_imu += self.imu_period
                 r = self.imu_model.read(self.plant)
                 out += self.dmu.tick(r.gyro, r.accel)

@@ -37,7 +37,13 @@ from krang_hw.ds402 import (
 from krang_hw.frames import Frame, ProtocolError
 from krang_hw.scaling import DriveScaling, ImuScaling
 
-__all__ = ["NmtState", "VirtualDmu", "VirtualDrive"]
+__all__ = ["TIMER_TOLERANCE_S", "NmtState", "VirtualDmu", "VirtualDrive"]
+
+# s: a device's timer is due this close before its time. The plant's clock and a timer sum
+# their steps with different roundings: a drive's 2-ms timer compared exactly, 1e-16 s
+# "early", fired a plant step late from then on, and its frames' sampling grid jumped by
+# 1 ms every few seconds
+TIMER_TOLERANCE_S = 1e-9
 
 ABORT_NO_OBJECT = 0x06020000
 ABORT_READ_ONLY = 0x06010002
@@ -218,10 +224,7 @@ class VirtualDrive:
             return
         period_s = self.od[(0x2120, 0)].value / 1000.0
         mask = self.od[(0x2121, 0)].value
-        # the plant's time and the timer's sum their steps with different roundings: a
-        # timer of two plant steps, 1e-16 s "early", fired a step late from then on, and its
-        # frames' sampling grid jumped by 1 ms every few seconds (the DMU's check has it too)
-        if period_s <= 0 or now + 1e-9 < self._next_tpdo:
+        if period_s <= 0 or now + TIMER_TOLERANCE_S < self._next_tpdo:
             return
         self._next_tpdo = (max(now, self._next_tpdo + period_s) if self._next_tpdo
                            else now + period_s)
