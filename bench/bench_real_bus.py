@@ -43,7 +43,6 @@ import pickle
 import sys
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -171,15 +170,15 @@ def one_run(job: tuple[str, float, int, dict, bool, float, dict]) -> dict:
     and, with ``identify``, with the timing identified from the log (`krang replay
     --timing identify`). ``overrides``: [estimator] keys changed from the defaults;
     ``plant``: the simulated robot's differences from the reference (``disturbance``:
-    (abs N·m, rel) of its wheel-torque disturbance; ``heavier``: its body's mass and
-    moments scaled by that factor, the model left as it is)."""
+    (abs N·m, rel[, correlation time s]) of its wheel-torque disturbance; ``heavier``: its
+    body's mass and moments scaled by that factor, the model left as it is)."""
     scen, rate, seed, overrides, identify, spread, plant = job
     p = plan(scen, seed)
     dist: TorqueDisturbance | str = "reference"
-    if "disturbance" in plant:  # its correlation time stays the reference's
-        abs_nm, rel = plant["disturbance"]
-        dist = replace(TorqueDisturbance.reference(), torque_abs_sigma=abs_nm,
-                       torque_rel_sigma=rel)
+    if "disturbance" in plant:  # without a correlation time, the reference's
+        ref = TorqueDisturbance.reference()
+        abs_nm, rel, corr = (*plant["disturbance"], ref.corr_s)[:3]
+        dist = TorqueDisturbance(torque_abs_sigma=abs_nm, torque_rel_sigma=rel, corr_s=corr)
     robot = (RobotParams.reference().scaled(mass=plant["heavier"]) if "heavier" in plant
              else None)
     rec = record(p["duration"], p["profile"], p["pushes"], seed=seed, imu_rate_hz=rate,
@@ -285,9 +284,11 @@ def main() -> None:
                     help="an [estimator] key changed from the defaults (repeatable)")
     ap.add_argument("--no-identify", action="store_true",
                     help="only the configured timing (no identified-timing replay)")
-    ap.add_argument("--plant-disturbance", metavar="ABS,REL",
-                    help="the plant's wheel-torque disturbance, N·m and fraction of the "
-                         "torque (default: the reference robot's [disturbance])")
+    ap.add_argument("--plant-disturbance", metavar="ABS,REL[,CORR]",
+                    help="the plant's wheel-torque disturbance, N·m, fraction of the "
+                         "torque and correlation time s (default: the reference robot's "
+                         "[disturbance]; 0.05,0.01,0.02 is the stress variant of "
+                         "docs/results.md, the level assumed before 2026-12-22)")
     ap.add_argument("--plant-heavier", type=float, metavar="F",
                     help="the plant's body mass and moments times F (the model stays)")
     ap.add_argument("--ready-spread", type=float, default=0.0, metavar="S",

@@ -102,20 +102,26 @@ MAD_TO_SIGMA = 1.4826  # a normal sample's σ per median absolute deviation
 class EkfTuning:
     """Noise model and filter behaviour. Defaults fit the reference robot's sensors."""
 
-    # torque disturbance states d_L, d_R (Gauss-Markov): spread and correlation time
-    torque_abs_sigma: float = 0.05  # N·m per wheel
-    # the drives' own, per wheel: the simulator's 1 % (current loop, torque constant)
-    torque_rel_sigma: float = 0.01  # of the commanded torque
+    # torque disturbance states d_L, d_R (Gauss-Markov): spread and correlation time.
+    # Identified on krang-drive-1 (the independent simulator's 40 s, the closest thing to a
+    # robot log) by the likelihood of its innovations with every sensor's mean NIS in its
+    # 95 % band (docs/results.md, "The process noise from krang-drive-1"): 0.01 N·m + 0.2 %
+    # of the torque per wheel, 1.5 % common, 2 ms, 2,200 nats likelier than the 0.05 N·m +
+    # 1 % + 2 % at 20 ms assumed before, which left the gyro's NIS at 2.956 (band
+    # 2.976-3.024) and the filter following its noise. The short time is what the log says:
+    # at 20 ms the gyro wants less noise and the accelerometer more (their NIS 2.98 / 3.03);
+    # a fast disturbance feeds the accelerations the accelerometer sees more than the rates
+    # the gyro integrates. The simulated plant's own is the same (reference_robot.toml)
+    torque_abs_sigma: float = 0.01  # N·m per wheel
+    # the drives' own, per wheel (current loop, torque constant)
+    torque_rel_sigma: float = 0.002  # of the commanded torque
     # ... and the model's own error, common to both wheels: a heavier robot or a higher
     # centre of mass changes what each wheel's torque does by one factor, so d_L and d_R
-    # share it (correlated as τ_L τ_R): it moves the pitch and x, not the yaw. Until
-    # 2026-12-21 this was 3 % per wheel, independent, which put the model's error into the
-    # yaw too (closed-loop circle ψ̇ e²/σ² 0.76, gyro yaw axis E[y²]/E[S] 0.978 on
-    # krang-drive-1); 1 % + 2 % common keeps about the pitch's noise at large torques
-    # (docs/estimator.md, "The model's error is common")
-    torque_common_sigma: float = 0.02  # of the commanded torque, both wheels alike
+    # share it (correlated as τ_L τ_R): it moves the pitch and x, not the yaw (a 6 %
+    # heavier plant: φ RMSE 0.003-0.011°, docs/results.md)
+    torque_common_sigma: float = 0.015  # of the commanded torque, both wheels alike
     friction_sigma: float = 0.002  # N·m·s/rad × |wheel rate relative to the body|
-    torque_corr_s: float = 0.02  # s
+    torque_corr_s: float = 0.002  # s
     # no torque command or measured current for this long (the bus or the log silent):
     # the held torque's disturbance spread grows to torque_unknown_sigma. Longer than the
     # drives' current TPDO period (1 ms by default; or the controller's command period when
@@ -127,13 +133,11 @@ class EkfTuning:
     # small: shoves raise it through the push alarm (below), so quiet driving is not
     # estimated with a shove's uncertainty; its average over a few seconds is what φ cannot
     # be told from (2 N at 0.9 m is 0.18° of tilt), so it bounds a flying start's φ: worst
-    # of 10 runs at 200 Hz 0.114° at 5 N, 0.085° at 2 N (with the alarm's level kept).
-    # At 1 N (10 runs a scenario) flying starts' worst φ RMSE 0.077° → 0.043° and
-    # krang-drive-1's innovations 241 nats likelier; 0.5 N does better still on a robot
-    # as modelled (0.026°, 388 nats) but the push is also where a centre of mass higher
-    # than the model's goes: with it 5 % higher, recover_tilt's φ RMSE 0.064° at 2 N,
-    # 0.087° at 1 N, 0.124° at 0.5 N (docs/results.md, "The process noise")
-    push_sigma: float = 1.0  # N, stationary spread of the push force
+    # of 10 runs at 200 Hz 0.114° at 5 N, 0.085° at 2 N, 0.043° at 1 N (with the alarm's
+    # level kept). 0.2 N with the torque noise above (krang-drive-1's likelihood; a centre
+    # of mass higher than the model's also goes here, and a 6 % heavier robot keeps φ
+    # within 0.011° RMSE: docs/results.md, "The process noise from krang-drive-1")
+    push_sigma: float = 0.2  # N, stationary spread of the push force
     push_time_s: float = 0.3  # its correlation time
     push_point: tuple[float, float, float] = (0.0, 0.9, 0.0)  # m, x1y1z1
     # small: the model is trusted, which is what makes the accelerometer bias along the
@@ -198,17 +202,18 @@ class EkfTuning:
     # 12.4 at 200 Hz, where fewer samples in the 10 ms smooth it less
     push_alarm_probability: float = 1e-4
     push_alarm_s: float = 0.01  # s, smoothing
-    # 40,000 × (1 N)²: the alarm's level, (200 N)² over the correlation time, as before
+    # 10⁶ × (0.2 N)²: the alarm's level, (200 N)² over the correlation time, as before
     # (0.5 N at 10,000, (50 N)², gated shoves more: worst 0.63 → 0.88 %)
-    push_alarm_gain: float = 40000.0  # × the push force's process noise during the alarm
-    # 300 × 0.05 N·m = 15 N·m a wheel, a yaw moment of 15 × L / R ≈ 42 N·m between the two:
+    push_alarm_gain: float = 1.0e6  # × the push force's process noise during the alarm
+    # 1,500 × 0.01 N·m = 15 N·m a wheel, a yaw moment of 15 × L / R ≈ 42 N·m between the two:
     # a 100-N side shove at the push point 0.2-0.4 m ahead of or behind the axle (the body
-    # leaning). At 20 a side shove locked the gyro out for the 30 ms until its recovery; at
-    # 60 (3 N·m) the gyro was still gated in 1.13 % of one flying_shove@200 run's updates as
-    # the yaw rate left the model (bench_real_bus, 10 runs: worst 1.13 -> 0.75 %,
-    # flying_shove@200 NEES 9.15 -> 8.25; 120: 1.00 %, 200: 0.88 %, 500: 0.63 % with φ and
-    # ẋ a little worse; quiet driving unchanged, the alarm being down)
-    push_alarm_torque_gain: float = 300.0  # on torque_abs_sigma, during the alarm
+    # leaning). At 1 N·m a side shove locked the gyro out for the 30 ms until its recovery;
+    # at 3 N·m the gyro was still gated in 1.13 % of one flying_shove@200 run's updates as
+    # the yaw rate left the model (bench_real_bus, 10 runs: worst 1.13 -> 0.75 %; 6 N·m:
+    # 1.00 %, 10 N·m: 0.88 %, 25 N·m: 0.63 % with φ and ẋ a little worse; quiet driving
+    # unchanged, the alarm being down; at 5 N·m with the 2-ms disturbance 0.80 % against
+    # 0.38 % at 15)
+    push_alarm_torque_gain: float = 1500.0  # on torque_abs_sigma, during the alarm
     # ... and no update moves the biases, η and b while it is raised (a Schmidt update):
     # 1 s after a flying start, a shove otherwise went into η (0.94 -> 1.71) and φ stayed
     # 0.18-0.27° off for seconds (krang-drive-1 from 23 s, docs/estimator.md "Shoves")

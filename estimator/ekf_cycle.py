@@ -522,7 +522,11 @@ def _push_detector(tc: Vec, cc: Vec, fs: Vec, ist: NDArray[np.int64], t: float,
         tc[kern.Q_RATE + PUSH] = fs[FS_PUSH_Q] * gain
         tc[kern.TORQUE_ABS] = cc[CC_TORQUE_ABS] * (cc[CC_PUSH_ALARM_TORQUE_GAIN] if alarm
                                                   else 1.0)
-        tc[kern.TORQUE_DECAY] = tc[kern.PUSH_TIME] if alarm else tc[kern.TORQUE_CORR]
+    # the disturbances' means and spreads decay with the push's time while the parameters
+    # are held (the alarm and push_alarm_hold_s after it): the shove's yaw moment lasts as
+    # long as the shove, past the alarm's flicker off
+    held = t <= fs[FS_ALARM_UNTIL]
+    tc[kern.TORQUE_DECAY] = tc[kern.PUSH_TIME] if held else tc[kern.TORQUE_CORR]
 
 
 @njit(cache=True)
