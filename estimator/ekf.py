@@ -516,6 +516,17 @@ class UpdateResults(Mapping[str, UpdateResult]):
         return [(i, float(out[kern.OUT_NIS + i]), bool(out[kern.OUT_ACCEPTED + i]))
                 for i in range(kern.N_SLOTS) if out[kern.OUT_PRESENT + i]]
 
+    def log_likelihood(self, slot: int) -> float:
+        """Sensor ``slot``'s innovation's Gaussian log-likelihood in this update, nats:
+        -(NIS + log det 2πS) / 2 with S its block of the innovation covariance (the
+        sensors' cross terms left out, so summed over sensors it is a composite
+        likelihood)."""
+        out = self._out
+        off, m = SENSOR_OFFSETS[slot], SENSOR_DIMS[slot]
+        S = out[kern.OUT_S:kern.OUT_NIS].reshape(N_SENSOR_ROWS, N_SENSOR_ROWS)
+        _sign, logdet = np.linalg.slogdet(2.0 * math.pi * S[off:off + m, off:off + m])
+        return -0.5 * (float(out[kern.OUT_NIS + slot]) + float(logdet))
+
     def innovation(self, slot: int) -> tuple[Vec, Vec]:
         """(y, diagonal of S) of sensor ``slot`` in this update."""
         out = self._out

@@ -9,8 +9,10 @@ from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from krang_hw.app.config import KrangConfig
     from replay.engine import Row, RowBlock
     from replay.logs import LogStats
+    from replay.noise import NoiseScore
 
 __all__ = ["add_parser", "run"]
 
@@ -51,8 +53,17 @@ def add_parser(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
                         "does), or identified from the first --identify-s of the log "
                         "first (the latency fit is weak; the spread is the one the "
                         "filter learned there)")
+    p.add_argument("--noise", choices=("identify", "config"), default=None,
+                   help="the EKF's process noise (the wheel-torque disturbance's levels and "
+                        "correlation time, the push's quiet spread): as configured "
+                        "(default), or identified from the first --identify-s of the log "
+                        "first, by the likelihood of the innovations with every sensor's "
+                        "mean NIS kept in its band (replay/noise.py; about 20 replays of "
+                        "that part of the log); the values found are printed as an "
+                        "[estimator] table for a configuration file")
     p.add_argument("--identify-s", type=float, default=20.0, metavar="S",
-                   help="seconds of log the timing is identified on (default 20)")
+                   help="seconds of log the timing and the noise are identified on "
+                        "(default 20)")
     p.add_argument("--compare", metavar="OTHER",
                    help="RMSE per state against another estimate stream (a CSV with t and "
                         "state columns, e.g. another replay or a motion-capture reference, "
@@ -161,6 +172,10 @@ def run(args: argparse.Namespace) -> int:
               f"{fit.sigma_s[0] * 1e6:.0f}/{fit.sigma_s[1] * 1e6:.0f} µs (left/right; "
               f"{fit.samples[0]}/{fit.samples[1]} updates while the wheels turn)",
               file=sys.stderr)
+    if args.noise == "identify":
+        cfg = _identify_noise(args, cfg)
+        if cfg is None:
+            return 2
     rep = Replay(cfg, start=start, **replay_kw)  # type: ignore[arg-type]
     t_wall = time.perf_counter()
     csv_fh: IO[str] | None = None
@@ -343,3 +358,46 @@ def _print_summary(s: dict[str, object], stats: LogStats, wall: float) -> None:
               f"{fs['relocks']} fits started again", file=err)  # type: ignore[index]
     print(f"replayed {dur:.1f} s in {wall:.1f} s ({dur / max(wall, 1e-9):.1f}x real time)",
           file=err)
+
+
+def _identify_noise(args: argparse.Namespace, cfg: KrangConfig) -> KrangConfig | None:
+    """``--noise identify``: the search of replay/noise.py on the first --identify-s of the
+    log, with a progress bar; prints what it found (an [estimator] table) and returns the
+    configuration with it, or None after an error it printed."""
+    from replay.logs import LogError, read_log
+    from replay.noise import NOISE_KEYS, identify_noise, with_noise
+
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=1 + 2 * 2 * len(NOISE_KEYS), unit=" replays", file=sys.stderr,
+                   desc="noise", dynamic_ncols=True)
+
+    def progress(n: int, _best: NoiseScore) -> None:
+        if bar is not None:
+            bar.update(n - bar.n)
+
+    try:
+        fit = identify_noise(lambda: read_log(args.log), cfg, args.identify_s,
+                             progress=progress)
+    except LogError as e:
+        print(f"krang replay: {e}", file=sys.stderr)
+        return None
+    finally:
+        if bar is not None:
+            bar.close()
+
+    def nis(score: NoiseScore) -> str:
+        return " / ".join(f"{v:.3f}" for v in score.nis.values())
+
+    print(f"noise identified on the first {args.identify_s:g} s ({fit.replays} replays): "
+          f"log-likelihood {fit.score.loglik - fit.prior_score.loglik:+.0f} nats against "
+          f"the configured; mean NIS {nis(fit.prior_score)} -> {nis(fit.score)} (gyro / "
+          f"accel / encoders; outside their bands by {fit.prior_score.violation:.2f} -> "
+          f"{fit.score.violation:.2f} half-widths)\n[estimator]", file=sys.stderr)
+    for k, v in fit.values.items():
+        was = fit.prior_values[k]
+        note = "" if v == was else f"  # was {was:.6g}"
+        print(f"{k} = {v:.6g}{note}", file=sys.stderr)
+    return with_noise(cfg, fit.values)

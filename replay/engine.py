@@ -35,6 +35,7 @@ from krang_hw.startup import DriveConstants
 from replay.logs import LogFrame
 
 if TYPE_CHECKING:
+    from estimator.ekf import UpdateResults
     from replay.bulk import FrameChunk
 
 __all__ = ["CSV_COLUMNS", "STATE_COLUMNS", "IdStats", "Replay", "Row", "RowBlock", "SensorStats",
@@ -270,6 +271,8 @@ class Replay:
         self.directions = {"tx": 0, "rx": 0, "unknown": 0}
         # called for every sensor update: (sensor, t s absolute, y, S diagonal, NIS, accepted)
         self.on_update: Callable[[str, float, Vec, Vec, float, bool], None] | None = None
+        # ... and for every update, with all its sensors' results (``UpdateResults``)
+        self.on_results: Callable[[UpdateResults], None] | None = None
 
     @property
     def proto(self) -> KrangProtocol:
@@ -303,6 +306,8 @@ class Replay:
         if step.started:
             self.started_at = t_rel
         for r in step.updates:
+            if self.on_results is not None:
+                self.on_results(r)
             for slot, nis, accepted in r.outcomes():
                 self.sensors[SENSORS[slot]].add(t_rel, nis, accepted)
                 if self.on_update is not None:
