@@ -227,6 +227,9 @@ class EkfTuning:
     min_predict_s: float = 2e-4  # closer samples are applied without a predict
     max_step_s: float = 2e-3  # longer gaps are integrated in steps of this
     stale_s: float = 0.05  # a sensor silent for longer is reported stale
+    # each sensor's running NIS in health (KrangEkf.nis_running): an exponential average of
+    # this time constant, about 2 × 10 s of updates, whose 95 % band is a few % wide at 1 kHz
+    nis_average_s: float = 10.0  # s
     # no measurement at all for longer (bus or log silent, the controller's torques unseen):
     # the feed starts the filter again in flight rather than keep an open-loop prediction
     # of a balancing robot (a 30-ms gap is followed; 0.5 s left φ 6° off, σ 0.04°)
@@ -1046,6 +1049,25 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
                 or np.all(np.isnan(fs[cyc.FS_ADAPT_T:cyc.FS_ADAPT_T + 2]))):
             return None, None
         return math.sqrt(v[0]), math.sqrt(v[1])
+
+    def nis_running(self) -> dict[str, dict[str, float]]:
+        """Per sensor updated so far: its NIS averaged over about the last
+        ``nis_average_s`` (``mean``, each update counting at most ekf_cycle.NIS_CAP), the
+        independent updates that average is worth (``updates``), and the 95 % band a
+        consistent filter's average falls in (``band_low``, ``band_high``): the online
+        counterpart of a replay's mean NIS per sensor."""
+        fs = self._fs
+        out: dict[str, dict[str, float]] = {}
+        for i, n in enumerate(SENSORS):
+            m = float(fs[cyc.FS_NIS_MEAN + i])
+            if math.isnan(m):
+                continue
+            neff = float(fs[cyc.FS_NIS_NEFF + i])
+            k = neff * SENSOR_DIMS[i]
+            out[n] = {"mean": m, "updates": neff,
+                      "band_low": chi2_quantile(0.025, k) / neff,
+                      "band_high": chi2_quantile(0.975, k) / neff}
+        return out
 
     def health_bits(self, now: float) -> int:
         """The health flags at ``now`` s as ``ekf_cycle.health_bits`` packs them (0: ok)."""

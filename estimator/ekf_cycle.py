@@ -72,6 +72,7 @@ CC_TORQUE_UNKNOWN = _cc.field()  # N·m, the tuning's torque_unknown_sigma
 CC_ADAPT_TAU = _cc.field()  # s, time constant of the encoders' timing-spread estimate; 0: off
 CC_ADAPT_VAR = _cc.field(2)  # s², its floor and cap
 CC_ADAPT_FALLS = _cc.field()  # 1: the learned spread only falls (frames on a fitted schedule)
+CC_NIS_AVG = _cc.field()  # s, the time constant of each sensor's running NIS (health)
 CC_SIZE = _cc.size
 # a sample's spread goes as S²/ω⁴: below ADAPT_FULL_RATE it is weighted by (ω/ADAPT_FULL_RATE)⁴
 # (the quantization, not the timing, makes most of S there), below ADAPT_MIN_RATE not used
@@ -105,7 +106,15 @@ FS_ADAPT_N = _fs.field(2)  # the number of timing-spread samples so far, per enc
 FS_RATE_AVG = _fs.field(2)
 FS_RATE_AVG_T = _fs.field()
 FS_TAU_T = _fs.field()  # s, the time of the torque information in use; NaN: none yet
+# each sensor's NIS, averaged over its updates of the last nis_average_s (health: the
+# filter's consistency online, as a replay's mean NIS says it offline); NaN: none yet
+FS_NIS_MEAN = _fs.field(N_SLOTS)
+FS_NIS_W = _fs.field(N_SLOTS)  # the updates averaged so far, up to the window's 1 / a
+FS_NIS_NEFF = _fs.field(N_SLOTS)  # the independent updates the average is worth
 FS_SIZE = _fs.size
+# an update's NIS counts at most this much in the running NIS: one gated outlier (a shove's
+# first sample, 10⁴ and more) would otherwise be the average for seconds
+NIS_CAP = 100.0
 
 _is = _Layout()
 IS_PREDICTS = _is.field()
@@ -140,6 +149,7 @@ def new_state() -> tuple[Vec, NDArray[np.int64], Vec, Vec, Vec]:
     fs[FS_RATE_AVG:FS_RATE_AVG + 2] = math.nan
     fs[FS_RATE_AVG_T] = math.nan
     fs[FS_TAU_T] = math.nan
+    fs[FS_NIS_MEAN:FS_NIS_MEAN + N_SLOTS] = math.nan
     return (fs, np.zeros(IS_SIZE, dtype=np.int64), np.zeros((PEND_CAP, 3)),
             np.zeros((2, SEEN_CAP, 2)), np.zeros((N_SLOTS, OUT_SIZE)))
 
@@ -167,6 +177,7 @@ def constants(tuning: object, recover_states: tuple[NDArray[np.int64], ...],
     lo, hi = tuning.encoder_time_sigma_range_s  # type: ignore[attr-defined]
     cc[CC_ADAPT_VAR], cc[CC_ADAPT_VAR + 1] = lo * lo, hi * hi
     cc[CC_ADAPT_FALLS] = 1.0 if tuning.encoder_times_on_schedule else 0.0  # type: ignore[attr-defined]
+    cc[CC_NIS_AVG] = tuning.nis_average_s  # type: ignore[attr-defined]
     mask = cc[CC_RECOVER_MASK:CC_RECOVER_MASK + N_SLOTS * N].reshape(N_SLOTS, N)
     for slot, ix in enumerate(recover_states):
         mask[slot, ix] = 1.0
@@ -530,6 +541,26 @@ def _push_detector(tc: Vec, cc: Vec, fs: Vec, ist: NDArray[np.int64], t: float,
 
 
 @njit(cache=True)
+def _average_nis(cc: Vec, fs: Vec, slot: int, t: float, nis: float) -> None:
+    """Sensor ``slot``'s update at ``t`` s into its running NIS: the mean of its updates
+    so far until they fill the window, then an exponential average of time constant
+    nis_average_s (weight a = Δt / nis_average_s, worth (2 - a) / a independent updates);
+    each update counts at most NIS_CAP. Monitoring only: nothing reads it back."""
+    v = min(nis, NIS_CAP) if math.isfinite(nis) else NIS_CAP
+    prev = fs[FS_LAST_OUT_T + slot]
+    if math.isnan(fs[FS_NIS_MEAN + slot]) or math.isnan(prev):
+        fs[FS_NIS_MEAN + slot] = v
+        fs[FS_NIS_W + slot] = 1.0
+        fs[FS_NIS_NEFF + slot] = 1.0
+        return
+    a = min(1.0, max(t - prev, 1e-6) / cc[CC_NIS_AVG])
+    w = min(fs[FS_NIS_W + slot] + 1.0, 1.0 / a)
+    fs[FS_NIS_MEAN + slot] += (v - fs[FS_NIS_MEAN + slot]) / w
+    fs[FS_NIS_W + slot] = w
+    fs[FS_NIS_NEFF + slot] = w if w < 1.0 / a else (2.0 - a) / a
+
+
+@njit(cache=True)
 def _rows(z: Vec, present: int, slot: int) -> Vec:
     """Sensor ``slot``'s rows of ``z``, or an empty view when it is absent."""
     if present & (1 << slot):
@@ -611,6 +642,7 @@ def update(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F: Vec
     tc[kern.HOLD_ON] = 0.0
     for slot in range(N_SLOTS):
         if present & (1 << slot):
+            _average_nis(cc, fs, slot, t, out[kern.OUT_NIS + slot])
             fs[FS_LAST_OUT_T + slot] = t
             outs[slot, :] = out
             fs[FS_LAST_NIS + slot] = out[kern.OUT_NIS + slot]

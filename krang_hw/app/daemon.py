@@ -484,6 +484,8 @@ class Daemon:
                               "ready": initialized or est.feed.ready,
                               "start_kind": est.feed.start_kind, "flags": eh,
                               "sensors": ekf.sensor_counts, "recoveries": dict(ekf.recoveries),
+                              # each sensor's NIS over about the last 10 s, with its band
+                              "nis": ekf.nis_running(),
                               "feed": dict(est.feed.counts),
                               "late_dropped": ekf.counts["late_dropped"],
                               # the host's clock stepped, back or forward: frames re-dated

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from estimator.ekf import UpdateResults
-from estimator.ekf_kernel import SENSORS
+from estimator.ekf_kernel import SENSOR_DIMS, SENSORS
 from estimator.params import TorqueDisturbance
 from krang_hw.app.config import KrangConfig
 from replay.engine import Replay
@@ -88,3 +88,42 @@ def test_the_configured_noise_is_kept_on_a_plant_that_has_it(tmp_path: Path) -> 
         cfg, {"torque_abs_sigma": 4 * cfg.ekf_tuning().torque_abs_sigma}))
     assert math.isfinite(base.loglik) and base.loglik > up.loglik
     assert not up.better_than(base)
+
+
+def _running_nis(log: Path, window: float) -> tuple[dict, dict[str, np.ndarray]]:
+    """(KrangEkf.nis_running() at the log's end, per sensor its updates' (t, NIS capped))."""
+    from estimator import ekf_cycle as cyc
+
+    rep = Replay(KrangConfig.loads(f"[estimator]\nnis_average_s = {window}\n"))
+    seen: dict[str, list[tuple[float, float]]] = {}
+
+    def on_results(r: UpdateResults) -> None:
+        for slot, nis, _ok in r.outcomes():
+            capped = min(nis, cyc.NIS_CAP) if math.isfinite(nis) else cyc.NIS_CAP
+            seen.setdefault(SENSORS[slot], []).append((rep.t_last, capped))
+
+    rep.on_results = on_results
+    rep.run(read_log(log))
+    return rep.feed.ekf.nis_running(), {k: np.array(v).T for k, v in seen.items()}
+
+
+def test_the_running_nis_is_the_replays_mean_then_a_window(tmp_path: Path) -> None:
+    # the daemon's health carries each sensor's running NIS (KrangEkf.nis_running): with a
+    # window longer than the log it is the mean of every update's NIS (each capped at
+    # NIS_CAP), as a replay would compute it; with a 0.2-s window, the last 0.2 s's
+    rec = record(2.0, DRIVE_AND_TURN, seed=3)
+    log = write_log(tmp_path / "nis.log", rec.lines)
+    for window in (100.0, 0.2):
+        running, seen = _running_nis(log, window)
+        assert set(running) == set(seen)
+        for name, v in running.items():
+            t, nis = seen[name]
+            if window > 10:
+                assert v["mean"] == pytest.approx(nis.mean(), rel=1e-9)
+                assert v["updates"] == len(nis)
+            else:  # an exponential average: mostly the last window's, little of before
+                assert v["updates"] == pytest.approx(2 * window / np.median(np.diff(t)),
+                                                     rel=0.05)
+                w = np.exp(-(t[-1] - t) / window)
+                assert v["mean"] == pytest.approx((w * nis).sum() / w.sum(), rel=0.05)
+            assert v["band_low"] < SENSOR_DIMS[SENSORS.index(name)] < v["band_high"]
