@@ -118,7 +118,7 @@ class EkfTuning:
     # ... and the model's own error, common to both wheels: a heavier robot or a higher
     # centre of mass changes what each wheel's torque does by one factor, so d_L and d_R
     # share it (correlated as τ_L τ_R): it moves the pitch and x, not the yaw (a 6 %
-    # heavier plant: φ RMSE 0.003-0.011°, docs/results.md)
+    # heavier plant: φ RMSE at most 0.018°, docs/results.md)
     torque_common_sigma: float = 0.015  # of the commanded torque, both wheels alike
     friction_sigma: float = 0.002  # N·m·s/rad × |wheel rate relative to the body|
     torque_corr_s: float = 0.002  # s
@@ -134,9 +134,11 @@ class EkfTuning:
     # estimated with a shove's uncertainty; its average over a few seconds is what φ cannot
     # be told from (2 N at 0.9 m is 0.18° of tilt), so it bounds a flying start's φ: worst
     # of 10 runs at 200 Hz 0.114° at 5 N, 0.085° at 2 N, 0.043° at 1 N (with the alarm's
-    # level kept). 0.2 N with the torque noise above (krang-drive-1's likelihood; a centre
-    # of mass higher than the model's also goes here, and a 6 % heavier robot keeps φ
-    # within 0.011° RMSE: docs/results.md, "The process noise from krang-drive-1")
+    # level kept). 0.2 N with the torque noise above (krang-drive-1's likelihood: 0.5 and
+    # 1 N are 189 and 451 nats less likely and take the gyro's NIS out of its band). A centre
+    # of mass 5 % higher than the model's is not followed at any of them (closed loop φ RMSE
+    # up to 0.117°, 0.089° at 1 N; it wants a state of its own: docs/results.md, "The process
+    # noise from krang-drive-1")
     push_sigma: float = 0.2  # N, stationary spread of the push force
     push_time_s: float = 0.3  # its correlation time
     push_point: tuple[float, float, float] = (0.0, 0.9, 0.0)  # m, x1y1z1
