@@ -27,7 +27,6 @@ import zenoh
 from mcap.records import Message
 from mcap.stream_reader import StreamReader
 
-from estimator.ekf_kernel import SENSORS
 from krang_hw.amc_codec import parse_current_command
 from krang_hw.app.config import KrangConfig
 from krang_hw.app.daemon import Daemon, DaemonOptions
@@ -316,8 +315,10 @@ def test_imu_stall_flags_the_estimate_and_zeroes(daemon: Daemon, ctl: Controller
     ctl.put("cmd/start", b"{}")
     ctl.wait_health(lambda h: h["estimator"]["initialized"], 3 * hil_scale,
                     "the filter's start")
-    # each sensor's running NIS, with the band a consistent filter's falls in
-    h = ctl.wait_health(lambda h: set(SENSORS) <= set(h["estimator"]["nis"]), 3 * hil_scale,
+    # each sensor's running NIS, with the band a consistent filter's falls in (the daemon's
+    # sensors: the IMU's two and each wheel's encoder)
+    used = {"gyro", "accel", "encoder_left", "encoder_right"}
+    h = ctl.wait_health(lambda h: used <= set(h["estimator"]["nis"]), 3 * hil_scale,
                         "the running NIS")
     for v in h["estimator"]["nis"].values():
         assert v["mean"] >= 0.0 and v["updates"] >= 1.0 and v["band_low"] < v["band_high"]
