@@ -10,9 +10,12 @@ one key at a time by a factor up or down and keeps a step that makes the log lik
 long as every sensor's mean NIS stays inside (or comes closer to) its 95 % band; a robot
 whose innovations call for more noise gets more, one that calls for less gets less.
 
-This is how the defaults were found on krang-drive-1 (docs/results.md, "The process noise
-from krang-drive-1"). It needs some driving in the log: a robot standing still says little
-about the torque terms that scale with the torque. The alarm's levels during a shove
+The defaults were found by the same score over a grid of these keys on krang-drive-1
+(docs/results.md, "The process noise from krang-drive-1"); this search is local, so two
+starts can end at different points of similar likelihood. It needs some driving in the
+log: a robot standing still says little about the terms that scale with the torque. Some
+model errors do not show in the innovations at all (a centre of mass higher than the
+model's: docs/results.md), and no noise search finds those. The alarm's levels during a shove
 (push_alarm_gain × push_sigma², push_alarm_torque_gain × torque_abs_sigma) are kept as
 the spreads move, so a shove is followed as before.
 """
