@@ -90,6 +90,7 @@ __all__ = [
     "UpdateResult",
     "UpdateResults",
     "chi2_quantile",
+    "mean_nis_band",
 ]
 
 Vec = NDArray[np.float64]
@@ -469,6 +470,14 @@ def chi2_quantile(q: float, dof: float) -> float:
     """The ``q`` quantile of χ² with ``dof`` degrees of freedom: scipy.stats.chi2.ppf's own
     formula (the same bits), without importing scipy.stats (0.5 s at every start)."""
     return float(2.0 * gammaincinv(0.5 * dof, q))
+
+
+def mean_nis_band(n: float, dof: int, level: float = 0.95) -> tuple[float, float]:
+    """The band the mean NIS of ``n`` independent updates of a ``dof``-row sensor falls in
+    with probability ``level`` when the filter is consistent (χ²(n·dof)/n)."""
+    lo = chi2_quantile((1 - level) / 2, n * dof)
+    hi = chi2_quantile((1 + level) / 2, n * dof)
+    return lo / n, hi / n
 
 
 def _initial_P(tn: EkfTuning) -> Vec:
@@ -1065,10 +1074,8 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
             if math.isnan(m):
                 continue
             neff = float(fs[cyc.FS_NIS_NEFF + i])
-            k = neff * SENSOR_DIMS[i]
-            out[n] = {"mean": m, "updates": neff,
-                      "band_low": chi2_quantile(0.025, k) / neff,
-                      "band_high": chi2_quantile(0.975, k) / neff}
+            lo, hi = mean_nis_band(neff, SENSOR_DIMS[i])
+            out[n] = {"mean": m, "updates": neff, "band_low": lo, "band_high": hi}
         return out
 
     def health_bits(self, now: float) -> int:

@@ -365,17 +365,17 @@ def _identify_noise(args: argparse.Namespace, cfg: KrangConfig) -> KrangConfig |
     log, with a progress bar; prints what it found (an [estimator] table) and returns the
     configuration with it, or None after an error it printed."""
     from replay.logs import LogError, read_log
-    from replay.noise import NOISE_KEYS, identify_noise, with_noise
+    from replay.noise import identify_noise, with_noise
 
     bar = None
     if not args.quiet:
         from tqdm import tqdm
 
-        bar = tqdm(total=1 + 2 * 2 * len(NOISE_KEYS), unit=" replays", file=sys.stderr,
-                   desc="noise", dynamic_ncols=True)
+        bar = tqdm(unit=" replays", file=sys.stderr, desc="noise", dynamic_ncols=True)
 
-    def progress(n: int, _best: NoiseScore) -> None:
+    def progress(n: int, total: int, _best: NoiseScore) -> None:
         if bar is not None:
+            bar.total = total
             bar.update(n - bar.n)
 
     try:

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
-from estimator.ekf import chi2_quantile
+from estimator.ekf import mean_nis_band
 from estimator.ekf_kernel import SENSOR_DIMS, SENSORS
 from krang_hw.app.config import KrangConfig
 from krang_hw.app.estimation import FrameEstimator
@@ -179,10 +179,7 @@ class SensorStats:
     def nis_band(self, level: float = 0.95) -> tuple[float, float]:
         """The band the mean NIS of ``nis_finite`` independent updates falls in with
         probability ``level`` when the filter is consistent (χ²(N·dof)/N)."""
-        n = max(1, self.nis_finite)
-        lo = chi2_quantile((1 - level) / 2, n * self.dof)
-        hi = chi2_quantile((1 + level) / 2, n * self.dof)
-        return lo / n, hi / n
+        return mean_nis_band(max(1, self.nis_finite), self.dof, level)
 
 
 @dataclass

@@ -22,10 +22,9 @@ the spreads move, so a shove is followed as before.
 
 from __future__ import annotations
 
-import copy
 import math
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 from estimator.ekf import UpdateResults
 from estimator.ekf_kernel import SENSOR_DIMS, SENSORS
@@ -80,17 +79,14 @@ def with_noise(config: KrangConfig, values: dict[str, float]) -> KrangConfig:
     """``config`` with ``values`` in [estimator], the push alarm's levels kept: its push
     noise push_alarm_gain × push_sigma² and its torque spread push_alarm_torque_gain ×
     torque_abs_sigma stay what ``config`` gives them."""
-    tables = copy.deepcopy(config.tables)
-    est = tables["estimator"]
     tn = config.ekf_tuning()
-    for k, v in values.items():
-        est[k] = float(v)
+    est = {k: float(v) for k, v in values.items()}
     if "push_sigma" in values:
         est["push_alarm_gain"] = tn.push_alarm_gain * (tn.push_sigma / values["push_sigma"]) ** 2
     if "torque_abs_sigma" in values:
         est["push_alarm_torque_gain"] = (tn.push_alarm_torque_gain * tn.torque_abs_sigma
                                          / values["torque_abs_sigma"])
-    return replace(config, tables=tables)
+    return config.with_estimator(est)
 
 
 def score_noise(frames: Iterable[LogFrame], config: KrangConfig,
@@ -126,18 +122,20 @@ def score_noise(frames: Iterable[LogFrame], config: KrangConfig,
 def identify_noise(frames: Callable[[], Iterable[LogFrame]], config: KrangConfig,
                    seconds: float | None = 20.0, keys: tuple[str, ...] = NOISE_KEYS,
                    factor: float = 2.0, rounds: int = 2,
-                   progress: Callable[[int, NoiseScore], None] | None = None) -> NoiseFit:
+                   progress: Callable[[int, int, NoiseScore], None] | None = None
+                   ) -> NoiseFit:
     """Coordinate search from ``config``'s noise: each round tries every key in ``keys``
     times and divided by ``factor`` and keeps the better (``NoiseScore.better_than``);
     the next round halves the factor's logarithm. ``frames()`` gives the log's frames
-    afresh for each replay; ``progress(replays, best score)`` after each."""
+    afresh for each replay; ``progress(replays so far, replays in all, best score)`` after
+    each."""
     tn = config.ekf_tuning()
     prior = {k: float(getattr(tn, k)) for k in keys}
     cur = dict(prior)
     best = prior_score = score_noise(frames(), config, seconds)
-    n = 1
+    n, total = 1, 1 + 2 * rounds * len(keys)
     if progress is not None:
-        progress(n, best)
+        progress(n, total, best)
     f = factor
     for _ in range(rounds):
         for k in keys:
@@ -148,6 +146,6 @@ def identify_noise(frames: Callable[[], Iterable[LogFrame]], config: KrangConfig
                 if sc.better_than(best):
                     best, cur = sc, trial
                 if progress is not None:
-                    progress(n, best)
+                    progress(n, total, best)
         f = math.sqrt(f)
     return NoiseFit(cur, best, prior, prior_score, n)

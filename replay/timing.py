@@ -24,7 +24,7 @@ updates, and one run with the DMU at 200 Hz ended 4.6° RMSE off in φ (bench_re
 from __future__ import annotations
 
 from collections.abc import Iterable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 from estimator.ekf_kernel import SENSORS
 from krang_hw.app.config import KrangConfig
@@ -98,9 +98,5 @@ def identify_timing(frames: Iterable[LogFrame], config: KrangConfig,
 
 def with_timing(config: KrangConfig, fit: TimingFit) -> KrangConfig:
     """``config`` with the identified encoder latencies and spreads in [estimator]."""
-    import copy
-
-    tables = copy.deepcopy(config.tables)
-    tables["estimator"]["encoder_latency_s"] = list(fit.latency_s)
-    tables["estimator"]["encoder_time_sigma_s"] = list(fit.sigma_s)
-    return replace(config, tables=tables)
+    return config.with_estimator({"encoder_latency_s": list(fit.latency_s),
+                                  "encoder_time_sigma_s": list(fit.sigma_s)})

@@ -281,6 +281,13 @@ class KrangConfig:
             t[k] = tuple(float(v) for v in t[k])
         return ImuParams(**t)
 
+    def with_estimator(self, values: dict[str, Any]) -> KrangConfig:
+        """A copy with ``values`` set in [estimator] (as a file's values: lists for the
+        per-drive pairs); this one unchanged."""
+        tables = copy.deepcopy(self.tables)
+        tables["estimator"].update(values)
+        return KrangConfig(tables)
+
     def ekf_tuning(self) -> EkfTuning:
         """The EKF's tuning from [estimator] (units as in ``EkfTuning``)."""
         from estimator.ekf import EkfTuning
