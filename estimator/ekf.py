@@ -232,7 +232,7 @@ class EkfTuning:
     stale_s: float = 0.05  # a sensor silent for longer is reported stale
     # each sensor's running NIS in health (KrangEkf.nis_running): an exponential average of
     # this time constant, about 2 × 10 s of updates, whose 95 % band is a few % wide at 1 kHz
-    nis_average_s: float = 10.0  # s
+    nis_average_s: float = 10.0  # s, time constant of each sensor's running NIS (health)
     # no measurement at all for longer (bus or log silent, the controller's torques unseen):
     # the feed starts the filter again in flight rather than keep an open-loop prediction
     # of a balancing robot (a 30-ms gap is followed; 0.5 s left φ 6° off, σ 0.04°)
