@@ -27,6 +27,7 @@ import math
 import pickle
 import sys
 import time
+from dataclasses import replace
 from multiprocessing import Pool
 from pathlib import Path
 
@@ -45,7 +46,7 @@ from estimator.ekf import EkfTuning
 from estimator.online import EkfStateSource
 from estimator.params import DriveTrain, ImuParams, RobotParams
 from krang_hw.sim.scenarios import SCENARIOS, run_closed_loop
-from krang_hw.sim.sensors import FrameTiming
+from krang_hw.sim.sensors import SIM_JITTER_S, FrameTiming
 
 ESTIMATORS = ["EKF", "EKF 5% mismatch", "original 2-state KF", "complementary", "madgwick",
               "mahony"]
@@ -53,13 +54,19 @@ FELL_RAD = math.radians(45)
 DEG = 180 / math.pi
 
 
-def make_source(name: str):
+def make_source(name: str, exact_frames: bool = False):
     robot, imu, drive = RobotParams.reference(), ImuParams.reference(), DriveTrain.reference()
     if name.startswith("EKF"):
         # this simulator dates the IMU's samples exactly (no latency error: with one drawn
         # N(0, 0.115 ms), recover_tilt's φ RMSE went 0.036 -> 0.062°, docs/results.md), so
-        # the published σ has no time base to carry
-        src = EkfStateSource(robot, imu, drive, EkfTuning(imu_latency_sigma_s=0.0))
+        # the published σ has no time base to carry. Its drives' frames are dated by their
+        # stamps, jittered by SIM_JITTER_S, not on fitted schedules: the spread the daemon
+        # takes for such frames (krang_hw.app.config, frame_schedule = false), not the
+        # schedules' 3 µs (with that, accel_brake's encoder NIS was 13.5 of 2, 33 at 2 m/s)
+        tn = EkfTuning(imu_latency_sigma_s=0.0)
+        if not exact_frames:
+            tn = replace(tn, encoder_time_sigma_s=(SIM_JITTER_S, SIM_JITTER_S))
+        src = EkfStateSource(robot, imu, drive, tn)
         src.keep_log = True
         return src
     f = {"original 2-state KF": OriginalKrangKf, "complementary": ComplementaryFilter}.get(name)
@@ -73,12 +80,10 @@ def one_run(job: tuple[str, str, int, bool]) -> dict:
     # the same drives for every estimator of a seed
     timing = None if exact_frames else FrameTiming.drawn(np.random.default_rng(20_000 + seed))
     sc = SCENARIOS[scen]
-    from dataclasses import replace
-
     sc = replace(sc, phi0=sc.phi0 + math.radians(0.5) * rng.standard_normal())
     robot = RobotParams.reference()
     plant_robot = robot.scaled(mass=1.05, com=1.05) if "mismatch" in name else robot
-    src = make_source(name)
+    src = make_source(name, exact_frames)
     log = run_closed_loop(sc, robot=robot, plant_robot=plant_robot, seed=seed,
                           estimator=src, init_s=1.0, encoder_timing=timing).arrays()
     tr, est = log["truth"], log["est"]
