@@ -170,15 +170,18 @@ def one_run(job: tuple[str, float, int, dict, bool, float, dict]) -> dict:
     and, with ``identify``, with the timing identified from the log (`krang replay
     --timing identify`). ``overrides``: [estimator] keys changed from the defaults;
     ``plant``: the simulated robot's differences from the reference (``disturbance``:
-    (abs N·m, rel[, correlation time s]) of its wheel-torque disturbance; ``heavier``: its
+    (abs N·m, rel[, correlation time s[, common fraction]]) of its wheel-torque
+    disturbance; ``heavier``: its
     body's mass and moments scaled by that factor, the model left as it is)."""
     scen, rate, seed, overrides, identify, spread, plant = job
     p = plan(scen, seed)
     dist: TorqueDisturbance | str = "reference"
-    if "disturbance" in plant:  # without a correlation time, the reference's
+    if "disturbance" in plant:  # the values left out: the reference's
         ref = TorqueDisturbance.reference()
-        abs_nm, rel, corr = (*plant["disturbance"], ref.corr_s)[:3]
-        dist = TorqueDisturbance(torque_abs_sigma=abs_nm, torque_rel_sigma=rel, corr_s=corr)
+        given = list(plant["disturbance"])
+        abs_nm, rel, corr, common = given + [ref.corr_s, ref.torque_common_sigma][len(given) - 2:]
+        dist = TorqueDisturbance(torque_abs_sigma=abs_nm, torque_rel_sigma=rel, corr_s=corr,
+                                 torque_common_sigma=common)
     robot = (RobotParams.reference().scaled(mass=plant["heavier"]) if "heavier" in plant
              else None)
     rec = record(p["duration"], p["profile"], p["pushes"], seed=seed, imu_rate_hz=rate,
@@ -284,11 +287,13 @@ def main() -> None:
                     help="an [estimator] key changed from the defaults (repeatable)")
     ap.add_argument("--no-identify", action="store_true",
                     help="only the configured timing (no identified-timing replay)")
-    ap.add_argument("--plant-disturbance", metavar="ABS,REL[,CORR]",
+    ap.add_argument("--plant-disturbance", metavar="ABS,REL[,CORR[,COMMON]]",
                     help="the plant's wheel-torque disturbance, N·m, fraction of the "
-                         "torque and correlation time s (default: the reference robot's "
-                         "[disturbance]; 0.05,0.01,0.02 is the stress variant of "
-                         "docs/results.md, the level assumed before 2026-12-22)")
+                         "torque, correlation time s and the fraction common to both "
+                         "wheels (default: the reference robot's [disturbance], and its "
+                         "for the values left out; 0.05,0.01,0.02 is the stress variant "
+                         "of docs/results.md, the level assumed before 2026-12-22; a "
+                         "COMMON of 0 the plant before 2026-12-25)")
     ap.add_argument("--plant-heavier", type=float, metavar="F",
                     help="the plant's body mass and moments times F (the model stays)")
     ap.add_argument("--ready-spread", type=float, default=0.0, metavar="S",

@@ -142,14 +142,17 @@ class DriveTrain:
 @dataclass(frozen=True)
 class TorqueDisturbance:
     """Random wheel-torque disturbance of the simulated plant, per wheel
-    (torque_abs_sigma + torque_rel_sigma·|motor torque|)·u(t) N·m, with u(t) a unit
-    first-order Gauss-Markov process of correlation time ``corr_s`` s. It stands for what
-    the model leaves out on a real robot (current-loop noise, cogging and gear ripple,
-    uneven floor); the EKF's process noise models the same (EkfTuning.torque_*)."""
+    (torque_abs_sigma + torque_rel_sigma·|motor torque|)·u_i(t) + torque_common_sigma·(motor
+    torque)·u_c(t) N·m, with u_L, u_R, u_c unit first-order Gauss-Markov processes of
+    correlation time ``corr_s`` s, u_c one for both wheels. It stands for what the model
+    leaves out on a real robot (current-loop noise, cogging and gear ripple, uneven floor;
+    the common part, an error of the torque both wheels get alike); the EKF's process noise
+    models the same (EkfTuning.torque_*)."""
 
     torque_abs_sigma: float  # N·m
     torque_rel_sigma: float  # fraction of the motor torque
     corr_s: float  # s
+    torque_common_sigma: float = 0.0  # fraction of the motor torque, one factor for both
 
     @classmethod
     def reference(cls) -> TorqueDisturbance:

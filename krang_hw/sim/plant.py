@@ -72,7 +72,7 @@ class Plant:
         eff = drivetrain.efficiency_plant if efficiency is None else efficiency
         self.torque_per_amp = drivetrain.wheel_torque_per_amp(eff)
         self.pushes = pushes
-        self._dist = np.zeros(6)  # the disturbance for the kernel (plant_kernel.py)
+        self._dist = np.zeros(9)  # the disturbance for the kernel (plant_kernel.py)
         self.t = 0.0
         self.state = np.zeros(10)
         self.state[IX.Q_IMU] = params.kappa
@@ -82,9 +82,11 @@ class Plant:
         if disturbance is not None and rng is None:
             raise ValueError("a plant with a torque disturbance needs an rng")
         self._rng = rng
-        self._u = np.zeros(2)  # the disturbance's unit Gauss-Markov processes
+        # the disturbance's unit Gauss-Markov processes: u_L, u_R and, with a common part,
+        # u_c (without one, two draws a step: the runs recorded before it had the same)
+        self._u = np.zeros(3)
         if disturbance is not None and rng is not None:
-            self._u = rng.standard_normal(2)  # stationary from the start
+            self._u = rng.standard_normal(3 if disturbance.torque_common_sigma else 2)
             self._a = math.exp(-dt / disturbance.corr_s)
 
     # --- state access ---
@@ -149,9 +151,11 @@ class Plant:
         if d is not None and self._rng is not None:
             # held over the step, then drawn anew (the sensors see the new one at its end)
             u, a = self._u, self._a
-            self._u = a * u + math.sqrt(1.0 - a * a) * self._rng.standard_normal(2)
+            self._u = a * u + math.sqrt(1.0 - a * a) * self._rng.standard_normal(u.size)
+            c = d.torque_common_sigma
             self._dist[:] = (d.torque_abs_sigma, d.torque_rel_sigma, u[0], u[1],
-                             self._u[0], self._u[1])
+                             self._u[0], self._u[1], c, u[2] if c else 0.0,
+                             self._u[2] if c else 0.0)
         out, qdd, tau = np.empty(10), np.empty(3), np.empty(2)
         done = 0.0
         for off, wheel, c in sorted(changes, key=lambda ch: ch[0]):

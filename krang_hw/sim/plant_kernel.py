@@ -6,7 +6,8 @@ of a core for the virtual Krang's 1 kHz, beside the daemon on a 2-core machine.
 
 State layout: ``plant.IX``. Pushes: rows of (t_start, duration, point_body x, y, z in
 x1y1z1 m, force_0 x, y, z in x0y0z0 N). Disturbance: (abs σ N·m, rel σ, u_L, u_R over the
-step, u_L, u_R after it), unused with ``dist_on`` False."""
+step, u_L, u_R after it, common σ, u_c over the step, u_c after it), unused with ``dist_on``
+False."""
 
 from __future__ import annotations
 
@@ -39,6 +40,9 @@ def _deriv(mc: Vec, r_w: float, track: float, per_amp: float, fric: float, dist:
     if dist_on:
         tau[0] += (dist[0] + dist[1] * abs(m_l)) * dist[2]
         tau[1] += (dist[0] + dist[1] * abs(m_r)) * dist[3]
+        if dist[6] != 0.0:  # the factor common to both wheels
+            tau[0] += dist[6] * m_l * dist[7]
+            tau[1] += dist[6] * m_r * dist[7]
     e1 = e2 = e3 = 0.0
     first = True
     for k in range(pushes.shape[0]):
@@ -92,6 +96,6 @@ def rk4_step(mc: Vec, r_w: float, track: float, per_amp: float, fric: float, dis
            qdd, tau)
     for j in range(n):
         out[j] = s[j] + h / 6 * (k1[j] + 2 * k2[j] + 2 * k3[j] + k4[j])
-    dist[2], dist[3] = dist[4], dist[5]
+    dist[2], dist[3], dist[7] = dist[4], dist[5], dist[8]
     _deriv(mc, r_w, track, per_amp, fric, dist, dist_on, pushes, t + h, out, i_l, i_r, k1,
            qdd, tau)

@@ -1,13 +1,16 @@
 """The compiled plant step (krang_hw/sim/plant_kernel.py) against the NumPy RK4 it replaced,
 written here from the model's public functions as the oracle: the same bits over 1,000
 steps with two pushes (one of them off the body's axis), friction and the random torque
-disturbance, so the Monte Carlo results recorded before the change still hold."""
+disturbance (with its part common to both wheels, and without it), so the Monte Carlo
+results recorded before the change still hold."""
 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from estimator.params import DriveTrain, RobotParams, TorqueDisturbance
 from krang_hw.sim.plant import IX, Plant, Push
@@ -27,6 +30,8 @@ def oracle_deriv(p: Plant, t: float, s: np.ndarray, i: np.ndarray, u: np.ndarray
     if d is not None:
         tau[0] += (d.torque_abs_sigma + d.torque_rel_sigma * abs(m_l)) * u[0]
         tau[1] += (d.torque_abs_sigma + d.torque_rel_sigma * abs(m_r)) * u[1]
+        if d.torque_common_sigma:
+            tau += d.torque_common_sigma * np.array([m_l, m_r]) * u[2]
     q_ext = None
     for push in p.pushes:
         if push.active(t):
@@ -42,9 +47,13 @@ def oracle_deriv(p: Plant, t: float, s: np.ndarray, i: np.ndarray, u: np.ndarray
     return ds, qdd, tau
 
 
-def test_the_compiled_step_is_the_numpy_rk4_bit_for_bit() -> None:
+@pytest.mark.parametrize("common", [True, False])
+def test_the_compiled_step_is_the_numpy_rk4_bit_for_bit(common: bool) -> None:
     rp, dt = RobotParams.reference(), DriveTrain.reference()
     dist = TorqueDisturbance.reference()
+    assert dist.torque_common_sigma > 0.0
+    if not common:  # two draws a step, as every plant had before the common part
+        dist = replace(dist, torque_common_sigma=0.0)
     fast = Plant(rp, dt, pushes=PUSHES, disturbance=dist, rng=np.random.default_rng(1))
     ref = Plant(rp, dt, pushes=PUSHES, disturbance=dist, rng=np.random.default_rng(1))
     for p in (fast, ref):
@@ -61,7 +70,7 @@ def test_the_compiled_step_is_the_numpy_rk4_bit_for_bit() -> None:
         k4 = oracle_deriv(ref, t + h, s + h * k3, i, u)[0]
         ref.state = s + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         ref.t = t + h
-        u = a * u + math.sqrt(1.0 - a * a) * ref._rng.standard_normal(2)
+        u = a * u + math.sqrt(1.0 - a * a) * ref._rng.standard_normal(3 if common else 2)
         _, qdd, tau = oracle_deriv(ref, ref.t, ref.state, i, u)
         assert np.array_equal(fast.state, ref.state)
         assert np.array_equal(fast.last_qdd, qdd) and np.array_equal(fast.last_tau, tau)
