@@ -143,9 +143,13 @@ class EkfTuning:
     push_sigma: float = 0.2  # N, stationary spread of the push force
     push_time_s: float = 0.3  # its correlation time
     push_point: tuple[float, float, float] = (0.0, 0.9, 0.0)  # m, x1y1z1
-    # small: the model is trusted, which is what makes the accelerometer bias along the
-    # pitch observable through the dynamics (a wrong φ would make the model fall over)
-    accel_noise_density: tuple[float, float, float] = (2e-4, 2e-4, 3e-4)  # ẍ, ψ̈, φ̈ per √s
+    # white noise on the accelerations beside the torque disturbances' (a force the model
+    # leaves out); none: krang-drive-1's innovations are likelier without it (+125 nats
+    # against (2, 2, 3)e-4, the default until 2026-12-25, every NIS in its band), and with
+    # it the quiet closed loop was conservative (ANEES 4.5-4.9 below its band [5.08, 7.00]:
+    # docs/results.md, "The plant's common torque error"). The model trusted is what makes
+    # the accelerometer bias along the pitch observable through the dynamics
+    accel_noise_density: tuple[float, float, float] = (0.0, 0.0, 0.0)  # ẍ, ψ̈, φ̈ per √s
     gyro_sigma: float = 0.1 * DEG  # rad/s per sample
     accel_sigma: float = 0.005 * G0  # m/s² per sample
     gyro_bias_walk: float = 0.001 * DEG  # rad/s/√s
