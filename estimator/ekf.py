@@ -434,18 +434,22 @@ class FlyingInit:
         it is a spread (every fifth at 200 Hz: about 0.1 ms). ``robust``, for frames dated
         on their schedules, where a queued frame is at its slot: 1.4826 × the intervals'
         median absolute deviation, which a queued frame does not move (at 200 Hz the std
-        said 57 µs where the stamps spread by 20). None with fewer than 8 intervals."""
+        said 57 µs where the stamps spread by 20), the least of it over intervals of one, two
+        and three frames: with the DMU at 500 Hz every other drive frame queues, half the
+        one-frame intervals move and the median deviation with them (277 µs where the
+        schedules hold within 3, an encoder NIS of 0.12 for the whole run), while the
+        two-frame ones do not. None with fewer than 8 intervals."""
         out: list[float | None] = []
         for w in self._wheels:
-            d = np.diff(np.array([p[0] for p in w]))
+            t = np.array([p[0] for p in w])
+            d = np.diff(t)
             if d.size:
                 d = d[d <= 1.5 * float(np.median(d))]
             if d.size < 8:
                 out.append(None)
                 continue
             if robust:
-                mad = float(np.median(np.abs(d - np.median(d))))
-                out.append(MAD_TO_SIGMA * mad / math.sqrt(2.0))
+                out.append(_robust_spread(t, float(np.median(d))))
                 continue
             d = np.delete(d, int(np.argmax(np.abs(d - d.mean()))))
             out.append(float(np.std(d) / math.sqrt(2.0)))
@@ -468,6 +472,21 @@ class FlyingInit:
         rates = self.wheel_rates()
         return np.array([w[-1][1] + rates[i] * (t - w[-1][0])
                          for i, w in enumerate(self._wheels)])
+
+
+def _robust_spread(t: Vec, period: float) -> float:
+    """s, the timing spread of stamps ``t`` on a regular clock of ``period`` s: the least
+    over k = 1, 2, 3 of 1.4826 × the median absolute deviation of the k-frame intervals
+    (those spanning a lost frame left out) / √2 (an interval carries two stamps' errors).
+    Queueing that moves every k-th frame moves no k-frame interval."""
+    best = math.inf
+    for k in (1, 2, 3):
+        d = t[k:] - t[:-k]
+        d = d[d <= (k + 0.5) * period]
+        if d.size >= 8:
+            mad = float(np.median(np.abs(d - np.median(d))))
+            best = min(best, MAD_TO_SIGMA * mad / math.sqrt(2.0))
+    return best
 
 
 def chi2_quantile(q: float, dof: float) -> float:
@@ -784,9 +803,18 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         # x and ψ: 0 by definition, but the encoders' zero (their angles extrapolated to t)
         # is off by each newest angle's noise and timing spread (σ_t at the wheel's rate):
         # an offset of both readings from now on (unobservable)
+        # at the window's stamps' own spread: its frames are dated before the feed's
+        # schedules hold, so one queued behind the DMU is off by its queueing (every other
+        # one at 500 Hz: ψ's e²/σ² 2.5 in flying_shove@500 with the schedules' spread)
         tc = self._tc
+        var_t = tc[kern.VAR_ENC_TIME:kern.VAR_ENC_TIME + 2].copy()
+        if tn.encoder_time_adapt_s > 0.0:
+            lo, hi = tn.encoder_time_sigma_range_s
+            for i, s in enumerate(init.timing_spreads()):
+                if s is not None:
+                    var_t[i] = max(var_t[i], min(hi, max(lo, s)) ** 2)
         var_z = init.angle_variances(t, tc[kern.VAR_ENC] + np.array(
-            (rl * rl * tc[kern.VAR_ENC_TIME], rr * rr * tc[kern.VAR_ENC_TIME + 1])))
+            (rl * rl * var_t[0], rr * rr * var_t[1])))
         # the common part is x's; the difference ζ's (ψ's own prior stays: ψ is 0 here)
         P[0, 0] += 0.25 * (var_z[0] + var_z[1]) / mc[kern.BR] ** 2
         P[20, 20] = 0.25 * (var_z[0] + var_z[1]) / mc[kern.BL] ** 2

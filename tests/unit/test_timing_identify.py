@@ -125,6 +125,29 @@ def test_a_flying_start_reads_the_timing_spread_from_the_stamps() -> None:
     assert seven.timing_spreads()[0] is None
 
 
+def test_every_other_frame_queued_is_no_spread_on_the_schedules() -> None:
+    # the DMU at 500 Hz: every other 1 kHz position frame queues 0.26 ms behind its pair.
+    # Half the one-frame intervals move, and their median deviation with them (the old
+    # robust spread: 0.28 ms); no two-frame interval does, so on the schedules the spread
+    # is the stamps' 20 µs jitter. The stamps' own spread (a frame dated by its stamp) is
+    # the queue's
+    rng = np.random.default_rng(2)
+    k = np.arange(21)
+    delay = np.where(k % 2 == 1, 2.6e-4, 0.0) + rng.normal(0.0, 2e-5, k.size)
+    init = FlyingInit()
+    for i in k:
+        init.add_wheel(0, 1.0 + 1e-3 * i + delay[i], 0.0)
+        init.add_wheel(1, 1.0 + 1e-3 * i + delay[i], 0.0)
+    d = np.diff(delay)
+    one_frame = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / np.sqrt(2.0)
+    assert one_frame > 1e-4  # what the spread was before it took the least over k
+    r_left, r_right = init.timing_spreads(robust=True)
+    assert r_left is not None and 5e-6 < r_left < 3e-5
+    assert r_right == r_left
+    left, _ = init.timing_spreads()
+    assert left is not None and left > 1e-4
+
+
 def test_a_step_of_the_latency_in_the_window_is_no_spread() -> None:
     """The DMU starts streaming in the window's last millisecond: from then on its pair goes
     first, and each drive frame is 0.27 ms later. One interval holds that step, a change of
