@@ -93,17 +93,26 @@ def test_a_wheel_too_slow_to_learn_from_takes_the_other_drives_spread(
     assert abs(left - right) < 0.3 * right
 
 
-def test_a_flying_start_reads_the_timing_spread_from_the_stamps() -> None:
-    # 20 ms of 1 kHz position frames, every fifth 0.26 ms late behind a 200 Hz DMU pair,
-    # 20 µs of stamp jitter: the stamps alone say σ_t, no wheel needs to turn
-    rng = np.random.default_rng(1)
+def _queued_window(every: int, phase: int, seed: int, right_lost: int = -1) -> tuple[
+        FlyingInit, np.ndarray]:
+    """20 ms of 1 kHz position frames of both drives, every ``every``-th 0.26 ms late
+    behind the DMU's pair, 20 µs of stamp jitter (the right drive losing frame
+    ``right_lost``): the window and the frames' delays."""
+    rng = np.random.default_rng(seed)
     k = np.arange(21)
-    delay = np.where(k % 5 == 2, 2.6e-4, 0.0) + rng.normal(0.0, 2e-5, k.size)
+    delay = np.where(k % every == phase, 2.6e-4, 0.0) + rng.normal(0.0, 2e-5, k.size)
     init = FlyingInit()
     for i in k:
         init.add_wheel(0, 1.0 + 1e-3 * i + delay[i], 0.0)
-        if i != 7:  # the right drive lost a frame: that interval is not timing
+        if i != right_lost:
             init.add_wheel(1, 1.0 + 1e-3 * i + delay[i], 0.0)
+    return init, delay
+
+
+def test_a_flying_start_reads_the_timing_spread_from_the_stamps() -> None:
+    # every fifth frame queued behind a 200 Hz DMU pair: the stamps alone say σ_t, no
+    # wheel needs to turn; the right drive lost a frame, an interval that is not timing
+    init, delay = _queued_window(5, 2, 1, right_lost=7)
     left, right = init.timing_spreads()
     d = np.diff(delay)  # the interval farthest from the mean left out
     expected = float(np.std(np.delete(d, np.argmax(np.abs(d - d.mean())))) / np.sqrt(2.0))
@@ -131,13 +140,7 @@ def test_every_other_frame_queued_is_no_spread_on_the_schedules() -> None:
     # robust spread: 0.28 ms); no two-frame interval does, so on the schedules the spread
     # is the stamps' 20 µs jitter. The stamps' own spread (a frame dated by its stamp) is
     # the queue's
-    rng = np.random.default_rng(2)
-    k = np.arange(21)
-    delay = np.where(k % 2 == 1, 2.6e-4, 0.0) + rng.normal(0.0, 2e-5, k.size)
-    init = FlyingInit()
-    for i in k:
-        init.add_wheel(0, 1.0 + 1e-3 * i + delay[i], 0.0)
-        init.add_wheel(1, 1.0 + 1e-3 * i + delay[i], 0.0)
+    init, delay = _queued_window(2, 1, 2)
     d = np.diff(delay)
     one_frame = 1.4826 * float(np.median(np.abs(d - np.median(d)))) / np.sqrt(2.0)
     assert one_frame > 1e-4  # what the spread was before it took the least over k
