@@ -171,8 +171,8 @@ def one_run(job: tuple[str, float, int, dict, bool, float, dict]) -> dict:
     --timing identify`). ``overrides``: [estimator] keys changed from the defaults;
     ``plant``: the simulated robot's differences from the reference (``disturbance``:
     (abs N·m, rel[, correlation time s[, common fraction]]) of its wheel-torque
-    disturbance; ``heavier``: its
-    body's mass and moments scaled by that factor, the model left as it is)."""
+    disturbance; ``heavier``: its body's mass and moments scaled by that factor, the model
+    left as it is)."""
     scen, rate, seed, overrides, identify, spread, plant = job
     p = plan(scen, seed)
     dist: TorqueDisturbance | str = "reference"

@@ -775,9 +775,20 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
             # left out: they go to their slots), by the fits' few µs once they hold;
             # learning it from the innovations takes seconds (and a wheel that turns)
             lo, hi = tn.encoder_time_sigma_range_s
-            for i, s in enumerate(init.timing_spreads(tn.encoder_times_on_schedule)):
+            spreads = init.timing_spreads(tn.encoder_times_on_schedule)
+            for i, s in enumerate(spreads):
                 if s is not None:
                     self._tc[kern.VAR_ENC_TIME + i] = min(hi, max(lo, s)) ** 2
+        # the encoders' zero (below) is read at the window stamps' own spread: its frames
+        # are dated before the feed's schedules hold, so one queued behind the DMU is off by
+        # its queueing (every other one at 500 Hz: ψ's e²/σ² 2.5 in flying_shove@500 with
+        # the schedules' spread)
+        zero_var_t = self._tc[kern.VAR_ENC_TIME:kern.VAR_ENC_TIME + 2].copy()
+        if tn.encoder_time_adapt_s > 0.0:
+            stamps = init.timing_spreads() if tn.encoder_times_on_schedule else spreads
+            for i, s in enumerate(stamps):
+                if s is not None:
+                    zero_var_t[i] = max(zero_var_t[i], min(hi, max(lo, s)) ** 2)
         # the feed extrapolates the encoders' zero to t at these rates, with the configured
         # latency: a drive's latency error δ leaves the zero off by -ω₀ δ (the model's term)
         self._tc[kern.ZERO_RATE], self._tc[kern.ZERO_RATE + 1] = rl, rr
@@ -803,18 +814,8 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         # x and ψ: 0 by definition, but the encoders' zero (their angles extrapolated to t)
         # is off by each newest angle's noise and timing spread (σ_t at the wheel's rate):
         # an offset of both readings from now on (unobservable)
-        # at the window's stamps' own spread: its frames are dated before the feed's
-        # schedules hold, so one queued behind the DMU is off by its queueing (every other
-        # one at 500 Hz: ψ's e²/σ² 2.5 in flying_shove@500 with the schedules' spread)
-        tc = self._tc
-        var_t = tc[kern.VAR_ENC_TIME:kern.VAR_ENC_TIME + 2].copy()
-        if tn.encoder_time_adapt_s > 0.0:
-            lo, hi = tn.encoder_time_sigma_range_s
-            for i, s in enumerate(init.timing_spreads()):
-                if s is not None:
-                    var_t[i] = max(var_t[i], min(hi, max(lo, s)) ** 2)
-        var_z = init.angle_variances(t, tc[kern.VAR_ENC] + np.array(
-            (rl * rl * var_t[0], rr * rr * var_t[1])))
+        var_z = init.angle_variances(t, self._tc[kern.VAR_ENC] + np.array(
+            (rl * rl * zero_var_t[0], rr * rr * zero_var_t[1])))
         # the common part is x's; the difference ζ's (ψ's own prior stays: ψ is 0 here)
         P[0, 0] += 0.25 * (var_z[0] + var_z[1]) / mc[kern.BR] ** 2
         P[20, 20] = 0.25 * (var_z[0] + var_z[1]) / mc[kern.BL] ** 2
