@@ -62,6 +62,9 @@ CC_PUSH_ALARM_Z = _cc.field()  # the normal quantile of 1 - push_alarm_probabili
 CC_PUSH_ALARM_GAIN = _cc.field()
 CC_PUSH_ALARM_TORQUE_GAIN = _cc.field()
 CC_PUSH_ALARM_HOLD = _cc.field()  # s
+CC_PUSH_ONSET_SIGMA = _cc.field()  # N, the tuning's push_onset_sigma
+CC_PUSH_HOLD_GAIN = _cc.field()  # the tuning's push_hold_gain
+CC_PUSH_ONSET_TORQUE = _cc.field()  # N·m, the tuning's push_onset_torque_sigma
 CC_TORQUE_ABS = _cc.field()  # N·m, the tuning's torque_abs_sigma
 CC_LATENCY_HOLD_BELOW = _cc.field()  # rad/s, the tuning's latency_hold_below_rad_s
 CC_LATENCY_HOLD_AVG = _cc.field()  # s, the tuning's latency_hold_avg_s
@@ -167,6 +170,9 @@ def constants(tuning: object, recover_states: tuple[NDArray[np.int64], ...],
     cc[CC_PUSH_ALARM_GAIN] = tuning.push_alarm_gain  # type: ignore[attr-defined]
     cc[CC_PUSH_ALARM_TORQUE_GAIN] = tuning.push_alarm_torque_gain  # type: ignore[attr-defined]
     cc[CC_PUSH_ALARM_HOLD] = tuning.push_alarm_hold_s  # type: ignore[attr-defined]
+    cc[CC_PUSH_ONSET_SIGMA] = tuning.push_onset_sigma  # type: ignore[attr-defined]
+    cc[CC_PUSH_HOLD_GAIN] = tuning.push_hold_gain  # type: ignore[attr-defined]
+    cc[CC_PUSH_ONSET_TORQUE] = tuning.push_onset_torque_sigma  # type: ignore[attr-defined]
     cc[CC_TORQUE_ABS] = tuning.torque_abs_sigma  # type: ignore[attr-defined]
     cc[CC_TORQUE_STALE] = tuning.torque_stale_s  # type: ignore[attr-defined]
     cc[CC_TORQUE_UNKNOWN] = tuning.torque_unknown_sigma  # type: ignore[attr-defined]
@@ -504,8 +510,8 @@ def push_alarm_threshold(a: float, z: float) -> float:
 
 
 @njit(cache=True)
-def _push_detector(tc: Vec, cc: Vec, fs: Vec, ist: NDArray[np.int64], t: float,
-                   nis: float) -> None:
+def _push_detector(tc: Vec, cc: Vec, P: Vec, lin: Vec, fs: Vec, ist: NDArray[np.int64],
+                   t: float, nis: float) -> None:
     """Raise the push force's process noise, and the spread of the wheel-torque
     disturbances (a shove from the side turns the robot: a yaw moment the push state, along
     x0, cannot carry), while the IMU disagrees with the model, and only then: ``nis``, the
@@ -527,17 +533,54 @@ def _push_detector(tc: Vec, cc: Vec, fs: Vec, ist: NDArray[np.int64], t: float,
     was = ist[IS_PUSH_ALARM] != 0
     if alarm and not was:
         ist[IS_PUSH_ALARMS] += 1
+        _push_onset(cc, P, lin, dt)
     if alarm != was:
         ist[IS_PUSH_ALARM] = 1 if alarm else 0
-        gain = cc[CC_PUSH_ALARM_GAIN] if alarm else 1.0
-        tc[kern.Q_RATE + PUSH] = fs[FS_PUSH_Q] * gain
         tc[kern.TORQUE_ABS] = cc[CC_TORQUE_ABS] * (cc[CC_PUSH_ALARM_TORQUE_GAIN] if alarm
                                                   else 1.0)
     # the disturbances' means and spreads decay with the push's time while the parameters
     # are held (the alarm and push_alarm_hold_s after it): the shove's yaw moment lasts as
     # long as the shove, past the alarm's flicker off
     held = t <= fs[FS_ALARM_UNTIL]
+    # ... and so does the push's raised noise: the model's push fades back to its quiet
+    # spread over push_time_s, a shove's force stays until the shove ends, and with the
+    # quiet noise back at the alarm's first flicker off that fading was 0.2 N/ms of error
+    # a 0.02 N/ms spread did not cover (balance_push's 60-N steps, closed loop: ANEES
+    # 7.78 -> 6.72)
+    gain = cc[CC_PUSH_ALARM_GAIN] if alarm else cc[CC_PUSH_HOLD_GAIN] if held else 1.0
+    tc[kern.Q_RATE + PUSH] = fs[FS_PUSH_Q] * gain
     tc[kern.TORQUE_DECAY] = tc[kern.PUSH_TIME] if held else tc[kern.TORQUE_CORR]
+
+
+@njit(cache=True)
+def _push_onset(cc: Vec, P: Vec, lin: Vec, tau: float) -> None:
+    """The push alarm rose: a shove began since the IMU sample before, ``tau`` s ago, and
+    the states have moved with it while the filter did not know (a 60-N step's first
+    millisecond puts φ̇ 30 of its σ off). Add the covariance of a push of spread
+    push_onset_sigma held over tau, and of each wheel's torque disturbance with spread
+    push_onset_torque_sigma (a side shove's yaw moment): P += σ² v vᵀ per term, v the
+    states' response to a unit step of that input, (J τ²/2, J τ) on (q, q̇) and 1 on the
+    input, J its column of ∂q̈/∂state from the last linearization. Positive semidefinite;
+    nothing with both spreads 0."""
+    for col in (PUSH, 16, 17):
+        s = cc[CC_PUSH_ONSET_SIGMA] if col == PUSH else cc[CC_PUSH_ONSET_TORQUE]
+        if s > 0.0:
+            _add_step_covariance(P, lin, col, tau, s * s)
+
+
+@njit(cache=True)
+def _add_step_covariance(P: Vec, lin: Vec, col: int, tau: float, var: float) -> None:
+    """P += var · v vᵀ, v the response to a unit step of state ``col`` held over tau s."""
+    v = np.zeros(N)
+    for i in range(3):
+        j = lin[kern.LIN_J + N * i + col]
+        v[i] = j * 0.5 * tau * tau
+        v[3 + i] = j * tau
+    v[col] = 1.0
+    for i in range(N):
+        if v[i] != 0.0:
+            for k in range(N):
+                P[i, k] += var * v[i] * v[k]
 
 
 @njit(cache=True)
@@ -654,7 +697,7 @@ def update(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F: Vec
     if imu:
         nis = max(out[kern.OUT_NIS + ACCEL] if present & (1 << ACCEL) else 0.0,
                   out[kern.OUT_NIS + GYRO] if present & (1 << GYRO) else 0.0)
-        _push_detector(tc, cc, fs, ist, t, nis)
+        _push_detector(tc, cc, P, lin, fs, ist, t, nis)
     for i in range(2):
         slot = ENC_L + i
         if present & (1 << slot):

@@ -371,6 +371,57 @@ def test_a_push_alarm_holds_the_parameters_through_the_shove() -> None:
     assert t_alarm + hold < moved_at <= t_alarm + hold + 2e-3
 
 
+def test_a_push_alarm_rising_adds_the_shoves_first_interval() -> None:
+    """When the alarm rises the shove has moved the states since the IMU sample before,
+    unknown to the filter: P gains σ² v vᵀ (rank one), v the states' response to a unit push
+    held over that interval, (J τ²/2, J τ) on (q, q̇) and 1 on the push, J = ∂q̈/∂F."""
+    ekf = moving_ekf(3)
+    P = ekf.P.copy()
+    tau = 1e-3
+    cyc._push_onset(ekf._cc, P, ekf._lin, tau)
+    j = ekf._lin[kern.LIN_J:kern.LIN_QDD].reshape(3, N_STATE)[:, cyc.PUSH]
+    v = np.zeros(N_STATE)
+    v[0:3], v[3:6], v[cyc.PUSH] = j * tau * tau / 2, j * tau, 1.0
+    sigma = ekf.tuning.push_onset_sigma
+    assert sigma == 50.0 and np.all(np.abs(j) > 0.0)
+    np.testing.assert_allclose(P - ekf.P, sigma**2 * np.outer(v, v), rtol=1e-12, atol=1e-18)
+    off = KrangEkf(ROBOT, IMU, EkfTuning(push_onset_sigma=0.0))
+    P0 = off.P.copy()
+    cyc._push_onset(off._cc, P0, off._lin, tau)
+    np.testing.assert_array_equal(P0, off.P)
+
+
+def test_the_push_stays_free_while_the_parameters_hold() -> None:
+    """The push's process noise is push_alarm_gain × its own while the alarm is raised,
+    push_hold_gain × while the parameters are held after it fell (a shove's force stays
+    while the model's fades), and its own after that."""
+    ekf = KrangEkf(ROBOT, IMU)
+    ekf.initialize(0.0, 0.0, np.zeros(3))
+    tn = ekf.tuning
+    own = ekf._fs[cyc.FS_PUSH_Q]
+    q = kern.Q_RATE + cyc.PUSH
+    t = 0.0
+    for _ in range(20):
+        t += 1e-3
+        _imu_sample(ekf, t)
+    assert ekf._tc[q] == own
+    while not ekf.push_alarm:
+        t += 1e-3
+        _imu_sample(ekf, t, 0.0 if t < 0.03 else 1.0)
+        assert t < 0.1
+    assert ekf._tc[q] == own * tn.push_alarm_gain
+    while ekf.push_alarm:  # the model agrees again
+        t += 1e-3
+        _imu_sample(ekf, t)
+        assert t < 0.5
+    t_fell = t
+    assert ekf._tc[q] == own * tn.push_hold_gain
+    while t < t_fell + tn.push_alarm_hold_s + 2e-3:
+        t += 1e-3
+        _imu_sample(ekf, t)
+    assert not ekf.push_alarm and ekf._tc[q] == own
+
+
 def test_a_steady_wheel_holds_its_latency_error() -> None:
     """An encoder reads its angle (ω − ω₀) δ off, which x absorbs while ω stays: while a
     wheel turns within latency_hold_below_rad_s of its average rate, no update moves its
