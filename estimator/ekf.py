@@ -233,7 +233,7 @@ class EkfTuning:
     # before: P gets the covariance of a push of this spread held over that interval
     # (ekf_cycle._push_onset); 0: off
     push_onset_sigma: float = 50.0  # N
-    push_onset_torque_sigma: float = 0.0  # N·m per wheel, the same for a side shove's yaw
+    push_onset_torque_sigma: float = 5.0  # N·m per wheel, the same for a side shove's yaw
     push_hold_gain: float = 1.0e4  # × the push's own noise after the alarm fell, while held
     gate_probability: float = 0.99999  # χ² gate: updates with a NIS beyond it are gated
     max_late_s: float = 0.005  # older samples are dropped

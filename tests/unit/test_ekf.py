@@ -373,19 +373,27 @@ def test_a_push_alarm_holds_the_parameters_through_the_shove() -> None:
 
 def test_a_push_alarm_rising_adds_the_shoves_first_interval() -> None:
     """When the alarm rises the shove has moved the states since the IMU sample before,
-    unknown to the filter: P gains σ² v vᵀ (rank one), v the states' response to a unit push
-    held over that interval, (J τ²/2, J τ) on (q, q̇) and 1 on the push, J = ∂q̈/∂F."""
+    unknown to the filter: P gains σ² v vᵀ for a step of the push and of each wheel's
+    torque disturbance (a side shove's yaw), v the states' response to that unit step held
+    over the interval, (J τ²/2, J τ) on (q, q̇) and 1 on the input, J its column of
+    ∂q̈/∂state."""
     ekf = moving_ekf(3)
-    P = ekf.P.copy()
+    tn = ekf.tuning
+    assert (tn.push_onset_sigma, tn.push_onset_torque_sigma) == (50.0, 5.0)  # N, N·m
     tau = 1e-3
+    J = ekf._lin[kern.LIN_J:kern.LIN_QDD].reshape(3, N_STATE)
+    want = np.zeros((N_STATE, N_STATE))
+    for col, sigma in ((cyc.PUSH, tn.push_onset_sigma), (16, tn.push_onset_torque_sigma),
+                       (17, tn.push_onset_torque_sigma)):
+        assert np.all(np.abs(J[:, col]) > 0.0)
+        v = np.zeros(N_STATE)
+        v[0:3], v[3:6], v[col] = J[:, col] * tau * tau / 2, J[:, col] * tau, 1.0
+        want += sigma**2 * np.outer(v, v)
+    P = ekf.P.copy()
     cyc._push_onset(ekf._cc, P, ekf._lin, tau)
-    j = ekf._lin[kern.LIN_J:kern.LIN_QDD].reshape(3, N_STATE)[:, cyc.PUSH]
-    v = np.zeros(N_STATE)
-    v[0:3], v[3:6], v[cyc.PUSH] = j * tau * tau / 2, j * tau, 1.0
-    sigma = ekf.tuning.push_onset_sigma
-    assert sigma == 50.0 and np.all(np.abs(j) > 0.0)
-    np.testing.assert_allclose(P - ekf.P, sigma**2 * np.outer(v, v), rtol=1e-12, atol=1e-18)
-    off = KrangEkf(ROBOT, IMU, EkfTuning(push_onset_sigma=0.0))
+    np.testing.assert_allclose(P - ekf.P, want, rtol=1e-12, atol=1e-18)
+    assert np.linalg.matrix_rank(P - ekf.P, tol=1e-9) == 3
+    off = KrangEkf(ROBOT, IMU, EkfTuning(push_onset_sigma=0.0, push_onset_torque_sigma=0.0))
     P0 = off.P.copy()
     cyc._push_onset(off._cc, P0, off._lin, tau)
     np.testing.assert_array_equal(P0, off.P)
