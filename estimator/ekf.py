@@ -243,6 +243,12 @@ class EkfTuning:
     # each sensor's running NIS in health (KrangEkf.nis_running): an exponential average of
     # this time constant, about 2 × 10 s of updates, whose 95 % band is a few % wide at 1 kHz
     nis_average_s: float = 10.0  # s, time constant of each sensor's running NIS (health)
+    # a drive train noisier than torque_*_sigma say (another robot, worn gears): the
+    # gyro's and the encoders' NIS above their dimension raise a factor on the torque
+    # disturbances' process noise, log k += (NIS / dof - 1.1) Δt / torque_noise_adapt_s, k in
+    # torque_noise_scale_range (ekf_cycle._adapt_torque_noise); 0: off
+    torque_noise_adapt_s: float = 0.25  # s
+    torque_noise_scale_range: tuple[float, float] = (1.0, 100.0)  # on the variance
     # no measurement at all for longer (bus or log silent, the controller's torques unseen):
     # the feed starts the filter again in flight rather than keep an open-loop prediction
     # of a balancing robot (a 30-ms gap is followed; 0.5 s left φ 6° off, σ 0.04°)
@@ -683,6 +689,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         tc[kern.TORQUE_COMMON] = tn.torque_common_sigma
         tc[kern.FRICTION] = tn.friction_sigma
         tc[kern.TORQUE_CORR] = tn.torque_corr_s
+        tc[kern.TORQUE_SCALE] = 1.0
         tc[kern.TORQUE_DECAY] = tn.torque_corr_s
         tc[kern.PUSH_TIME] = tn.push_time_s
         tc[kern.PUSH_POINT:kern.PUSH_POINT + 3] = tn.push_point
@@ -1123,6 +1130,12 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         return int(cyc.health_bits(x, P, self._stats, self._last_t, float(now),
                                    self.tuning.stale_s))
 
+    @property
+    def torque_noise_scale(self) -> float:
+        """The factor on the torque disturbances' process noise (variance) the innovations
+        asked for so far (1: the tuning's; ``ekf_cycle._adapt_torque_noise``)."""
+        return float(self._tc[kern.TORQUE_SCALE])
+
     def health(self, now: float) -> dict[str, object]:
         """Flags: ``stale`` sensors (silent for stale_s), sensors ``gated_often`` (> 20% of
         the last 200 updates), ``diverging`` (covariance of φ above (2°)², a negative
@@ -1134,6 +1147,7 @@ class KrangEkf(ExtendedKalmanFilter):  # type: ignore[misc]
         return {"stale": stale, "gated_often": often, "diverging": bool(diverging),
                 "recovering": bool(now - self._fs[cyc.FS_LAST_RECOVERY_T] < 1.0),
                 "push_alarm": self.push_alarm, "slipping": self.slipping,
+                "torque_noise_scale": self.torque_noise_scale,
                 "ok": not (stale or often or diverging)}
 
 

@@ -76,6 +76,8 @@ CC_ADAPT_TAU = _cc.field()  # s, time constant of the encoders' timing-spread es
 CC_ADAPT_VAR = _cc.field(2)  # s², its floor and cap
 CC_ADAPT_FALLS = _cc.field()  # 1: the learned spread only falls (frames on a fitted schedule)
 CC_NIS_AVG = _cc.field()  # s, the time constant of each sensor's running NIS (health)
+CC_TORQUE_ADAPT = _cc.field()  # s, the tuning's torque_noise_adapt_s; 0: off
+CC_TORQUE_SCALE_RANGE = _cc.field(2)  # the tuning's torque_noise_scale_range
 CC_SIZE = _cc.size
 # a sample's spread goes as S²/ω⁴: below ADAPT_FULL_RATE it is weighted by (ω/ADAPT_FULL_RATE)⁴
 # (the quantization, not the timing, makes most of S there), below ADAPT_MIN_RATE not used
@@ -114,6 +116,7 @@ FS_TAU_T = _fs.field()  # s, the time of the torque information in use; NaN: non
 FS_NIS_MEAN = _fs.field(N_SLOTS)
 FS_NIS_W = _fs.field(N_SLOTS)  # the updates averaged so far, up to the window's 1 / a
 FS_NIS_NEFF = _fs.field(N_SLOTS)  # the independent updates the average is worth
+FS_START_T = _fs.field()  # s, this start's time (reset)
 FS_SIZE = _fs.size
 # an update's NIS counts at most this much in the running NIS: one gated outlier (a shove's
 # first sample, 10⁴ and more) would otherwise be the average for seconds
@@ -133,6 +136,18 @@ IS_PEND_LEN = _is.field()
 IS_SEEN_HEAD = _is.field(2)
 IS_SEEN_LEN = _is.field(2)
 IS_SIZE = _is.size
+
+# the torque noise's adaptation (_adapt_torque_noise): not in the first second of a start
+# (its prior is still being corrected) nor for ADAPT_AFTER_RECOVERY_S after a recovery; an
+# update's NIS counts at most this many times its dimension
+TORQUE_ADAPT_AFTER_START_S = 1.0
+TORQUE_ADAPT_NIS_CAP = 10.0
+# k moves with NIS / dof − 1 − this: k only rises for a NIS 10 % over its dimension, so
+# the NIS's own noise does not lift it off its floor (krang-drive-1: k 1.03 on average, 1.16
+# without the margin, −39 and −107 nats)
+TORQUE_ADAPT_MARGIN = 0.1
+# the sensors it reads (bits of slots): both encoders together, the gyro, each encoder
+TORQUE_ADAPT_SLOTS = (1 << 0) | (1 << GYRO) | (1 << ENC_L) | (1 << ENC_R)
 
 # update() results besides ``m``: the sample was older than max_late_s (nothing done)
 LATE = -1
@@ -184,6 +199,9 @@ def constants(tuning: object, recover_states: tuple[NDArray[np.int64], ...],
     cc[CC_ADAPT_VAR], cc[CC_ADAPT_VAR + 1] = lo * lo, hi * hi
     cc[CC_ADAPT_FALLS] = 1.0 if tuning.encoder_times_on_schedule else 0.0  # type: ignore[attr-defined]
     cc[CC_NIS_AVG] = tuning.nis_average_s  # type: ignore[attr-defined]
+    cc[CC_TORQUE_ADAPT] = tuning.torque_noise_adapt_s  # type: ignore[attr-defined]
+    cc[CC_TORQUE_SCALE_RANGE:CC_TORQUE_SCALE_RANGE + 2] = (
+        tuning.torque_noise_scale_range)  # type: ignore[attr-defined]
     mask = cc[CC_RECOVER_MASK:CC_RECOVER_MASK + N_SLOTS * N].reshape(N_SLOTS, N)
     for slot, ix in enumerate(recover_states):
         mask[slot, ix] = 1.0
@@ -193,6 +211,7 @@ def constants(tuning: object, recover_states: tuple[NDArray[np.int64], ...],
 def reset(fs: Vec, ist: NDArray[np.int64], t: float) -> None:
     """A new start at ``t`` s: no torque held ahead, no slip under way, no encoder offset."""
     fs[FS_T] = t
+    fs[FS_START_T] = t
     ist[IS_PEND_HEAD] = ist[IS_PEND_LEN] = 0
     ist[IS_SLIP_STREAK] = ist[IS_SLIP_STREAK + 1] = 0
     fs[FS_SLIP_SINCE] = fs[FS_SLIP_SINCE + 1] = math.nan
@@ -584,6 +603,37 @@ def _add_step_covariance(P: Vec, lin: Vec, col: int, tau: float, var: float) -> 
 
 
 @njit(cache=True)
+def _adapt_torque_noise(tc: Vec, cc: Vec, fs: Vec, t: float, slot: int, nis: float) -> None:
+    """Sensor ``slot``'s update at ``t`` s into the torque noise's factor k (tc's
+    TORQUE_SCALE). The gyro's and the encoders' innovations carry the torque disturbances'
+    error (the accelerometer's mostly its own noise); a NIS above their dimension on average
+    says the drive train is noisier than the tuning: log k += (NIS / dof − 1 − m) Δt / τ,
+    m = TORQUE_ADAPT_MARGIN, Δt the time since that sensor's last update (at most 10 ms), k
+    held in torque_noise_scale_range. A stochastic approximation of covariance matching:
+    with the tuning right, E[NIS] = dof and k stays at its floor of 1. k does not go below 1:
+    the encoders' NIS is under 1 whenever a wheel stands (a repeated count has one
+    quantization error, not independent ones), and a floor of 0.1 let that take balance_push's
+    NEES from 5.8 to 10.8. Not during a push alarm or the parameters' hold after it, a slip,
+    the first second of a start or a second after a lockout recovery: their innovations are
+    the detectors', not the drive train's."""
+    tau = cc[CC_TORQUE_ADAPT]
+    if tau <= 0.0 or not (TORQUE_ADAPT_SLOTS >> slot) & 1:
+        return
+    prev = fs[FS_LAST_OUT_T + slot]
+    if (math.isnan(prev) or t <= fs[FS_ALARM_UNTIL]
+            or t - fs[FS_START_T] < TORQUE_ADAPT_AFTER_START_S
+            or t - fs[FS_LAST_RECOVERY_T] < ADAPT_AFTER_RECOVERY_S
+            or not (math.isnan(fs[FS_SLIP_SINCE]) and math.isnan(fs[FS_SLIP_SINCE + 1]))):
+        return
+    m = SENSOR_DIMS[slot]
+    r = min(nis, TORQUE_ADAPT_NIS_CAP * m) / m if math.isfinite(nis) else TORQUE_ADAPT_NIS_CAP
+    dt = min(max(t - prev, 0.0), ADAPT_MAX_DT_S)
+    k = tc[kern.TORQUE_SCALE] * math.exp((r - 1.0 - TORQUE_ADAPT_MARGIN) * dt / tau)
+    lo, hi = cc[CC_TORQUE_SCALE_RANGE], cc[CC_TORQUE_SCALE_RANGE + 1]
+    tc[kern.TORQUE_SCALE] = min(hi, max(lo, k))
+
+
+@njit(cache=True)
 def _average_nis(cc: Vec, fs: Vec, slot: int, t: float, nis: float) -> None:
     """Sensor ``slot``'s update at ``t`` s into its running NIS: the mean of its updates
     so far until they fill the window, then an exponential average of time constant
@@ -685,6 +735,7 @@ def update(mc: Vec, tc: Vec, cc: Vec, x: Vec, P: Vec, tau: Vec, lin: Vec, F: Vec
     tc[kern.HOLD_ON] = 0.0
     for slot in range(N_SLOTS):
         if present & (1 << slot):
+            _adapt_torque_noise(tc, cc, fs, t, slot, out[kern.OUT_NIS + slot])
             _average_nis(cc, fs, slot, t, out[kern.OUT_NIS + slot])
             fs[FS_LAST_OUT_T + slot] = t
             outs[slot, :] = out

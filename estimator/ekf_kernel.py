@@ -59,6 +59,9 @@ TORQUE_REL = _tc.field()  # of |τ_cmd|
 TORQUE_COMMON = _tc.field()  # of τ_cmd, one factor for both wheels
 FRICTION = _tc.field()  # N·m·s/rad
 TORQUE_CORR = _tc.field()  # s
+# the factor on the torque disturbances' process noise (variance) that the innovations ask
+# for, ≥ 1 (ekf_cycle._adapt_torque_noise; 1 while torque_noise_adapt_s is 0)
+TORQUE_SCALE = _tc.field()
 # s, the time the torque disturbances' means and covariances decay with: TORQUE_CORR, and
 # PUSH_TIME while the push alarm is raised (ekf_cycle._push_detector; their process noise
 # stays that of TORQUE_CORR): a shove's yaw moment lasts as long as the shove
@@ -275,7 +278,7 @@ def _process_noise(mc: Vec, tc: Vec, x: Vec, tau: Vec, dt: float, a_d: float, Q:
             Q[i, j] = 0.0
         Q[i, i] = tc[Q_RATE + i] * dt
     vl, vr = _torque_var(mc, tc, x, tau)
-    g = 1.0 - a_d * a_d
+    g = (1.0 - a_d * a_d) * tc[TORQUE_SCALE]
     # the common factor ε (d_i = ε τ_i): rank one, [τ_L, τ_R]ᵀ [τ_L, τ_R] σ_c²
     cl, cr = tc[TORQUE_COMMON] * tau[0], tc[TORQUE_COMMON] * tau[1]
     Q[16, 16] += (vl + cl * cl) * g

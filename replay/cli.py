@@ -324,7 +324,8 @@ def _print_summary(s: dict[str, object], stats: LogStats, wall: float) -> None:
                   f"{dc[side]}", file=err)  # type: ignore[index]
     print(f"  filter start: {s['start_kind']} at {s['started_at_s'] or 0.0:.3f} s; "
           f"{s['rows']} estimates; bus load {s['bus_load_percent']:.1f}% "
-          "(worst-case stuffing)", file=err)
+          f"(worst-case stuffing); torque noise at the end {s['torque_noise_scale']:.2f}× "
+          "the configured variance (torque_noise_adapt_s)", file=err)
     feed = s["feed"]
     if feed["restarts"]:  # type: ignore[index]
         gaps = feed["gap_restarts"]  # type: ignore[index]

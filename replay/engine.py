@@ -387,6 +387,7 @@ class Replay:
                 "frames": dict(self.proto.frames), "malformed": dict(self.proto.malformed),
                 "feed": dict(self.feed.counts), "torque": dict(self.feed.torque.counts),
                 "push_alarms": self.feed.ekf.counts["push_alarms"],
+                "torque_noise_scale": self.feed.ekf.torque_noise_scale,
                 "clock_steps": [{"at_s": at - (self.t0 or 0.0), "step_s": step}
                                 for at, step in self.est.clock.steps],
                 "frame_schedule": self.est.clock.schedule.report(),

@@ -141,7 +141,8 @@ td,th{{padding:2px 10px;text-align:right}}</style></head><body>
 <h1>krang replay: {esc(title)}</h1>
 <p>{s['duration_s']:.2f} s of log, {s['rows']} estimates, start: {esc(str(s['start_kind']))}
 at {s['started_at_s'] or 0.0:.3f} s; bus load {s['bus_load_percent']:.1f}% (worst-case
-stuffing); push alarms {s['push_alarms']}; drive constants
+stuffing); push alarms {s['push_alarms']}; torque noise at the end
+{s['torque_noise_scale']:.2f}× the configured variance; drive constants
 {esc(str(s['constants']))}{assumed}.</p>
 <table><tr><th>sensor</th><th>updates</th><th>gated</th><th>mean NIS</th>
 <th>95% band</th><th>recoveries</th></tr>{''.join(rows)}</table>

@@ -65,8 +65,8 @@ COMMAND_POLL_S = 5e-4
 # divergence): the keys of KrangEkf.health, never ok
 _NO_FILTER_FLAGS: dict[str, Any] = {"stale": [], "gated_often": [], "diverging": False,
                                     "recovering": False, "push_alarm": False,
-                                    "slipping": False, "ok": False, "running": False,
-                                    "restarting": False}
+                                    "slipping": False, "torque_noise_scale": 1.0, "ok": False,
+                                    "running": False, "restarting": False}
 
 
 @dataclass

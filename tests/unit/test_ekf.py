@@ -430,6 +430,45 @@ def test_the_push_stays_free_while_the_parameters_hold() -> None:
     assert not ekf.push_alarm and ekf._tc[q] == own
 
 
+def test_the_torque_noise_follows_a_noisier_drive_train() -> None:
+    """Gyro and encoder NIS above their dimension raise the factor k on the torque
+    disturbances' process noise, log k += (NIS / dof − 1 − 0.1) Δt / torque_noise_adapt_s;
+    at their dimension it stays at 1, and it ignores the accelerometer, the first second of
+    a start and the push alarm's hold."""
+    def run(slot: int, nis: float, t0: float = 1.5, hold: bool = False) -> float:
+        ekf = KrangEkf(ROBOT, IMU)
+        ekf.initialize(0.0, 0.0, np.zeros(3))
+        if hold:
+            ekf._fs[cyc.FS_ALARM_UNTIL] = 10.0
+        ekf._fs[cyc.FS_LAST_OUT_T + slot] = t0 - 1e-3
+        for k in range(1000):
+            t = t0 + 1e-3 * k
+            cyc._adapt_torque_noise(ekf._tc, ekf._cc, ekf._fs, t, slot, nis)
+            ekf._fs[cyc.FS_LAST_OUT_T + slot] = t
+        return ekf.torque_noise_scale
+
+    tn = EkfTuning()
+    assert tn.torque_noise_adapt_s == 0.25 and tn.torque_noise_scale_range == (1.0, 100.0)
+    want = math.exp((2.0 - 1.1) * 1.0 / tn.torque_noise_adapt_s)  # 1 s at twice the dof
+    assert run(cyc.GYRO, 6.0) == pytest.approx(want, rel=1e-9)
+    assert run(cyc.ENC_L, 2.0) == pytest.approx(want, rel=1e-9)
+    assert run(cyc.GYRO, 3.0) == 1.0  # consistent: at its floor
+    assert run(cyc.GYRO, 1e9) == 100.0  # capped
+    assert run(cyc.ACCEL, 6.0) == 1.0
+    assert run(cyc.GYRO, 6.0, t0=0.0) == 1.0  # the start's first second (0-0.999 s)
+    assert run(cyc.GYRO, 6.0, hold=True) == 1.0
+    # k multiplies the disturbances' process noise
+    ekf = moving_ekf(1)
+    tau = np.array([5.0, -3.0])  # N·m
+    Q = [np.zeros((N_STATE, N_STATE)) for _ in range(2)]
+    for scale, q in zip((1.0, 4.0), Q, strict=True):
+        tc = ekf._tc.copy()
+        tc[kern.TORQUE_SCALE] = scale
+        kern._process_noise(ekf._mc, tc, ekf.x, tau, 1e-3, 0.6, q)
+    np.testing.assert_allclose(Q[1][16:18, 16:18], 4.0 * Q[0][16:18, 16:18], rtol=1e-12)
+    np.testing.assert_array_equal(Q[1][:16, :16], Q[0][:16, :16])
+
+
 def test_a_steady_wheel_holds_its_latency_error() -> None:
     """An encoder reads its angle (ω − ω₀) δ off, which x absorbs while ω stays: while a
     wheel turns within latency_hold_below_rad_s of its average rate, no update moves its
