@@ -227,7 +227,8 @@ class EkfTuning:
     push_alarm_holds_parameters: bool = True  # biases, η and b not updated during a shove
     # s: ... and that long after it was last raised (it flickers off within a 0.2-s shove
     # once the raised noise lets the push state follow, and the rest of the shove went
-    # into η and the biases); the raised noise itself follows the alarm only
+    # into η and the biases); the push's noise stays raised through that hold too, at
+    # push_hold_gain (below) rather than the alarm's level
     push_alarm_hold_s: float = 0.1  # s, they stay held after the alarm fell
     # when the alarm rises, the shove has already moved the states since the IMU sample
     # before: P gets the covariance of a push of this spread held over that interval

@@ -539,7 +539,9 @@ def _push_detector(tc: Vec, cc: Vec, P: Vec, lin: Vec, fs: Vec, ist: NDArray[np.
     smoothing window spread the average wider: ``push_alarm_threshold``). Writes both into
     ``tc``, and the time until which ``update`` holds the parameters: push_alarm_hold_s
     after the alarm last was raised (the raised noise lets the states follow a shove, which
-    brings the NIS down, and the alarm off, while the shove goes on)."""
+    brings the NIS down, and the alarm off, while the shove goes on). Through that hold the
+    push keeps push_hold_gain × its own noise; when the alarm rises, P gets the shove's
+    first interval (``_push_onset``)."""
     alarm_s = cc[CC_PUSH_ALARM_S]
     dt = alarm_s if math.isnan(fs[FS_IMU_T]) else max(0.0, t - fs[FS_IMU_T])
     fs[FS_IMU_T] = t

@@ -60,7 +60,8 @@ TORQUE_COMMON = _tc.field()  # of τ_cmd, one factor for both wheels
 FRICTION = _tc.field()  # N·m·s/rad
 TORQUE_CORR = _tc.field()  # s
 # the factor on the torque disturbances' process noise (variance) that the innovations ask
-# for, ≥ 1 (ekf_cycle._adapt_torque_noise; 1 while torque_noise_adapt_s is 0)
+# for, within torque_noise_scale_range (ekf_cycle._adapt_torque_noise; 1 while
+# torque_noise_adapt_s is 0)
 TORQUE_SCALE = _tc.field()
 # s, the time the torque disturbances' means and covariances decay with: TORQUE_CORR, and
 # PUSH_TIME while the push alarm is raised (ekf_cycle._push_detector; their process noise
